@@ -181,7 +181,9 @@ def cmd_train3d(args: argparse.Namespace) -> int:
     from harvest_tasks.single_view import SingleViewConfig, train3d
 
     printer = ProgressPrinter()
-    figures = train3d([str(s) for s in args.sessions], args.store, args.out, SingleViewConfig(epochs=args.epochs),
+    overrides = {k: v for k, v in (("epochs", args.epochs), ("input_size", args.input_size),
+                                   ("learning_rate", args.learning_rate)) if v is not None}
+    figures = train3d([str(s) for s in args.sessions], args.store, args.out, SingleViewConfig(**overrides),
                       round_index=args.round, progress=lambda stage, done, total: printer(stage, done, total)
                       if done == total else None)
     print(json.dumps(figures, indent=1))
@@ -275,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     pull.set_defaults(func=cmd_models_pull)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as JSON")
-    bench.add_argument("what", choices=["ps", "pipeline"])
+    bench.add_argument("what", choices=["ps", "pipeline", "single-view"])
     bench.add_argument("--json", action="store_true")
     bench.set_defaults(func=cmd_bench)
 
@@ -292,7 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     train3d = sub.add_parser("train3d", help="train the single-view 3D network on harvested annotations")
     train3d.add_argument("sessions", nargs="+", type=Path)
     train3d.add_argument("--store", default=DEFAULT_STORE)
-    train3d.add_argument("--epochs", type=int, default=10)
+    train3d.add_argument("--epochs", type=int, help="default 40")
+    train3d.add_argument("--input-size", type=int, help="network input side, a multiple of 32 (default 128; the "
+                         "round's 256-pixel crops are resampled to it)")
+    train3d.add_argument("--learning-rate", type=float, help="RMSprop, cosine-decayed (default 2.5e-4)")
     train3d.add_argument("--round", type=int, help="harvest round to train on (default: the latest finished)")
     train3d.add_argument("--out", type=Path, default=Path("single-view-3d.pt"))
     train3d.set_defaults(func=cmd_train3d)

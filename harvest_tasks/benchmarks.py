@@ -1,9 +1,11 @@
-"""Benchmarks behind `harvest bench ps|pipeline`: each returns one JSON-serialisable dict.
+"""Benchmarks behind `harvest bench ps|pipeline|single-view`: each returns one JSON-serialisable dict.
 
 ps: fusion + PS per frame at 64^3, 17 joints, 4 cameras on synthetic frames with detector-like
 failures, against exact dense inference (every voxel evaluated, dense FFT messages, float64) and
 a direct shell-sum implementation, all measured in the same run.
 pipeline: the whole harvest of the Pose2Sim demo session, stage by stage.
+single-view: the single-view 3D network trained on the demo harvest's fine-tune frames, its
+held-out errors next to the training set's mean pose (`bench/bench_single_view.py`).
 """
 
 from __future__ import annotations
@@ -131,9 +133,61 @@ def bench_pipeline(which: str = "Demo_SinglePerson", workdir: str | None = None)
     }
 
 
+def bench_single_view(workdir: str | os.PathLike | None = None, config=None, out: str | os.PathLike | None = None,
+                      progress=None) -> dict:
+    """Harvest round 0 of the demo session under `workdir` (reused when a round is finished there,
+    in `workdir`/store-round0, as `bench/bench_personalize.py` leaves it), train the single-view
+    network on the fine-tune frames (alternate blocks of 20) and evaluate it on the held-out ones
+    against the mean training pose: 2D error in the round's crop pixels (256), depth error in
+    metres relative to the mid-hip."""
+    from harvest_tasks import stages
+    from harvest_tasks.demo import build_demo_session
+    from harvest_tasks.session import load_session
+    from harvest_tasks.single_view import SingleViewConfig, latest_round, train3d
+    from storage_schemas.configs import PipelineConfig
+
+    config = config or SingleViewConfig()
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as scratch:
+        root = Path(workdir) if workdir is not None else Path(scratch)
+        session = load_session(build_demo_session(root))
+        store = str(root / "store-round0")
+        try:
+            round_index = latest_round(store, session.session_id)
+            harvest_s = None
+        except ValueError:
+            t = time.perf_counter()
+            ctx = stages.HarvestContext(session, store, PipelineConfig(), 0, progress=progress)
+            ctx.begin_all()
+            for stage in stages.STAGES:
+                getattr(stages, f"{stage}_stage")(ctx)
+            round_index, harvest_s = 0, round(time.perf_counter() - t, 1)
+        figures = train3d([session.root], store, out or Path(scratch) / "single-view-3d.pt", config, round_index,
+                          device=default_device(), progress=progress)
+    trained, baseline = figures["heldout"], figures["heldout_mean_pose"]
+    keys = ("xy_px_mean", "xy_px_median", "z_abs_mean", "z_abs_median")
+    return {
+        "session": session.session_id, "round": round_index, "device": str(default_device()),
+        "threads": torch.get_num_threads(), "config": config.model_dump(mode="json"),
+        "train_views": figures["train"]["views"], "heldout_views": trained["views"], "heldout_joints": trained.get("joints"),
+        "heldout": trained, "heldout_mean_pose": baseline,
+        "heldout_over_mean_pose": {k: round(trained[k] / baseline[k], 3) for k in keys if k in trained and baseline.get(k)},
+        "train_fit": figures["train_fit"], "epoch_losses": figures["train"]["epoch_losses"],
+        "units": {"xy": "pixels of the round's 256-pixel crops", "z": "metres, camera depth relative to the mid-hip"},
+        "seconds": {"harvest_round0": harvest_s, "train": figures["train"]["seconds"],
+                    "total": round(time.perf_counter() - started, 1)},
+        "model": str(out) if out else None, "load_average": round(os.getloadavg()[0], 2),
+    }
+
+
+BENCHMARKS = ("ps", "pipeline", "single-view")
+
+
 def run_benchmark(what: str) -> dict:
     if what == "ps":
         return bench_ps()
     if what == "pipeline":
         return bench_pipeline()
-    raise ValueError(f"unknown benchmark {what!r} (ps, pipeline)")
+    if what == "single-view":
+        return bench_single_view()
+    raise ValueError(f"unknown benchmark {what!r} ({', '.join(BENCHMARKS)})")

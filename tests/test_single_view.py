@@ -34,7 +34,7 @@ def test_forward_shape_and_input_check():
     assert out.shape == (2, J, 3)
     with pytest.raises(ValueError, match=r"expected crops \(B, 3, 256, 256\)"):
         model(torch.rand(2, 3, 128, 128))
-    xyz = np.array([[[128.0, 64.0, 0.25]]])
+    xyz = np.tile([[[128.0, 64.0, 0.25]]], (1, J, 1))
     decoded = model.decode(model.encode(xyz))
     np.testing.assert_allclose(decoded.numpy(), xyz, atol=1e-5)
 
@@ -153,8 +153,11 @@ def test_train3d_from_a_harvested_round(rig, tmp_path):
     config = SingleViewConfig(epochs=1, batch_size=8, block_frames=3, **SMALL)
     figures = train3d([session.root], store, tmp_path / "model.pt", config, device="cpu")
     assert figures["rounds"] == [0] and figures["heldout"]["views"] == 24 and figures["train"]["steps"] == 3
+    assert figures["heldout_mean_pose"]["joints"] == figures["heldout"]["joints"] > 0
     predictor = load_single_view(tmp_path / "model.pt")
-    assert predictor.predict(data.contexts[0, 64:320, 64:320]).shape == (J, 3)
+    assert predictor.input_size == config.input_size == 128  # the round's 256-pixel crops, resampled
+    crop = cv2.resize(data.contexts[0, 64:320, 64:320], (128, 128), interpolation=cv2.INTER_AREA)
+    assert predictor.predict(crop).shape == (J, 3)
     assert predictor.meta["sessions"] == ["tiny"] and predictor.meta["heldout_views"] == 24
     with pytest.raises(ValueError, match="no session 'tiny' in store"):
         train3d([session.root], str(tmp_path / "empty-store"), tmp_path / "m.pt", config)

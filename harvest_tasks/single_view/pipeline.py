@@ -10,7 +10,9 @@ import numpy as np
 import torch
 
 from harvest_tasks.single_view.data import SingleViewSet, latest_round, single_view_samples
-from harvest_tasks.single_view.train import SingleViewConfig, evaluate_single_view, save_single_view, train_single_view
+from harvest_tasks.single_view.train import (
+    SingleViewConfig, evaluate_single_view, mean_pose_errors, save_single_view, train_single_view,
+)
 
 __all__ = ["train3d", "heldout_mask"]
 
@@ -26,7 +28,8 @@ def train3d(session_paths: Sequence[str | Path], store_uri: str, out: str | Path
             round_index: int | None = None, device: torch.device | str | None = None,
             progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Train on every session's harvested round (latest finished by default), hold out frame blocks,
-    save the model to `out`; returns figures (train loss, held-out errors against the harvest)."""
+    save the model to `out`; returns figures (train loss, held-out errors against the harvest, and
+    the same errors of the training set's mean pose, the baseline the network has to beat)."""
     from harvest_tasks.session import load_session
 
     config = config or SingleViewConfig()
@@ -47,4 +50,5 @@ def train3d(session_paths: Sequence[str | Path], store_uri: str, out: str | Path
             "train_views": len(train_set), "heldout_views": len(test_set)}
     path = save_single_view(model, out, data.joint_names, meta)
     return {"model": str(path), "sessions": meta["sessions"], "rounds": rounds, "train": figures,
-            "train_fit": evaluate_single_view(model, train_set), "heldout": evaluate_single_view(model, test_set)}
+            "train_fit": evaluate_single_view(model, train_set), "heldout": evaluate_single_view(model, test_set),
+            "heldout_mean_pose": mean_pose_errors(train_set, test_set)}
