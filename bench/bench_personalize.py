@@ -10,7 +10,14 @@ on the HELD-OUT frames only, compare round 0 and round 1:
 * target agreement: each model on the same round-0 crops against the same round-0 ps-sel targets
   (heatmap MSE, peak-to-target distance in heatmap pixels).
 
+Those measure agreement with the round's own harvest. With `--cameras cam01,cam02` the rounds
+harvest and fine-tune on those cameras only, and are also measured against a reference they did not
+produce: the generic model's round-0 harvest from all four cameras (3D error in mm, and 2D error in
+the left-out cameras, which no round saw) -- the paper's accuracy check, with the 4-camera harvest
+standing in for the ground truth the demo does not have.
+
     .venv/bin/python bench/bench_personalize.py [--arms ps-sel,ps,hm-sel,hm] [--epochs 4] [--loco-stride 1]
+                                                [--cameras cam01,cam02]
 
 Each arm harvests into its own store (a copy of the round-0 store), so the arms never overwrite each
 other; reruns reuse every finished stage and checkpoint. Prints one JSON object on stdout, progress
@@ -33,7 +40,7 @@ from harvest_tasks import stages
 from harvest_tasks.demo import build_demo_session
 from harvest_tasks.model_registry import load_heatmap_model
 from harvest_tasks.personalize import ARMS, PersonalizeConfig, heldout_figures, next_round_config, personalize_round, split_frames
-from harvest_tasks.personalize.evaluate import target_agreement
+from harvest_tasks.personalize.evaluate import reference_figures, target_agreement
 from harvest_tasks.session import load_session
 from harvest_tasks.stages import read_round
 from storage_schemas.configs import PipelineConfig
@@ -57,18 +64,58 @@ def harvest_round(session, store: str, config: PipelineConfig, round_index: int)
     return round(time.perf_counter() - started, 1)
 
 
-def evaluate(session, store: str, round_index: int, frames: np.ndarray, config: PipelineConfig, model, base_group) -> dict:
-    figures = heldout_figures(session, store, round_index, frames, config, loco=True, progress=progress)
+def evaluate(session, store: str, round_index: int, frames: np.ndarray, config: PipelineConfig, model, base_group,
+             reference=None) -> dict:
+    """Held-out figures of a round; `reference` (session, round group): also against that harvest."""
+    loco = len(session.camera_names) >= 3
+    figures = heldout_figures(session, store, round_index, frames, config, loco=loco, progress=progress)
     figures["target_agreement"] = target_agreement(model, session, base_group, frames)
+    if reference is not None:
+        group = read_round(store, session.session_id, round_index)
+        against = reference_figures(session, group, reference[0], reference[1], frames, model)
+        figures["reference"] = in_millimetres(against)
     return figures
+
+
+def in_millimetres(figures: dict) -> dict:
+    """reference_3d_{mean,median} in metres (the demo's Qualisys calibration) -> ..._mm."""
+    out = {}
+    for name, value in figures.items():
+        if name.startswith("reference_3d") and name.rsplit("_", 1)[-1] in ("mean", "median"):
+            out[f"{name}_mm"] = round(value * 1000, 2)
+        else:
+            out[name] = value
+    return out
+
+
+def camera_subset_session(session_dir: Path, cameras: list[str]) -> Path:
+    """A session dir beside `session_dir` that harvests only `cameras` (session.toml's `cameras`),
+    its videos and calibration linked, not copied."""
+    target = session_dir.with_name(f"{session_dir.name}-{'-'.join(cameras)}")
+    target.mkdir(exist_ok=True)
+    for name in ("videos", "calibration"):
+        link = target / name
+        if not link.exists():
+            link.symlink_to((session_dir / name).resolve(), target_is_directory=True)
+    text = (session_dir / "session.toml").read_text()
+    lines = [f'session_id = "{target.name}"' if line.startswith("session_id") else line for line in text.splitlines()]
+    header = lines.index(next(line for line in lines if line.startswith("session_id"))) + 1
+    lines.insert(header, "cameras = [" + ", ".join(f'"{c}"' for c in cameras) + "]")
+    (target / "session.toml").write_text("\n".join(lines) + "\n")
+    return target
 
 
 KEYS = ("loco_median_px", "loco_mean_px", "loco_within_10px", "reprojection_median_px", "reprojection_mean_px",
         "reprojection_selected_median_px")
+REFERENCE_KEYS = ("reference_3d_mean_mm", "reference_3d_median_mm", "reference_3d_within_0.1", "unseen_camera_median_px",
+                  "unseen_camera_mean_px")
 
 
 def deltas(before: dict, after: dict) -> dict:
     out = {k: round(after[k] - before[k], 4) for k in KEYS if k in before and k in after}
+    for k in REFERENCE_KEYS:
+        if k in before.get("reference", {}) and k in after.get("reference", {}):
+            out[k] = round(after["reference"][k] - before["reference"][k], 4)
     for k in ("target_mse", "peak_to_target_median_hm_px"):
         out[k] = round(after["target_agreement"][k] - before["target_agreement"][k], 7)
     return out
@@ -83,6 +130,8 @@ def main() -> None:
     parser.add_argument("--max-train-frames", type=int, default=None)
     parser.add_argument("--loco-stride", type=int, default=1, help="evaluate every n-th held-out frame")
     parser.add_argument("--seed", type=int, default=0, help="fine-tuning seed (batch order, augmentation)")
+    parser.add_argument("--cameras", default=None,
+                        help="harvest and fine-tune on these cameras only, measured against the all-camera round 0")
     args = parser.parse_args()
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -94,6 +143,15 @@ def main() -> None:
     base_store = str(args.workdir / "store-round0")
     log("round 0 harvest (generic model)")
     seconds = {"round0_harvest": harvest_round(session, base_store, config, 0)}
+    reference, tag = None, ""
+    if args.cameras:
+        cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+        reference = (session, read_round(base_store, session.session_id, 0))
+        session = load_session(camera_subset_session(session_path, cameras))
+        tag = "-" + "-".join(cameras)
+        base_store = str(args.workdir / f"store-round0{tag}")
+        log(f"round 0 harvest from {cameras} (generic model)")
+        seconds["round0_subset_harvest"] = harvest_round(session, base_store, config, 0)
     pconfig = PersonalizeConfig(epochs=args.epochs, learning_rate=args.learning_rate,
                                 max_train_frames=args.max_train_frames, seed=args.seed)
     train, held = split_frames(session.frames.stop - session.frames.start, pconfig)
@@ -102,14 +160,15 @@ def main() -> None:
     generic = load_heatmap_model(config.heatmaps.model)
     log(f"round 0 evaluation on {len(frames)} held-out frames")
     t = time.perf_counter()
-    round0 = evaluate(session, base_store, 0, frames, config, generic, base_group)
+    round0 = evaluate(session, base_store, 0, frames, config, generic, base_group, reference)
     seconds["round0_evaluation"] = round(time.perf_counter() - t, 1)
-    result = {"session": session.session_id, "device": str(generic.device), "seed": args.seed, "cameras": len(session.camera_names),
+    result = {"session": session.session_id, "device": str(generic.device), "seed": args.seed, "cameras": session.camera_names,
+              "reference": None if reference is None else f"round 0 of {reference[0].session_id}, cameras {reference[0].camera_names}",
               "fine_tune_frames": len(train), "heldout_frames": len(held), "evaluated_frames": len(frames),
               "split": {"block_frames": pconfig.block_frames, "holdout_every": pconfig.holdout_every},
               "round0": round0, "arms": {}}
     for arm in arms:
-        store = str(args.workdir / f"store-{arm}-seed{args.seed}")
+        store = str(args.workdir / f"store-{arm}-seed{args.seed}{tag}")
         zarr_name = f"{session.session_id}.zarr"
         if not (Path(store) / zarr_name).exists():
             shutil.copytree(Path(base_store) / zarr_name, Path(store) / zarr_name)
@@ -124,7 +183,7 @@ def main() -> None:
         log(f"[{arm}] round 1 evaluation")
         t = time.perf_counter()
         model = load_heatmap_model(tuned.model_spec)
-        round1 = evaluate(session, store, 1, frames, round1_config, model, base_group)
+        round1 = evaluate(session, store, 1, frames, round1_config, model, base_group, reference)
         result["arms"][arm] = {
             "annotations": tuned.annotations, "reused_checkpoint": tuned.reused, "fine_tune": tuned.figures,
             "round1": round1, "round1_minus_round0": deltas(round0, round1),
@@ -132,7 +191,12 @@ def main() -> None:
                         "round1_evaluation": round(time.perf_counter() - t, 1)},
         }
     if len(result["arms"]) > 1:
-        result["ranking_by_loco_median_px"] = sorted(result["arms"], key=lambda a: result["arms"][a]["round1"]["loco_median_px"])
+        for figure in ("loco_median_px", "reprojection_median_px"):
+            if all(figure in v["round1"] for v in result["arms"].values()):
+                result[f"ranking_by_{figure}"] = sorted(result["arms"], key=lambda a: result["arms"][a]["round1"][figure])
+        if reference is not None:
+            for figure in ("reference_3d_mean_mm", "unseen_camera_median_px"):
+                result[f"ranking_by_{figure}"] = sorted(result["arms"], key=lambda a: result["arms"][a]["round1"]["reference"][figure])
     result["seconds"] = {**seconds, "total": round(time.perf_counter() - started, 1)}
     print(json.dumps(result))
 

@@ -137,7 +137,9 @@ class Session:
 
     def input_digest(self) -> str:
         """Content hash of everything the harvest reads: calibration, heatmaps or videos, manifest."""
-        digest = hashlib.sha256(self.manifest.model_dump_json().encode())
+        # an unset `cameras` stays out, so stores harvested before the field existed keep their keys
+        exclude = {"cameras"} if self.manifest.cameras is None else set()
+        digest = hashlib.sha256(self.manifest.model_dump_json(exclude=exclude).encode())
         file_digest(self.root / self.manifest.calibration, digest)
         if self.manifest.heatmaps is not None:
             file_digest(self.root / self.manifest.heatmaps, digest)
@@ -166,7 +168,8 @@ def _check_external_heatmaps(session: Session) -> None:
             raise SessionError(f"{where}: missing group attribute {attr!r}")
     cameras = list(group.attrs["camera_names"])
     missing = [c for c in session.camera_names if c not in cameras]
-    extra = [c for c in cameras if c not in session.camera_names]
+    # a `cameras` list in the manifest may leave out cameras the heatmaps have
+    extra = [] if session.manifest.cameras is not None else [c for c in cameras if c not in session.camera_names]
     if missing or extra:
         raise SessionError(
             f"{where}: cameras {cameras} do not match the calibration's {session.camera_names}"
@@ -196,6 +199,12 @@ def load_session(path: str | Path, frames: FrameRange | None = None) -> Session:
         raise SessionError(str(err)) from None
     except FileNotFoundError:
         raise SessionError(f"session {root}: calibration {manifest.calibration} does not exist") from None
+    if manifest.cameras is not None:
+        unknown = [c for c in manifest.cameras if c not in rig.names]
+        if unknown or len(set(manifest.cameras)) != len(manifest.cameras):
+            raise SessionError(f"session {root}: cameras {manifest.cameras} must be distinct calibrated cameras "
+                               f"(calibrated: {rig.names}" + (f"; unknown: {unknown})" if unknown else ")"))
+        rig = rig.subset(manifest.cameras)
     try:
         skeleton = load_skeleton(manifest.skeleton)
     except (FileNotFoundError, ValueError) as err:

@@ -41,3 +41,6 @@ class SessionManifest(BaseModel):
     groundtruth: str | None = None
     skeleton: str = "coco17"
     subject: str | None = None
+    cameras: list[str] | None = Field(
+        None, min_length=1,
+        description="harvest only these calibrated cameras, in this order (None: all of the calibration's)")

@@ -1,0 +1,135 @@
+"""Harvesting from a subset of the cameras (session.toml `cameras`) and measuring a round against a
+reference harvest of the same recording: 3D joint errors and the 2D error in the cameras the round
+left out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import write_noise_video_session
+
+from harvest_tasks import stages
+from harvest_tasks.fusion.peaks import apply_affine
+from harvest_tasks.geometry.camera import random_rig
+from harvest_tasks.personalize.evaluate import reference_figures, reference_joint_errors, unseen_camera_errors
+from harvest_tasks.personalize.targets import gaussian_heatmaps
+from harvest_tasks.session import SessionError, load_session
+from harvest_tasks.store import open_session, round_group
+from harvest_tasks.synthetic import make_synthetic_session, person_roi, walking_sequence
+from storage_schemas.configs import PipelineConfig
+from storage_schemas.skeleton import load_skeleton
+
+SKELETON = load_skeleton("coco17")
+
+
+def _with_cameras(path, cameras):
+    toml = path / "session.toml"
+    toml.write_text(toml.read_text() + "cameras = [" + ", ".join(f'"{c}"' for c in cameras) + "]\n")
+
+
+def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those(tmp_path):
+    synthetic = make_synthetic_session(tmp_path / "walk", num_frames=8, seed=2)
+    full = load_session(synthetic.path)
+    names = full.camera_names
+    _with_cameras(synthetic.path, [names[2], names[0], names[1]])
+    subset = load_session(synthetic.path)
+    assert subset.camera_names == [names[2], names[0], names[1]]
+    np.testing.assert_array_equal(subset.rig[names[2]].projection_matrix(), full.rig[names[2]].projection_matrix())
+    assert subset.input_digest() != full.input_digest()
+    assert subset.external_camera_map == [2, 0, 1]
+
+    ctx = stages.HarvestContext(subset, str(tmp_path / "store"), PipelineConfig(chunk_frames=8))
+    for stage in stages.STAGES:
+        getattr(stages, f"{stage}_stage")(ctx)
+    group = stages.read_round(str(tmp_path / "store"), subset.session_id, 0)
+    assert group["peaks"].shape[1] == 3 and list(ctx.group.attrs["camera_names"]) == subset.camera_names
+    truth = synthetic.joints3d
+    error = np.linalg.norm(group["mean"][:] - truth, axis=-1)
+    assert np.nanmedian(error) < 0.06  # three cameras still harvest the walk to a few centimetres
+
+
+@pytest.mark.parametrize("cameras, message", [(["nope"], "unknown: \\['nope'\\]"), (["cam_0", "cam_0"], "distinct")])
+def test_bad_cameras_list_is_a_one_line_error(tmp_path, cameras, message):
+    synthetic = make_synthetic_session(tmp_path / "walk", num_frames=4, seed=2)
+    _with_cameras(synthetic.path, [c if c != "cam_0" else synthetic.camera_names[0] for c in cameras])
+    with pytest.raises(SessionError, match=message):
+        load_session(synthetic.path)
+
+
+def _round(group, mean, selected, rois=None, frame_stop=None):
+    r = round_group(group, 0)
+    r.create_array("mean", data=mean.astype(np.float32))
+    r.create_array("selected", data=selected)
+    if rois is not None:
+        r.create_array("rois", data=rois)
+    r.attrs.update({"frame_start": 0, "frame_stop": frame_stop or len(mean)})
+    return r
+
+
+class _Cameras:
+    def __init__(self, names):
+        self.camera_names = list(names)
+
+
+def test_reference_joint_errors_and_figures_in_closed_form(tmp_path):
+    rng = np.random.default_rng(0)
+    mean = walking_sequence(6, 30.0, SKELETON, seed=0)
+    selected = rng.random(mean.shape[:2]) < 0.5
+    names = ["a", "b", "c"]
+    ref = _round(open_session(str(tmp_path / "ref"), "s", joint_names=list(SKELETON.joint_names), camera_names=names,
+                              skeleton=SKELETON.model_dump(mode="json")), mean, selected)
+    shift = np.zeros_like(mean)
+    shift[:, :, 0] = np.where(rng.random(mean.shape[:2]) < 0.25, 0.2, 0.03)  # some joints 20 cm off, the rest 3 cm
+    sub = _round(open_session(str(tmp_path / "sub"), "s", joint_names=list(SKELETON.joint_names), camera_names=names[:2],
+                              skeleton=SKELETON.model_dump(mode="json")), mean + shift, np.ones_like(selected))
+    frames = np.array([1, 2, 4])
+    errors = reference_joint_errors(sub, ref, frames)
+    np.testing.assert_allclose(errors, shift[frames, :, 0], atol=1e-6)
+    figures = reference_figures(_Cameras(names[:2]), sub, _Cameras(names), ref, frames)
+    e = shift[frames, :, 0]
+    assert figures["reference_3d_mean"] == pytest.approx(e.mean(), abs=1e-5)
+    assert figures["reference_3d_selected_mean"] == pytest.approx(e[selected[frames]].mean(), abs=1e-5)
+    assert figures["reference_3d_within_0.05"] == pytest.approx((e <= 0.05).mean(), abs=1e-4)
+    assert figures["reference_3d_count"] == e.size and "unseen_camera_median_px" not in figures
+
+    other = _round(open_session(str(tmp_path / "other"), "s", joint_names=list(SKELETON.joint_names), camera_names=names,
+                                skeleton=SKELETON.model_dump(mode="json")), mean, selected, frame_stop=99)
+    with pytest.raises(ValueError, match="harvest both over the same frames"):
+        reference_joint_errors(sub, other, frames)
+
+
+class _ScriptedModel:
+    """A heatmap model whose outputs are given in advance, batch after batch (crops ignored)."""
+
+    joint_names = SKELETON.joint_names
+    input_size, heatmap_size, heatmap_offset = 256, 64, 0.5
+
+    def __init__(self, heatmaps: np.ndarray):
+        self.queue = list(heatmaps)
+
+    def heatmaps(self, crops: torch.Tensor) -> torch.Tensor:
+        out = [self.queue.pop(0) for _ in range(len(crops))]
+        return torch.from_numpy(np.stack(out))
+
+
+def test_unseen_camera_error_is_the_image_distance_of_the_model_peaks_to_the_projected_reference(tmp_path):
+    rig = random_rig(3, radius=4.5, height=1.6, size=(320, 240), focal=180.0, seed=1, target=(0.0, 0.0, 0.9))
+    root = write_noise_video_session(tmp_path / "tiny", rig, 6, np.random.default_rng(0))
+    session = load_session(root)
+    mean = walking_sequence(6, 30.0, SKELETON, seed=0)
+    pixels = np.moveaxis(rig.project(mean), 0, 1)  # (F, C, J, 2)
+    rois = np.stack([[person_roi(pixels[f, c], 64) for c in range(3)] for f in range(6)])
+    group = open_session(str(tmp_path / "store"), session.session_id, joint_names=list(SKELETON.joint_names),
+                         camera_names=rig.names, skeleton=SKELETON.model_dump(mode="json"))
+    ref = _round(group, mean, np.ones(mean.shape[:2], bool), rois)
+    frames = np.array([0, 3, 5])
+    unseen = [rig.names[2], rig.names[0]]
+    uv = apply_affine(rois[frames][:, [2, 0], None], pixels[frames][:, [2, 0]])  # (F, 2, J, 2) heatmap px
+    shift = np.array([1.0, 0.0])  # one heatmap pixel to the right
+    model = _ScriptedModel(gaussian_heatmaps((uv + shift).reshape(-1, *uv.shape[2:]), 64, 1.5))
+    errors = unseen_camera_errors(model, session, ref, unseen, frames)
+    assert errors.shape == (3, 2, SKELETON.num_joints)
+    # one heatmap pixel is the ROI's inverse scale in image pixels
+    scale = 1.0 / np.linalg.norm(rois[frames][:, [2, 0]][..., 0], axis=-1)
+    np.testing.assert_allclose(errors, np.broadcast_to(scale[..., None], errors.shape), rtol=0.05)
