@@ -11,7 +11,8 @@ import torch
 
 from harvest_tasks import stages
 from harvest_tasks.exports import ExportError, export_coco, export_training_set, finished_round, open_training_set
-from harvest_tasks.exports.training_set import apply_affine, crop_affines, model_heatmap_offset
+from harvest_tasks.exports.training_set import model_heatmap_offset
+from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.session import load_session
 from harvest_tasks.synthetic import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
@@ -71,7 +72,7 @@ def test_training_set_round_trip(video_session, tmp_path):
 
     # targets: the harvested means projected into each view, through the ROI affine
     pixels = np.moveaxis(session.rig.project(data.mean), 0, 1)  # (F, C, J, 2)
-    expected = apply_affine(data.rois, pixels)
+    expected = apply_affine(data.rois[:, :, None], pixels)
     assert np.allclose(targets, expected, atol=1e-3)
     inside = ((expected >= -0.5) & (expected <= 63.5)).all(-1)
     assert np.array_equal(mask, data.selected[:, None, :] & inside)
@@ -95,20 +96,10 @@ def test_training_set_round_trip(video_session, tmp_path):
     assert checked >= 0.8 * len(PAINTED) * NUM_FRAMES * len(cameras)
     # crop_affine maps image pixels to crop pixels consistently with the targets
     affine = group["crop_affine"][:]
-    assert np.allclose(apply_affine(affine, pixels), 4 * (expected + 0.5) - 0.5, atol=1e-6)
+    assert np.allclose(apply_affine(affine[:, :, None], pixels), 4 * (expected + 0.5) - 0.5, atol=1e-6)
 
 
-def test_crop_affines_match_the_model_crop_convention():
-    from harvest_tasks.models.blazepose import Roi
-    from harvest_tasks.tracking import heatmap_affine
-
-    roi = Roi(700.3, 400.8, 512.0, 0.3)
-    for offset in (0.0, 0.5):
-        hm = heatmap_affine(roi, 64, offset)
-        to_crop = crop_affines(hm, 256, 64, offset)
-        # the tracker's crop -> image matrix, inverted, is the image -> crop map
-        crop_to_image = np.vstack([roi.crop_to_image_matrix(256), [0, 0, 1]])
-        assert np.allclose(to_crop, np.linalg.inv(crop_to_image)[:2], atol=1e-9)
+def test_heatmap_offset_of_a_model_spec_without_loading_it():
     assert model_heatmap_offset("blazepose-full") == 0.0 and model_heatmap_offset("hourglass@x.pt") == 0.5
     assert model_heatmap_offset(None) == 0.5
 

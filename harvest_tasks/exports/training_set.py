@@ -31,13 +31,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 import zarr
 
-from harvest_tasks.exports._common import (
-    ExportError, atomic_dir, check_session, finished_round, has_video, local_target, project_means,
-)
+from harvest_tasks.exports._common import ExportError, atomic_dir, check_session, finished_round, has_video, local_target
+from harvest_tasks.personalize.crops import crop_affine, read_context_crops
+from harvest_tasks.personalize.targets import project_to_heatmaps
 from harvest_tasks.session import Session
 
 FORMAT_VERSION = 1
@@ -61,19 +60,6 @@ def model_heatmap_offset(model_id: str | None) -> float:
         cls = getattr(importlib.import_module(module_name), class_name)
         return float(getattr(cls, "heatmap_offset", 0.5))
     raise ExportError(f"heatmap model {model_id!r}: unknown heatmap offset, pass heatmap_offset explicitly")
-
-
-def crop_affines(rois: np.ndarray, input_size: int, heatmap_size: int, heatmap_offset: float) -> np.ndarray:
-    """(..., 2, 3) image -> heatmap affines -> image -> crop pixel affines."""
-    scale = input_size / heatmap_size
-    out = scale * np.asarray(rois, dtype=np.float64)
-    out[..., 2] += scale * heatmap_offset - 0.5
-    return out
-
-
-def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(..., N, 2) points through (..., 2, 3) affines."""
-    return np.einsum("...ij,...nj->...ni", affine[..., :2], points) + affine[..., None, :, 2]
 
 
 def _check_target(out: Path) -> None:
@@ -105,13 +91,11 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
     model_id = data.group.attrs.get("heatmap_model")
     offset = float(model_heatmap_offset(model_id) if heatmap_offset is None else heatmap_offset)
     rois = np.asarray(data.rois, dtype=np.float64)  # (F, C, 2, 3)
-    affines = crop_affines(rois, size, heatmap_size, offset)
-    pixels, valid = project_means(data, session.rig)  # (C, F, J, 2), (C, F, J)
-    pixels, valid = np.moveaxis(pixels, 0, 1), np.moveaxis(valid, 0, 1)  # (F, C, J, ...)
-    targets = apply_affine(rois, pixels)
+    affines = crop_affine(rois, size, heatmap_size, offset)
+    targets, valid = project_to_heatmaps(session.rig, data.mean, rois)  # (F, C, J, 2), (F, C, J)
     inside = valid & (targets >= -0.5).all(-1) & (targets <= heatmap_size - 0.5).all(-1)
     mask = inside & data.selected[:, None, :]
-    targets = np.where(valid[..., None], targets, np.nan).astype(np.float32)
+    targets = targets.astype(np.float32)
     num_frames, num_cameras = rois.shape[:2]
     frames = np.arange(data.frame_start, data.frame_start + num_frames, dtype=np.int64)
 
@@ -137,12 +121,8 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
         try:
             for start in range(0, num_frames, block_frames):
                 stop = min(start + block_frames, num_frames)
-                block = np.empty((stop - start, num_cameras, size, size, 3), np.uint8)
-                for c, source in enumerate(sources):
-                    for i, image in enumerate(source.read(frames[start:stop].tolist(), channels="rgb")):
-                        cv2.warpAffine(image, affines[start + i, c], (size, size), dst=block[i, c],
-                                       flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                crops[start:stop] = block
+                crops[start:stop] = read_context_crops(sources, frames[start:stop], affines[start:stop], size, 1.0,
+                                                       batch_frames=block_frames)
                 if progress is not None:
                     progress(stop, num_frames)
         finally:
