@@ -137,8 +137,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"harvest evaluate needs the session directory (for its calibration), got {args.session}")
     session = load_session(args.session)
     printer = ProgressPrinter()
+    if args.reference_session is not None and args.reference_store is None:
+        raise ValueError("--reference-session names the reference's session; give its store with --reference-store")
     result = evaluate_round(args.store, session, args.round, out=args.out,
-                            progress=lambda stage, done, total: printer(stage, done, total) if done == total else None)
+                            progress=lambda stage, done, total: printer(stage, done, total) if done == total else None,
+                            reference_store=args.reference_store, reference_session=args.reference_session,
+                            reference_round=args.reference_round)
     print("\n".join(result.summary_lines()))
     print(f"evaluation: {result.files['evaluation.json']}")
     return 0
@@ -263,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--store", default=DEFAULT_STORE)
     evaluate.add_argument("--round", type=int, default=0)
     evaluate.add_argument("--out", help="report folder or URI (default <store>/<session_id>.report/round-<k>)")
+    evaluate.add_argument("--reference-store", help="also score against a reference harvest in this store "
+                          "(e.g. the recording harvested from all cameras)")
+    evaluate.add_argument("--reference-session", type=Path, help="the reference's session directory (default: SESSION)")
+    evaluate.add_argument("--reference-round", type=int, default=0)
     evaluate.set_defaults(func=cmd_evaluate)
 
     demo = sub.add_parser("demo", help="fetch the demo session and the generic model, run everything, report")

@@ -4,6 +4,8 @@ left out."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -28,25 +30,64 @@ def _with_cameras(path, cameras):
     toml.write_text(toml.read_text() + "cameras = [" + ", ".join(f'"{c}"' for c in cameras) + "]\n")
 
 
-def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those(tmp_path):
-    synthetic = make_synthetic_session(tmp_path / "walk", num_frames=8, seed=2)
+def _harvest(session, store):
+    ctx = stages.HarvestContext(session, str(store), PipelineConfig(chunk_frames=8))
+    for stage in stages.STAGES:
+        getattr(stages, f"{stage}_stage")(ctx)
+    return ctx
+
+
+@pytest.fixture(scope="module")
+def harvests(tmp_path_factory):
+    """One synthetic walk harvested from all 4 cameras and from 3 of them (reordered)."""
+    root = tmp_path_factory.mktemp("subset")
+    synthetic = make_synthetic_session(root / "walk", num_frames=8, seed=2)
     full = load_session(synthetic.path)
+    shutil.copytree(synthetic.path, root / "walk3")
     names = full.camera_names
-    _with_cameras(synthetic.path, [names[2], names[0], names[1]])
-    subset = load_session(synthetic.path)
+    _with_cameras(root / "walk3", [names[2], names[0], names[1]])
+    subset = load_session(root / "walk3")
+    _harvest(full, root / "store-full")
+    ctx = _harvest(subset, root / "store-subset")
+    return synthetic, full, subset, root, ctx
+
+
+def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those(harvests):
+    synthetic, full, subset, root, ctx = harvests
+    names = full.camera_names
     assert subset.camera_names == [names[2], names[0], names[1]]
     np.testing.assert_array_equal(subset.rig[names[2]].projection_matrix(), full.rig[names[2]].projection_matrix())
     assert subset.input_digest() != full.input_digest()
     assert subset.external_camera_map == [2, 0, 1]
-
-    ctx = stages.HarvestContext(subset, str(tmp_path / "store"), PipelineConfig(chunk_frames=8))
-    for stage in stages.STAGES:
-        getattr(stages, f"{stage}_stage")(ctx)
-    group = stages.read_round(str(tmp_path / "store"), subset.session_id, 0)
+    group = stages.read_round(str(root / "store-subset"), subset.session_id, 0)
     assert group["peaks"].shape[1] == 3 and list(ctx.group.attrs["camera_names"]) == subset.camera_names
-    truth = synthetic.joints3d
-    error = np.linalg.norm(group["mean"][:] - truth, axis=-1)
+    error = np.linalg.norm(group["mean"][:] - synthetic.joints3d, axis=-1)
     assert np.nanmedian(error) < 0.06  # three cameras still harvest the walk to a few centimetres
+
+
+def test_evaluate_round_against_a_reference_harvest(harvests, tmp_path):
+    from harvest_tasks.evaluation import evaluate_round
+
+    synthetic, full, subset, root, _ = harvests
+    result = evaluate_round(root / "store-subset", subset, loco=False, write=False,
+                            reference_store=root / "store-full", reference_session=full)
+    subset_group = stages.read_round(str(root / "store-subset"), subset.session_id, 0)
+    full_group = stages.read_round(str(root / "store-full"), full.session_id, 0)
+    errors = reference_joint_errors(subset_group, full_group, np.arange(8))
+    assert result.reference.mpjpe_all == pytest.approx(np.nanmean(errors), rel=1e-5)
+    assert result.groundtruth is not None and result.reference_source.endswith("round 0")
+    assert any("against" in line for line in result.summary_lines()) and "against the reference" in result.markdown()
+    itself = evaluate_round(root / "store-full", full, loco=False, write=False, reference_store=root / "store-full")
+    assert itself.reference.mpjpe_all == 0.0 and itself.reference.pcp == 1.0
+
+    short = root / "walk-short"
+    shutil.copytree(synthetic.path, short)
+    toml = short / "session.toml"
+    toml.write_text(toml.read_text() + "[frames]\nstart = 2\nstop = 6\n")
+    _harvest(load_session(short), tmp_path / "store-short")
+    with pytest.raises(ValueError, match="covers frames 2-5 .* needs frames 0-7"):
+        evaluate_round(root / "store-subset", subset, loco=False, write=False, reference_store=tmp_path / "store-short",
+                       reference_session=short)
 
 
 @pytest.mark.parametrize("cameras, message", [(["nope"], "unknown: \\['nope'\\]"), (["cam_0", "cam_0"], "distinct")])
@@ -133,3 +174,22 @@ def test_unseen_camera_error_is_the_image_distance_of_the_model_peaks_to_the_pro
     # one heatmap pixel is the ROI's inverse scale in image pixels
     scale = 1.0 / np.linalg.norm(rois[frames][:, [2, 0]][..., 0], axis=-1)
     np.testing.assert_allclose(errors, np.broadcast_to(scale[..., None], errors.shape), rtol=0.05)
+
+
+def test_cli_evaluate_against_a_reference_store(harvests, tmp_path, capfd):
+    import json
+
+    from flows.cli import main
+
+    _, full, subset, root, _ = harvests
+    code = main(["evaluate", str(subset.root), "--store", str(root / "store-subset"), "--out", str(tmp_path / "ev"),
+                 "--reference-store", str(root / "store-full"), "--reference-session", str(full.root)])
+    out, err = capfd.readouterr()
+    assert code == 0, err
+    assert "against " in out and "leave-one-camera-out error" in out
+    result = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert result["reference"]["mpjpe_all"] > 0 and result["num_cameras"] == 3
+
+    code = main(["evaluate", str(subset.root), "--store", str(root / "store-subset"), "--reference-session", str(full.root)])
+    out, err = capfd.readouterr()
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--reference-store" in err

@@ -8,7 +8,9 @@ Files: `<store>/<session_id>.report/round-<k>/evaluation.json`, `evaluation.md`,
 `evaluation.png` (harvest_tasks.report.default_report_dir; `out` overrides, any fsspec URI works).
 Every number is a plain float (None where it cannot be computed); 3D errors are in world units
 (metres for Pose2Sim/Qualisys calibrations), 2D errors in image pixels. Ground-truth metrics
-(harvest_tasks.evaluation.metrics) are there when the session has a groundtruth.npz; the
+(harvest_tasks.evaluation.metrics) are there when the session has a groundtruth.npz; the same
+metrics against a reference harvest (`reference_store`: e.g. the same recording harvested from more
+cameras, for a round harvested from a `cameras` subset) when one is given; the
 leave-one-camera-out check (harvest_tasks.evaluation.no_groundtruth) and the round's own
 consistency figures always are. Nothing is published as a Prefect artifact here: `markdown()`
 is the text to publish.
@@ -81,6 +83,8 @@ class EvaluationResult(BaseModel):
     loco: LocoResult | None = None
     loco_skipped: str | None = None  # why there is no LOCO (fewer than 3 cameras)
     groundtruth: GroundTruthMetrics | None = None
+    reference: GroundTruthMetrics | None = None  # the ground-truth metrics, against a reference harvest
+    reference_source: str | None = None
     units: str = "3D: world units (metres for Pose2Sim/Qualisys calibrations); 2D: image pixels"
     files: dict[str, str] = {}
 
@@ -100,6 +104,10 @@ class EvaluationResult(BaseModel):
         if g is not None:
             lines.append(f"  MPJPE all / selected: {_fmt(g.mpjpe_all)} / {_fmt(g.mpjpe_selected)}; PA-MPJPE "
                          f"{_fmt(g.pa_mpjpe_all)} / {_fmt(g.pa_mpjpe_selected)}; 3D PCP {_fmt(g.pcp, 3, 100)}%")
+        r = self.reference
+        if r is not None:
+            lines.append(f"  against {self.reference_source}: MPJPE all / selected {_fmt(r.mpjpe_all)} / "
+                         f"{_fmt(r.mpjpe_selected)}; 3D PCP {_fmt(r.pcp, 3, 100)}%")
         return lines
 
     def markdown(self) -> str:
@@ -120,6 +128,11 @@ class EvaluationResult(BaseModel):
             rows += [("MPJPE all / selected", f"{_fmt(g.mpjpe_all)} / {_fmt(g.mpjpe_selected)}"),
                      ("PA-MPJPE all / selected", f"{_fmt(g.pa_mpjpe_all)} / {_fmt(g.pa_mpjpe_selected)}"),
                      (f"3D PCP (α = {g.pcp_alpha:g}) all / selected", f"{_fmt(g.pcp, 3, 100)} / {_fmt(g.pcp_selected, 3, 100)} %")]
+        r = self.reference
+        if r is not None:
+            rows += [(f"against the reference ({self.reference_source}): MPJPE all / selected",
+                      f"{_fmt(r.mpjpe_all)} / {_fmt(r.mpjpe_selected)}"),
+                     ("against the reference: 3D PCP all / selected", f"{_fmt(r.pcp, 3, 100)} / {_fmt(r.pcp_selected, 3, 100)} %")]
         lines = [f"# Evaluation: {self.session_id}, round {self.round_index}", "", "| figure | value |", "|---|---|"]
         lines += [f"| {k} | {v} |" for k, v in rows]
         if self.loco is not None:
@@ -215,13 +228,35 @@ def evaluation_png(result: EvaluationResult) -> bytes:
     return buffer.getvalue()
 
 
+def reference_poses(reference_store: str | os.PathLike, reference_session, reference_round: int, data: RoundData) -> np.ndarray:
+    """(F, J, 3) PS means of a reference harvest of the same recording over `data`'s frames, in its
+    joint order; a reference that does not cover those frames or joints is a one-line ValueError."""
+    from harvest_tasks.exports import finished_round
+    from harvest_tasks.session import Session, load_session
+
+    if not isinstance(reference_session, Session):
+        reference_session = load_session(Path(reference_session))
+    ref = finished_round(str(reference_store), reference_session.session_id, reference_round)
+    missing = [j for j in data.joint_names if j not in ref.joint_names]
+    first, last = data.frame_start - ref.frame_start, data.frame_start - ref.frame_start + data.num_frames
+    if missing or first < 0 or last > ref.num_frames:
+        raise ValueError(f"reference {reference_store} round {reference_round} covers frames {ref.frame_start}-"
+                         f"{ref.frame_start + ref.num_frames - 1} and joints {list(ref.joint_names)}; the round needs frames "
+                         f"{data.frame_start}-{data.frame_start + data.num_frames - 1}" + (f" and {missing}" if missing else ""))
+    index = [list(ref.joint_names).index(j) for j in data.joint_names]
+    return np.asarray(ref.mean, np.float64)[first:last][:, index]
+
+
 def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, out: str | os.PathLike | None = None,
                    config: PipelineConfig | None = None, loco: bool = True,
                    max_loco_frames: int | None = DEFAULT_MAX_FRAMES, min_score: float = 0.0, write: bool = True,
-                   progress: Progress | None = None) -> EvaluationResult:
+                   progress: Progress | None = None, reference_store: str | os.PathLike | None = None,
+                   reference_session=None, reference_round: int = 0) -> EvaluationResult:
     """Evaluate a finished round (see the module doc). `session`: a loaded Session or its
     directory. `config`: the fusion and PS settings of the LOCO re-harvest (PipelineConfig()
-    defaults). Refuses an unfinished round (one-line SessionError) before anything is written."""
+    defaults). `reference_store`: also score the round against that store's `reference_round` of
+    `reference_session` (default: `session`). Refuses an unfinished round or reference (one-line
+    error) before anything is written."""
     from harvest_tasks.exports import finished_round
     from harvest_tasks.session import Session, load_session
 
@@ -231,6 +266,8 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
     if list(session.camera_names) != list(data.camera_names):
         raise ValueError(f"session cameras {session.camera_names} do not match the store's {data.camera_names}")
     groundtruth = _session_groundtruth(session, data)
+    reference = None if reference_store is None else reference_poses(
+        reference_store, session if reference_session is None else reference_session, reference_round, data)
     figures = round_figures(data, session.rig, groundtruth, min_score=min_score)
     loco_result, skipped = None, None
     if loco and len(data.camera_names) >= 3:
@@ -249,6 +286,8 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
         limb_lengths={k: _f(v) for k, v in figures.limb_lengths.items()},
         loco=loco_result, loco_skipped=skipped,
         groundtruth=None if groundtruth is None else groundtruth_metrics(data, groundtruth),
+        reference=None if reference is None else groundtruth_metrics(data, reference),
+        reference_source=None if reference is None else f"{reference_store} round {reference_round}",
     )
     if write:
         out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)
@@ -273,6 +312,9 @@ COMPARED: tuple[tuple[str, Callable[[EvaluationResult], float | None], float, bo
     ("MPJPE all", lambda r: r.groundtruth.mpjpe_all if r.groundtruth else None, 1.0, True),
     ("PA-MPJPE all", lambda r: r.groundtruth.pa_mpjpe_all if r.groundtruth else None, 1.0, True),
     ("3D PCP %", lambda r: r.groundtruth.pcp if r.groundtruth else None, 100.0, False),
+    ("reference MPJPE selected", lambda r: r.reference.mpjpe_selected if r.reference else None, 1.0, True),
+    ("reference MPJPE all", lambda r: r.reference.mpjpe_all if r.reference else None, 1.0, True),
+    ("reference 3D PCP %", lambda r: r.reference.pcp if r.reference else None, 100.0, False),
     ("LOCO px", lambda r: r.loco.median_px if r.loco else None, 1.0, True),
     ("reprojection px", lambda r: r.reprojection_px, 1.0, True),
     ("limb variation %", lambda r: r.limb_stability_pct_median, 1.0, True),
