@@ -185,9 +185,17 @@ def cmd_train3d(args: argparse.Namespace) -> int:
     from harvest_tasks.single_view import SingleViewConfig, train3d
 
     printer = ProgressPrinter()
+    from pydantic import ValidationError
+
     overrides = {k: v for k, v in (("epochs", args.epochs), ("input_size", args.input_size),
                                    ("learning_rate", args.learning_rate)) if v is not None}
-    figures = train3d([str(s) for s in args.sessions], args.store, args.out, SingleViewConfig(**overrides),
+    try:
+        config = SingleViewConfig(**overrides)
+    except ValidationError as err:
+        first = err.errors()[0]
+        option = "--" + str(first["loc"][0]).replace("_", "-") if first.get("loc") else "train3d"
+        raise ValueError(f"{option} {first.get('input')!r}: {first['msg']}") from None
+    figures = train3d([str(s) for s in args.sessions], args.store, args.out, config,
                       round_index=args.round, progress=lambda stage, done, total: printer(stage, done, total)
                       if done == total else None)
     print(json.dumps(figures, indent=1))

@@ -178,9 +178,13 @@ def test_cli_train3d_and_predict3d(rig, tmp_path, capfd):
 
     session, store = _tiny_harvested_session(tmp_path, rig)
     out = tmp_path / "sv.pt"
-    assert main(["train3d", str(session.root), "--store", store, "--epochs", "1", "--out", str(out)]) == 0
+    assert main(["train3d", str(session.root), "--store", store, "--epochs", "1", "--input-size", "64",
+                 "--out", str(out)]) == 0
     figures = json.loads(capfd.readouterr().out)
-    assert figures["model"] == str(out) and out.is_file()
+    assert figures["model"] == str(out) and out.is_file() and load_single_view(out).input_size == 64
+    assert "heldout_mean_pose" in figures
+    assert main(["train3d", str(session.root), "--store", store, "--input-size", "100", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "multiple of 32" in capfd.readouterr().err and not (tmp_path / "x.pt").exists()
     image = tmp_path / "person.png"
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8))
     assert main(["predict3d", str(image), "--model", str(out), "--roi", "160,120,200"]) == 0

@@ -31,7 +31,7 @@ class SingleViewConfig(BaseModel):
 
     epochs: int = Field(40, ge=1)
     batch_size: int = Field(8, ge=1)
-    learning_rate: float = Field(2.5e-4, gt=0, description="RMSprop, the paper's rate; decayed to zero on a cosine")
+    learning_rate: float = Field(2.5e-4, gt=0, description="RMSprop (the paper's fine-tuning rate), decayed to zero on a cosine")
     lr_schedule: Literal["cosine", "constant"] = "cosine"
     weight_decay: float = Field(0.0, ge=0)
     channels: int = Field(64, ge=8)
