@@ -182,11 +182,11 @@ def cmd_personalize(args: argparse.Namespace) -> int:
 
 
 def cmd_train3d(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from harvest_tasks.single_view import SingleViewConfig, train3d
 
     printer = ProgressPrinter()
-    from pydantic import ValidationError
-
     overrides = {k: v for k, v in (("epochs", args.epochs), ("input_size", args.input_size),
                                    ("learning_rate", args.learning_rate)) if v is not None}
     try:
