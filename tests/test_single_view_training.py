@@ -153,3 +153,13 @@ def test_checkpoint_keeps_the_normalisation_and_old_or_foreign_checkpoints_are_r
     with pytest.raises(ValueError, match="is not a single-view model checkpoint") as err:
         load_single_view(tmp_path / "garbage.pt")
     assert "\n" not in str(err.value)
+
+
+def test_single_view_holds_out_the_frames_personalisation_holds_out():
+    from harvest_tasks.personalize import PersonalizeConfig, split_frames
+    from harvest_tasks.single_view.pipeline import heldout_mask
+
+    for block, every in ((20, 2), (7, 3)):
+        _, held = split_frames(100, PersonalizeConfig(block_frames=block, holdout_every=every))
+        mask = heldout_mask(np.arange(100), SingleViewConfig(block_frames=block, holdout_every=every))
+        np.testing.assert_array_equal(np.flatnonzero(mask), held)

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from harvest_tasks.single_view.data import SingleViewSet, latest_round, single_view_samples
+from harvest_tasks.stages import read_round
 from harvest_tasks.single_view.train import (
     SingleViewConfig, evaluate_single_view, mean_pose_errors, save_single_view, train_single_view,
 )
@@ -18,7 +19,8 @@ __all__ = ["train3d", "heldout_mask"]
 
 
 def heldout_mask(frames: np.ndarray, config: SingleViewConfig) -> np.ndarray:
-    """True for frames in every `holdout_every`-th block of `block_frames` (blocks 1, 3, ... for 2)."""
+    """True for store-local `frames` in every `holdout_every`-th block of `block_frames` (blocks 1,
+    3, ... for 2): the frames personalisation holds out (`personalize.split_frames`) too."""
     if not config.holdout:
         return np.zeros(len(frames), bool)
     return (np.asarray(frames) // config.block_frames) % config.holdout_every == 1
@@ -43,7 +45,9 @@ def train3d(session_paths: Sequence[str | Path], store_uri: str, out: str | Path
     skeletons = {tuple(s.skeleton.flip_permutation) for s in sessions}
     if len(skeletons) != 1:
         raise ValueError("the sessions use different skeletons; train them separately")
-    held = heldout_mask(data.frames, config)
+    starts = np.array([int(read_round(store_uri, s.session_id, k).attrs.get("frame_start", s.frames.start))
+                       for s, k in zip(sessions, rounds)])
+    held = heldout_mask(data.frames - starts[data.sessions], config)
     train_set, test_set = data.subset(np.flatnonzero(~held)), data.subset(np.flatnonzero(held))
     model, figures = train_single_view(train_set, config, skeletons.pop(), device, progress)
     meta = {"sessions": [s.session_id for s in sessions], "rounds": rounds, "config": config.model_dump(mode="json"),
