@@ -67,8 +67,7 @@ def harvest_round(session, store: str, config: PipelineConfig, round_index: int)
 def evaluate(session, store: str, round_index: int, frames: np.ndarray, config: PipelineConfig, model, base_group,
              reference=None) -> dict:
     """Held-out figures of a round; `reference` (session, round group): also against that harvest."""
-    loco = len(session.camera_names) >= 3
-    figures = heldout_figures(session, store, round_index, frames, config, loco=loco, progress=progress)
+    figures = heldout_figures(session, store, round_index, frames, config, loco=True, progress=progress)
     figures["target_agreement"] = target_agreement(model, session, base_group, frames)
     if reference is not None:
         group = read_round(store, session.session_id, round_index)

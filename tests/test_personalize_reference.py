@@ -52,6 +52,23 @@ def harvests(tmp_path_factory):
     return synthetic, full, subset, root, ctx
 
 
+def test_heldout_figures_skip_leave_one_camera_out_below_three_cameras(harvests):
+    from harvest_tasks.personalize import heldout_figures
+
+    synthetic, full, subset, root, _ = harvests
+    three = heldout_figures(subset, str(root / "store-subset"), 0, np.arange(4, 8))
+    assert three["frames"] == 4 and three["loco_count"] > 0 and set(three["loco_median_px_per_camera"]) == set(subset.camera_names)
+    assert "loco_skipped" not in three and three["reprojection_count"] > 0
+
+    shutil.copytree(synthetic.path, root / "walk2")
+    _with_cameras(root / "walk2", full.camera_names[:2])
+    two = load_session(root / "walk2")
+    _harvest(two, root / "store-two")
+    figures = heldout_figures(two, str(root / "store-two"), 0, np.arange(4, 8))
+    assert figures["loco_skipped"].startswith("2 cameras") and "loco_median_px" not in figures
+    assert figures["reprojection_median_px"] > 0 and 0 < figures["selected_fraction"] <= 1
+
+
 def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those(harvests):
     synthetic, full, subset, root, ctx = harvests
     names = full.camera_names

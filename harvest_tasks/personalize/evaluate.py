@@ -80,7 +80,8 @@ def heldout_figures(session: Session, store_uri: str, round_index: int, frames: 
                     config: PipelineConfig | None = None, loco: bool = True,
                     progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Figures of a finished round on store-local `frames` (module doc): LOCO 2D error (all joints,
-    and per camera), reprojection error (all joints and selected ones)."""
+    and per camera; skipped, saying why, with fewer than 3 cameras), reprojection error (all joints
+    and selected ones)."""
     config = config or PipelineConfig()
     group = read_round(store_uri, session.session_id, round_index)
     frames = np.asarray(frames, dtype=np.int64)
@@ -91,7 +92,9 @@ def heldout_figures(session: Session, store_uri: str, round_index: int, frames: 
     figures.update(_stats(reprojection, "reprojection"))
     figures.update(_stats(np.where(selected[:, None], reprojection, np.nan), "reprojection_selected"))
     figures["selected_fraction"] = round(float(selected.mean()), 4)
-    if loco:
+    if loco and len(session.camera_names) < 3:
+        figures["loco_skipped"] = f"{len(session.camera_names)} cameras; leave-one-camera-out needs at least 3"
+    elif loco:
         errors = loco_errors(session, group, frames, config, progress)
         figures.update(_stats(errors, "loco"))
         figures["loco_median_px_per_camera"] = {
