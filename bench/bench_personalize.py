@@ -57,10 +57,7 @@ def progress(stage: str, done: int, total: int) -> None:
 
 def harvest_round(session, store: str, config: PipelineConfig, round_index: int) -> float:
     started = time.perf_counter()
-    ctx = stages.HarvestContext(session, store, config, round_index, progress=progress)
-    ctx.begin_all()
-    for stage in stages.STAGES:
-        getattr(stages, f"{stage}_stage")(ctx)
+    stages.run_all_stages(stages.HarvestContext(session, store, config, round_index, progress=progress))
     return round(time.perf_counter() - started, 1)
 
 

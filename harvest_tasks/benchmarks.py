@@ -157,10 +157,7 @@ def bench_single_view(workdir: str | os.PathLike | None = None, config=None, out
             harvest_s = None
         except ValueError:
             t = time.perf_counter()
-            ctx = stages.HarvestContext(session, store, PipelineConfig(), 0, progress=progress)
-            ctx.begin_all()
-            for stage in stages.STAGES:
-                getattr(stages, f"{stage}_stage")(ctx)
+            stages.run_all_stages(stages.HarvestContext(session, store, PipelineConfig(), 0, progress=progress))
             round_index, harvest_s = 0, round(time.perf_counter() - t, 1)
         figures = train3d([session.root], store, out or Path(scratch) / "single-view-3d.pt", config, round_index,
                           device=default_device(), progress=progress)

@@ -354,6 +354,15 @@ def selection_stage(ctx: HarvestContext) -> StageResult:
     return ctx.result("selection", key, 1, int(bool(pending)), started, selected_fraction=float(selected.mean()))
 
 
+def run_all_stages(ctx: HarvestContext) -> list[StageResult]:
+    """Every stage of `ctx`'s round in this process, in order, without orchestration (benchmarks,
+    tests): the keys are recorded first, as a flow's plan task does."""
+    ctx.begin_all()
+    stage_functions = {"heatmaps": heatmaps_stage, "cubes": cubes_stage, "limbs": limbs_stage, "ps": ps_stage,
+                       "selection": selection_stage}
+    return [stage_functions[stage](ctx) for stage in STAGES]
+
+
 def read_round(store_uri: str, session_id: str, round_index: int = 0) -> zarr.Group:
     """A finished round, read-only; refuses rounds whose PS or selection is incomplete."""
     group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)

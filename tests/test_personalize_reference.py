@@ -32,8 +32,7 @@ def _with_cameras(path, cameras):
 
 def _harvest(session, store):
     ctx = stages.HarvestContext(session, str(store), PipelineConfig(chunk_frames=8))
-    for stage in stages.STAGES:
-        getattr(stages, f"{stage}_stage")(ctx)
+    stages.run_all_stages(ctx)
     return ctx
 
 
