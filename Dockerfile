@@ -24,6 +24,7 @@ COPY pyproject.toml README.md ./
 COPY storage_schemas ./storage_schemas
 COPY harvest_tasks ./harvest_tasks
 COPY flows ./flows
+COPY bench ./bench
 # Smoke test from outside the source tree: the installed package, its data files and the CLI.
 RUN pip install . \
  && cd / && python -c "from storage_schemas.skeleton import load_skeleton; load_skeleton('coco17')" \

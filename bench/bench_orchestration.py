@@ -14,6 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from harvest_tasks.store.rounds import finished_round_group
+
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
@@ -38,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from flows.harvest_session import harvest_session
     from harvest_tasks import stages
-    from harvest_tasks.session import load_session
-    from harvest_tasks.synthetic import make_synthetic_session
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.synthetic.scenes import make_synthetic_session
     from storage_schemas.configs import PipelineConfig
 
     config = PipelineConfig(chunk_frames=args.chunk)
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             again = harvest_session(str(session), str(root / "flow"), config, report=False)
             cached_flow = time.perf_counter() - started
         task_runs = 1 + 2 * num_chunks + 3
-        group = stages.read_round(str(root / "flow"), "walk")
+        group = finished_round_group(str(root / "flow"), "walk")
         result = {
             "frames": args.frames, "chunk_frames": args.chunk, "chunks": num_chunks,
             "direct_s": round(uninterrupted, 2),

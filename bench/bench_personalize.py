@@ -37,12 +37,19 @@ import numpy as np
 import torch
 
 from harvest_tasks import stages
-from harvest_tasks.demo import build_demo_session
-from harvest_tasks.model_registry import load_heatmap_model
-from harvest_tasks.personalize import ARMS, PersonalizeConfig, heldout_figures, next_round_config, personalize_round, split_frames
-from harvest_tasks.personalize.evaluate import reference_figures, target_agreement
-from harvest_tasks.session import load_session
-from harvest_tasks.stages import read_round
+from harvest_tasks.heatmaps.registry import load_heatmap_model
+from harvest_tasks.products.personalize import (
+    ARMS,
+    PersonalizeConfig,
+    heldout_figures,
+    next_round_config,
+    personalize_round,
+    split_frames,
+)
+from harvest_tasks.products.personalize.evaluate import reference_figures, target_agreement
+from harvest_tasks.session.demo import build_demo_session
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.rounds import finished_round_group
 from storage_schemas.configs import PipelineConfig
 
 
@@ -67,7 +74,7 @@ def evaluate(session, store: str, round_index: int, frames: np.ndarray, config: 
     figures = heldout_figures(session, store, round_index, frames, config, loco=True, progress=progress)
     figures["target_agreement"] = target_agreement(model, session, base_group, frames)
     if reference is not None:
-        group = read_round(store, session.session_id, round_index)
+        group = finished_round_group(store, session.session_id, round_index)
         against = reference_figures(session, group, reference[0], reference[1], frames, model)
         figures["reference"] = in_millimetres(against)
     return figures
@@ -142,7 +149,7 @@ def main() -> None:
     reference, tag = None, ""
     if args.cameras:
         cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
-        reference = (session, read_round(base_store, session.session_id, 0))
+        reference = (session, finished_round_group(base_store, session.session_id, 0))
         session = load_session(camera_subset_session(session_path, cameras))
         tag = "-" + "-".join(cameras)
         base_store = str(args.workdir / f"store-round0{tag}")
@@ -152,7 +159,7 @@ def main() -> None:
                                 max_train_frames=args.max_train_frames, seed=args.seed)
     train, held = split_frames(session.frames.stop - session.frames.start, pconfig)
     frames = held[::args.loco_stride]
-    base_group = read_round(base_store, session.session_id, 0)
+    base_group = finished_round_group(base_store, session.session_id, 0)
     generic = load_heatmap_model(config.heatmaps.model)
     log(f"round 0 evaluation on {len(frames)} held-out frames")
     t = time.perf_counter()

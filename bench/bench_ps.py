@@ -1,9 +1,103 @@
-"""Fusion + PS at 64^3, 17 joints, 4 cameras: frames/s, speed-up over direct shell sums and the
-error of the fast path against exact dense inference. Prints one JSON object (`harvest bench ps`)."""
+"""Fusion + PS at 64^3, 17 joints, 4 cameras (`harvest bench ps`): frames/s on synthetic frames
+with detector-like failures, against exact dense inference (every voxel evaluated, dense FFT
+messages, float64) and a direct shell-sum implementation, all measured in the same run.
+Prints one JSON object."""
+
+from __future__ import annotations
 
 import json
+import os
+import time
 
-from harvest_tasks.benchmarks import bench_ps
+import numpy as np
+import torch
+
+from harvest_tasks.fusion.unaries import fusion_cameras
+from harvest_tasks.ps.frame import default_device, frame_marginals, frame_unaries, harvest_frame
+from storage_schemas.configs import FusionConfig, PSConfig
+from storage_schemas.skeleton import load_skeleton
+
+
+def _synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
+    from harvest_tasks.geometry.camera import random_rig
+    from harvest_tasks.synthetic import scenes as synthetic
+
+    skeleton = load_skeleton("coco17")
+    rng = np.random.default_rng(seed)
+    rig = random_rig(num_cameras, radius=4.5, height=1.6, seed=seed, target=(0.0, 0.0, 0.9))
+    truth = synthetic.walking_sequence(num_frames, 30.0, skeleton, seed=seed)
+    pixels = rig.project(truth)
+    frames = []
+    for f in range(num_frames):
+        rois = np.stack([synthetic.person_roi(pixels[c, f], 64) for c in range(num_cameras)])
+        heatmaps = np.stack([
+            synthetic.render_heatmaps(synthetic.apply_affine(rois[c], pixels[c, f]), 64, skeleton,
+                                      synthetic.DetectorFailures(), rng)
+            for c in range(num_cameras)])
+        lo, hi = truth[f].min(axis=0), truth[f].max(axis=0)
+        frames.append((heatmaps.astype(np.float32), rois, np.array([*((lo + hi) / 2), 2.2])))
+    limb_lengths = np.array([np.linalg.norm(truth[0, j] - truth[0, p]) if p >= 0 else np.nan
+                             for j, p in enumerate(skeleton.parents)])
+    return rig, skeleton, frames, limb_lengths
+
+
+def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64) -> dict:
+    device = default_device()
+    rig, skeleton, frames, limb_lengths = _synthetic_frames(num_frames, num_cameras)
+    cameras = fusion_cameras(rig, device)
+    fusion, ps = FusionConfig(grid_size=grid_size), PSConfig()
+
+    def tensors(frame, dtype=torch.float32):
+        heatmaps, rois, cube = frame
+        return (torch.as_tensor(heatmaps, device=device, dtype=dtype), torch.as_tensor(rois, device=device, dtype=dtype),
+                torch.as_tensor(cube, device=device, dtype=dtype))
+
+    harvest_frame(*tensors(frames[0])[:2], cameras, tensors(frames[0])[2], skeleton.parents, limb_lengths, fusion, ps)
+    fast_means, seconds = [], []
+    for frame in frames:
+        heatmaps, rois, cube = tensors(frame)
+        started = time.perf_counter()
+        result = harvest_frame(heatmaps, rois, cameras, cube, skeleton.parents, limb_lengths, fusion, ps)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        seconds.append(time.perf_counter() - started)
+        fast_means.append(result.mean)
+
+    exact_fusion, exact_ps = fusion.model_copy(update={"prune_threshold": 0.0}), ps.model_copy(update={"method": "fft"})
+    cameras64 = fusion_cameras(rig, device, torch.float64)
+    errors, dense_seconds = [], []
+    for frame, fast_mean in zip(frames, fast_means):
+        heatmaps, rois, cube = tensors(frame, torch.float64)
+        started = time.perf_counter()
+        exact = harvest_frame(heatmaps, rois, cameras64, cube, skeleton.parents, limb_lengths, exact_fusion, exact_ps)
+        dense_seconds.append(time.perf_counter() - started)
+        errors.append(np.linalg.norm(exact.mean - fast_mean, axis=-1).max())
+
+    # The direct shell-sum reference: dense unaries, PS messages as explicit sums over the shell.
+    heatmaps, rois, cube = tensors(frames[0])
+    voxel = float(cube[3]) / grid_size
+    started = time.perf_counter()
+    lengths = torch.as_tensor(np.nan_to_num(limb_lengths) / voxel)
+    unaries = frame_unaries(heatmaps, rois, cameras, cube, skeleton.parents, lengths, exact_fusion, ps)
+    frame_marginals(unaries, skeleton.parents, lengths, ps.model_copy(update={"method": "direct"}))
+    direct_seconds = time.perf_counter() - started
+
+    per_frame = float(np.median(seconds))
+    return {
+        "grid": grid_size, "joints": skeleton.num_joints, "cameras": num_cameras, "frames": num_frames,
+        "device": str(device), "threads": torch.get_num_threads(),
+        "frames_per_s": round(1.0 / per_frame, 2), "ms_per_frame_median": round(1000 * per_frame, 1),
+        "ms_per_frame_p90": round(1000 * float(np.percentile(seconds, 90)), 1),
+        "exact_dense_ms_per_frame": round(1000 * float(np.median(dense_seconds)), 1),
+        "direct_ms_per_frame": round(1000 * direct_seconds, 1),
+        "direct_speedup": round(direct_seconds / per_frame, 1),
+        "max_marginal_error": round(1000 * float(max(errors)), 4),
+        "median_marginal_error": round(1000 * float(np.median(errors)), 4),
+        "max_marginal_error_unit": "mm (marginal means, fast path vs exact dense inference)",
+        "voxel_mm": round(1000 * 2.2 / grid_size, 1),
+        "load_average": round(os.getloadavg()[0], 2),
+    }
+
 
 if __name__ == "__main__":
     print(json.dumps(bench_ps()))

@@ -24,8 +24,13 @@ from harvest_tasks.ps.inputs import normalise_unaries
 from harvest_tasks.ps.kernels import shell_voxel_count
 from harvest_tasks.ps.moments import marginal_mean, window_moments
 from harvest_tasks.ps.sparse import DEFAULT_MESSAGE_TOLERANCE, DEFAULT_UNARY_THRESHOLD
-from harvest_tasks.ps.synthetic import COCO17_PARENTS, coco17_pose_voxels, limb_lengths_from_pose, peaked_unaries
 from harvest_tasks.ps.tree import children_lists, leaves_to_root_order
+from harvest_tasks.synthetic.ps_problems import (
+    COCO17_PARENTS,
+    coco17_pose_voxels,
+    limb_lengths_from_pose,
+    peaked_unaries,
+)
 
 GRID = 64
 VOXEL_MM = 35.0

@@ -17,14 +17,61 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from harvest_tasks.benchmarks import bench_single_view
-from harvest_tasks.single_view import SingleViewConfig
+from harvest_tasks.products.single_view import SingleViewConfig
+from harvest_tasks.ps.frame import default_device
+
+
+def bench_single_view(workdir: str | os.PathLike | None = None, config=None, out: str | os.PathLike | None = None,
+                      progress=None) -> dict:
+    """Harvest round 0 of the demo session under `workdir` (reused when a round is finished there,
+    in `workdir`/store-round0, as `bench/bench_personalize.py` leaves it), train the single-view
+    network on the fine-tune frames (alternate blocks of 20) and evaluate it on the held-out ones
+    against the mean training pose: 2D error in the round's crop pixels (256), depth error in
+    metres relative to the mid-hip."""
+    from harvest_tasks import stages
+    from harvest_tasks.products.single_view import SingleViewConfig, latest_round, train3d
+    from harvest_tasks.session.demo import build_demo_session
+    from harvest_tasks.session.loading import load_session
+    from storage_schemas.configs import PipelineConfig
+
+    config = config or SingleViewConfig()
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as scratch:
+        root = Path(workdir) if workdir is not None else Path(scratch)
+        session = load_session(build_demo_session(root))
+        store = str(root / "store-round0")
+        try:
+            round_index = latest_round(store, session.session_id)
+            harvest_s = None
+        except ValueError:
+            t = time.perf_counter()
+            stages.run_all_stages(stages.HarvestContext(session, store, PipelineConfig(), 0, progress=progress))
+            round_index, harvest_s = 0, round(time.perf_counter() - t, 1)
+        figures = train3d([session.root], store, out or Path(scratch) / "single-view-3d.pt", config, round_index,
+                          device=default_device(), progress=progress)
+    trained, baseline = figures["heldout"], figures["heldout_mean_pose"]
+    keys = ("xy_px_mean", "xy_px_median", "z_abs_mean", "z_abs_median")
+    return {
+        "session": session.session_id, "round": round_index, "device": str(default_device()),
+        "threads": torch.get_num_threads(), "config": config.model_dump(mode="json"),
+        "train_views": figures["train"]["views"], "heldout_views": trained["views"], "heldout_joints": trained.get("joints"),
+        "heldout": trained, "heldout_mean_pose": baseline,
+        "heldout_over_mean_pose": {k: round(trained[k] / baseline[k], 3) for k in keys if k in trained and baseline.get(k)},
+        "train_fit": figures["train_fit"], "epoch_losses": figures["train"]["epoch_losses"],
+        "units": {"xy": "pixels of the round's 256-pixel crops", "z": "metres, camera depth relative to the mid-hip"},
+        "seconds": {"harvest_round0": harvest_s, "train": figures["train"]["seconds"],
+                    "total": round(time.perf_counter() - started, 1)},
+        "model": str(out) if out else None, "load_average": round(os.getloadavg()[0], 2),
+    }
+
 
 
 def log(message: str) -> None:

@@ -1,5 +1,5 @@
 """Prefect artifacts of a harvest run: wiring only (the figures and files come from
-harvest_tasks.report).
+harvest_tasks.products.report).
 
 Inside a running flow (or task):
 
@@ -28,13 +28,16 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 
 from prefect import task  # noqa: E402
 from prefect.artifacts import (  # noqa: E402
-    create_link_artifact, create_markdown_artifact, create_progress_artifact, create_table_artifact,
+    create_link_artifact,
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
     update_progress_artifact,
 )
 from prefect.context import FlowRunContext, TaskRunContext  # noqa: E402
 
-from harvest_tasks.report import Report, RoundFigures, build_report  # noqa: E402
-from harvest_tasks.session import load_session  # noqa: E402
+from harvest_tasks.products.report import Report, RoundFigures, build_report  # noqa: E402
+from harvest_tasks.session.loading import load_session  # noqa: E402
 from harvest_tasks.stages import STAGES, StageResult  # noqa: E402
 from storage_schemas.manifest import FrameRange  # noqa: E402
 

@@ -14,7 +14,7 @@ from pathlib import Path
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
-from harvest_tasks.store import DEFAULT_STORE  # noqa: E402
+from harvest_tasks.store.layout import DEFAULT_STORE  # noqa: E402
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, KeyError)
 
@@ -39,7 +39,7 @@ class ProgressPrinter:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from flows.harvest_session import PROGRESS_LISTENERS, harvest_session
-    from harvest_tasks.session import load_session
+    from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import load_config
     from storage_schemas.manifest import FrameRange
 
@@ -60,7 +60,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         figures = " ".join(f"{k}={v:.4g}" for k, v in result.figures.items())
         print(f"{result.stage:10s} {result.chunks_computed}/{result.chunks_total} chunks computed "
               f"{result.seconds:8.2f} s {figures}")
-    from harvest_tasks.report import default_report_dir
+    from harvest_tasks.products.report import default_report_dir
 
     print(f"results: {results[-1].uri}")
     print(f"report:  {default_report_dir(args.store, session.session_id)}/report.html")
@@ -69,10 +69,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from flows.harvest_session import PROGRESS_LISTENERS, harvest_session
-    from harvest_tasks.demo import build_demo_session
-    from harvest_tasks.models import pull_models
-    from harvest_tasks.report import build_report
-    from harvest_tasks.session import load_session
+    from harvest_tasks.heatmaps.models import pull_models
+    from harvest_tasks.products.report import build_report
+    from harvest_tasks.session.demo import build_demo_session
+    from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import PipelineConfig
 
     print("harvest: fetching the generic 2D model and the demo session (cached after the first time)", file=sys.stderr)
@@ -96,13 +96,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def load_session_id(path: Path) -> str:
-    from harvest_tasks.session import infer_manifest
+    from harvest_tasks.session.loading import infer_manifest
 
     return infer_manifest(Path(path)).session_id
 
 
 def cmd_models_pull(args: argparse.Namespace) -> int:
-    from harvest_tasks.models import pull_models
+    from harvest_tasks.heatmaps.models import pull_models
 
     for name, files in pull_models().items():
         print(f"{name}: {files.state_dict}")
@@ -110,8 +110,8 @@ def cmd_models_pull(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from harvest_tasks.exports import export_round
-    from harvest_tasks.session import load_session
+    from harvest_tasks.products.exports import export_round
+    from harvest_tasks.session.loading import load_session
 
     # coco and training-set need the rig (and videos), trc the fps: the loaded session; npz the id.
     session = args.session
@@ -124,14 +124,14 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def read_joint_names(store_uri: str, session_id: str) -> list[str]:
-    from harvest_tasks.store import open_session
+    from harvest_tasks.store.layout import open_session
 
     return list(open_session(store_uri, session_id, mode="r").attrs["joint_names"])
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from harvest_tasks.evaluation import evaluate_round
-    from harvest_tasks.session import load_session
+    from harvest_tasks.products.evaluation import evaluate_round
+    from harvest_tasks.session.loading import load_session
 
     if not Path(args.session).is_dir():
         raise ValueError(f"harvest evaluate needs the session directory (for its calibration), got {args.session}")
@@ -149,7 +149,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from harvest_tasks.benchmarks import run_benchmark
+    from bench import run_benchmark
 
     result = run_benchmark(args.what)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
@@ -159,7 +159,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_personalize(args: argparse.Namespace) -> int:
     from flows.harvest_session import PROGRESS_LISTENERS
     from flows.personalize import personalize
-    from harvest_tasks.personalize import PersonalizeConfig
+    from harvest_tasks.products.personalize import PersonalizeConfig
     from storage_schemas.configs import load_config
 
     config = load_config(args.config)
@@ -184,7 +184,7 @@ def cmd_personalize(args: argparse.Namespace) -> int:
 def cmd_train3d(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from harvest_tasks.single_view import SingleViewConfig, train3d
+    from harvest_tasks.products.single_view import SingleViewConfig, train3d
 
     printer = ProgressPrinter()
     overrides = {k: v for k, v in (("epochs", args.epochs), ("input_size", args.input_size),
@@ -203,7 +203,7 @@ def cmd_train3d(args: argparse.Namespace) -> int:
 
 
 def cmd_predict3d(args: argparse.Namespace) -> int:
-    from harvest_tasks.single_view import parse_roi, predict_image_file
+    from harvest_tasks.products.single_view import parse_roi, predict_image_file
 
     print(json.dumps(predict_image_file(args.image, args.model, parse_roi(args.roi) if args.roi else None)))
     return 0

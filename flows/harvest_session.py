@@ -16,8 +16,8 @@ from pydantic import BaseModel  # noqa: E402
 
 from flows.artifacts import RunProgress, report_task  # noqa: E402
 from harvest_tasks import stages  # noqa: E402
-from harvest_tasks.session import load_session  # noqa: E402
-from harvest_tasks.store import SessionLock  # noqa: E402
+from harvest_tasks.session.loading import load_session  # noqa: E402
+from harvest_tasks.store.layout import SessionLock  # noqa: E402
 from storage_schemas.configs import PipelineConfig  # noqa: E402
 from storage_schemas.manifest import FrameRange  # noqa: E402
 

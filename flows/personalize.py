@@ -14,11 +14,17 @@ from prefect import flow, task  # noqa: E402
 from pydantic import ValidationError  # noqa: E402
 
 from flows.harvest_session import _report, harvest_session  # noqa: E402
-from harvest_tasks.personalize import (  # noqa: E402
-    ARMS, PersonalizeConfig, PersonalizeResult, check_personalizable, heldout_figures, next_round_config, personalize_round,
+from harvest_tasks.products.personalize import (  # noqa: E402
+    ARMS,
+    PersonalizeConfig,
+    PersonalizeResult,
+    check_personalizable,
+    heldout_figures,
+    next_round_config,
+    personalize_round,
     split_frames,
 )
-from harvest_tasks.session import load_session  # noqa: E402
+from harvest_tasks.session.loading import load_session  # noqa: E402
 from storage_schemas.configs import PipelineConfig  # noqa: E402
 from storage_schemas.manifest import FrameRange  # noqa: E402
 

@@ -10,9 +10,9 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 
 from prefect import flow, get_run_logger, task  # noqa: E402
 
-from flows.harvest_session import MODEL_TAG, harvest_session  # noqa: E402
-from harvest_tasks.session_sources import SessionEntry, list_sessions, materialize_session  # noqa: E402
-from harvest_tasks.store import open_session  # noqa: E402
+from flows.harvest_session import harvest_session  # noqa: E402
+from harvest_tasks.session.sources import SessionEntry, list_sessions, materialize_session  # noqa: E402
+from harvest_tasks.store.layout import open_session  # noqa: E402
 from storage_schemas.configs import load_config  # noqa: E402
 
 

@@ -34,11 +34,11 @@ def prefect_harness():
 
 def demo_inputs(tmp_path_factory, which: str):
     """A demo session with its frame sources and the generic model; skips when they cannot be fetched."""
-    from harvest_tasks.demo import build_demo_session
-    from harvest_tasks.model_registry import load_heatmap_model
-    from harvest_tasks.models.cache import FetchError
-    from harvest_tasks.session import load_session
-    from harvest_tasks.video import open_frames
+    from harvest_tasks.heatmaps.models.cache import FetchError
+    from harvest_tasks.heatmaps.registry import load_heatmap_model
+    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.session.demo import build_demo_session
+    from harvest_tasks.session.loading import load_session
 
     try:
         root = build_demo_session(tmp_path_factory.mktemp("sessions"), which)
@@ -55,7 +55,7 @@ def write_noise_video_session(root, rig, num_frames, rng):
     import cv2
     import numpy as np
 
-    from harvest_tasks.calibration import save_calibration_toml
+    from harvest_tasks.session.calibration import save_calibration_toml
 
     (root / "videos").mkdir(parents=True)
     save_calibration_toml(rig, root / "calibration.toml")

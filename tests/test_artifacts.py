@@ -9,12 +9,18 @@ import pytest
 import torch
 
 from flows.artifacts import (
-    RunProgress, artifact_key, joint_table, publish_report, publish_summary, session_slug, summary_markdown,
+    RunProgress,
+    artifact_key,
+    joint_table,
+    publish_report,
+    publish_summary,
+    session_slug,
+    summary_markdown,
 )
 from harvest_tasks import stages
-from harvest_tasks.report import build_report
-from harvest_tasks.session import load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.products.report import build_report
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 KEY = re.compile(r"^[a-z0-9-]+$")

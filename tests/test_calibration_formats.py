@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvest_tasks.calibration import (
+from harvest_tasks.geometry.camera import Camera, CameraGroup, random_rig
+from harvest_tasks.session.calibration import (
     CalibrationError,
     format_toml_calibration,
     load_calibration,
@@ -15,7 +16,6 @@ from harvest_tasks.calibration import (
     save_calibration,
     save_calibration_toml,
 )
-from harvest_tasks.geometry.camera import Camera, CameraGroup, random_rig
 
 DATA = Path(__file__).parent / "data" / "calibration"
 

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from harvest_tasks.calibration import (
+from harvest_tasks.geometry.camera import random_rig
+from harvest_tasks.session.calibration import (
     CalibrationError,
     check_video_sizes,
     find_calibration,
@@ -13,7 +14,6 @@ from harvest_tasks.calibration import (
     save_calibration,
     save_calibration_toml,
 )
-from harvest_tasks.geometry.camera import random_rig
 
 DATA = Path(__file__).parent / "data" / "calibration"
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvest_tasks.calibration import CalibrationError, check_video_size, load_calibration, read_qca
+from harvest_tasks.session.calibration import CalibrationError, check_video_size, load_calibration, read_qca
 
 DATA = Path(__file__).parent / "data" / "calibration"
 DEMO_QCA = DATA / "pose2sim_demo_Calib.qca.txt"

@@ -9,7 +9,7 @@ import pytest
 import zarr
 
 from flows.cli import main
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 
 
 @pytest.fixture(scope="module")

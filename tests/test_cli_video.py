@@ -1,15 +1,13 @@
 """`harvest run` on sessions with real video: a short camera limits the session with a warning,
 an unreadable video is a one-line error."""
 
-import shutil
 
 import numpy as np
 import zarr
-
-from flows.cli import main
 from test_video import faststart
 
-from harvest_tasks.demo import build_demo_session
+from flows.cli import main
+from harvest_tasks.session.demo import build_demo_session
 
 
 def test_short_camera_limits_the_session_and_frames_run(tmp_path, capfd, prefect_harness):
@@ -29,7 +27,7 @@ def test_short_camera_limits_the_session_and_frames_run(tmp_path, capfd, prefect
 
     warning = [line for line in err.splitlines() if line.startswith("harvest: warning:")]
     assert any("cam02" in line and "shorter" in line for line in warning), err
-    from harvest_tasks.session import load_session
+    from harvest_tasks.session.loading import load_session
 
     assert 6 < load_session(session).frames.stop < 100  # the session ends where cam02 does
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from harvest_tasks.demo import DEMOS, build_demo_session
-from harvest_tasks.models.cache import FetchError
-from harvest_tasks.session import load_session
+from harvest_tasks.heatmaps.models.cache import FetchError
+from harvest_tasks.session.demo import DEMOS, build_demo_session
+from harvest_tasks.session.loading import load_session
 
 
 def _build(tmp_path, which):

@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harvest_tasks.store.rounds import finished_round_group
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 POOL = "harvest"
@@ -249,18 +251,17 @@ def _run(deployment, name: str, parameters: dict, timeout: float = 240):
 
 
 def _read_round(deployment, store_uri: str, session_id: str):
-    from harvest_tasks import stages
 
     with pytest.MonkeyPatch.context() as mp:
         for key, value in deployment["s3_env"].items():
             mp.setenv(key, value)
         mp.delenv("AWS_ENDPOINT_URL", raising=False)
-        group = stages.read_round(store_uri, session_id)
+        group = finished_round_group(store_uri, session_id)
         return {name: np.asarray(group[name][:]) for name in ("mean", "selected")}, dict(group.attrs)
 
 
 def test_run_deployment_harvests_into_s3(deployment):
-    from harvest_tasks.synthetic import make_synthetic_session
+    from harvest_tasks.synthetic.scenes import make_synthetic_session
 
     synthetic = make_synthetic_session(deployment["root"] / "sessions" / "walk", num_frames=8, seed=0)
     flow_run, seconds = _run(deployment, "harvest-session/harvest-session",
@@ -278,7 +279,7 @@ def test_run_deployment_harvests_into_s3(deployment):
 
 @pytest.mark.skipif(not (REPO / "flows" / "scan_sessions.py").exists(), reason="flows/scan_sessions.py is not written yet")
 def test_scan_sessions_deployment_harvests_new_sessions(deployment):
-    from harvest_tasks.synthetic import make_synthetic_session
+    from harvest_tasks.synthetic.scenes import make_synthetic_session
 
     sessions_root = deployment["root"] / "scan-root"
     make_synthetic_session(sessions_root / "scanned", num_frames=8, seed=1)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from harvest_tasks.evaluation import metrics
+from harvest_tasks.products.evaluation import metrics
 
 
 def random_poses(rng, frames=5, joints=17):

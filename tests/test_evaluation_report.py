@@ -8,13 +8,18 @@ import torch
 
 from flows.cli import main
 from harvest_tasks import stages
-from harvest_tasks.evaluation import (
-    EvaluationResult, compare_rounds, evaluate_round, leave_one_camera_out, load_evaluation, loco_means,
+from harvest_tasks.products.evaluation import (
+    EvaluationResult,
+    compare_rounds,
+    evaluate_round,
+    leave_one_camera_out,
+    load_evaluation,
+    loco_means,
 )
-from harvest_tasks.exports import finished_round
-from harvest_tasks.report import default_report_dir
-from harvest_tasks.session import SessionError, load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.products.report import default_report_dir
+from harvest_tasks.session.loading import SessionError, load_session
+from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 NUM_FRAMES = 8
@@ -38,7 +43,7 @@ def harvested(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loco(harvested):
-    data = finished_round(harvested["store"], "walk")
+    data = read_finished_round(harvested["store"], "walk")
     return data, leave_one_camera_out(data, harvested["session"].rig, max_frames=4)
 
 

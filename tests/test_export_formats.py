@@ -9,13 +9,20 @@ import torch
 
 from flows.cli import main
 from harvest_tasks import stages
-from harvest_tasks.exports import (
-    ExportError, coco_dataset, export_coco, export_round, export_trc, finished_round, read_trc, trc_to_world,
+from harvest_tasks.products.exports import (
+    ExportError,
+    coco_dataset,
+    export_coco,
+    export_round,
+    export_trc,
+    read_trc,
+    trc_to_world,
     world_to_trc,
 )
-from harvest_tasks.exports.trc import pose2sim_marker_name, trc_text
-from harvest_tasks.session import SessionError, load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.products.exports.trc import pose2sim_marker_name, trc_text
+from harvest_tasks.session.loading import SessionError, load_session
+from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 NUM_FRAMES = 8
@@ -51,7 +58,7 @@ def test_coco_json_structure(finished, tmp_path):
     session = finished["session"]
     paths = export_coco(finished["store"], session, tmp_path / "coco")
     assert sorted(paths) == sorted(session.camera_names)
-    data = finished_round(finished["store"], session.session_id)
+    data = read_finished_round(finished["store"], session.session_id)
     pixels_all, depth_all = session.rig.project_with_depth(data.mean)
     names = list(data.joint_names)
     for c, camera in enumerate(session.camera_names):
@@ -109,7 +116,7 @@ def test_coco_loads_and_scores_perfectly_in_pycocotools(finished, tmp_path):
 
 def test_coco_crop_coordinates_are_frame_coordinates_minus_the_offset(finished):
     session = finished["session"]
-    data = finished_round(finished["store"], session.session_id)
+    data = read_finished_round(finished["store"], session.session_id)
     camera = session.camera_names[1]
     full = coco_dataset(data, session.rig, camera)
     crops = coco_dataset(data, session.rig, camera, crops=True)
@@ -174,7 +181,7 @@ def test_trc_round_trip(finished, tmp_path):
     assert len(lines) == 5 + NUM_FRAMES
 
     parsed = read_trc(out)
-    data = finished_round(finished["store"], session.session_id)
+    data = read_finished_round(finished["store"], session.session_id)
     assert parsed.marker_names == list(data.joint_names)
     assert parsed.frames.tolist() == list(range(NUM_FRAMES))
     assert np.allclose(parsed.times, np.arange(NUM_FRAMES) / 30.0, atol=1e-6)

@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from harvest_tasks import stages
-from harvest_tasks.exports import ExportError, export_coco, export_training_set, finished_round, open_training_set
-from harvest_tasks.exports.training_set import model_heatmap_offset
 from harvest_tasks.fusion.peaks import apply_affine
-from harvest_tasks.session import load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.products.exports import ExportError, export_coco, export_training_set, open_training_set
+from harvest_tasks.products.exports.training_set import model_heatmap_offset
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 NUM_FRAMES = 6
@@ -35,7 +36,7 @@ def video_session(tmp_path_factory):
     ctx = stages.HarvestContext(heatmap_session, store, PipelineConfig(chunk_frames=NUM_FRAMES))
     for name in stages.STAGES:
         getattr(stages, f"{name}_stage")(ctx)
-    data = finished_round(store, "walk")
+    data = read_finished_round(store, "walk")
     pixels = heatmap_session.rig.project(data.mean)  # (C, F, J, 2)
     video_dir = root / "videos" / "walk"
     (video_dir / "videos").mkdir(parents=True)

@@ -9,8 +9,8 @@ from __future__ import annotations
 import pytest
 from conftest import demo_inputs
 
-from harvest_tasks.heatmap_inference import infer_heatmaps, triangulation_summary
-from harvest_tasks.video import VideoError
+from harvest_tasks.heatmaps.inference import infer_heatmaps, triangulation_summary
+from harvest_tasks.heatmaps.video import VideoError
 from storage_schemas.configs import HeatmapConfig
 
 

@@ -9,16 +9,16 @@ import cv2
 import pytest
 import torch
 
-from harvest_tasks.model_registry import (
+from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, Roi, crop_roi, to_input_tensor
+from harvest_tasks.heatmaps.models.cache import FetchError
+from harvest_tasks.heatmaps.models.fetch import pull_demo_video
+from harvest_tasks.heatmaps.registry import (
     HeatmapModel,
     StackedHourglass,
     load_heatmap_model,
     parse_model_spec,
     state_dict_sha256,
 )
-from harvest_tasks.models.blazepose import COCO17_NAMES, Roi, crop_roi, to_input_tensor
-from harvest_tasks.models.cache import FetchError
-from harvest_tasks.models.fetch import pull_demo_video
 
 TINY_NET = textwrap.dedent('''
     import torch

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks.models.blazepose import (
+from harvest_tasks.heatmaps.models.blazepose import (
     COCO17_FROM_BLAZEPOSE,
     BlazePoseLandmark,
     Roi,
@@ -26,8 +26,8 @@ from harvest_tasks.models.blazepose import (
     project_to_image,
     to_input_tensor,
 )
-from harvest_tasks.models.cache import FetchError
-from harvest_tasks.models.fetch import load_spec, pull_demo_video, pull_models
+from harvest_tasks.heatmaps.models.cache import FetchError
+from harvest_tasks.heatmaps.models.fetch import load_spec, pull_demo_video, pull_models
 
 HEATMAP_ATOL = 1e-3  # absolute, on the heatmap *logits*
 FRAMES = (0, 33, 66, 99)

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from harvest_tasks.models import cache as cache_mod
-from harvest_tasks.models.cache import FetchError, IntegrityError, ModelError, cache_root
-from harvest_tasks.models.fetch import MODEL_MEMBERS, pull_models
+from harvest_tasks.heatmaps.models import cache as cache_mod
+from harvest_tasks.heatmaps.models.cache import FetchError, IntegrityError, ModelError, cache_root
+from harvest_tasks.heatmaps.models.fetch import MODEL_MEMBERS, pull_models
 
 
 @pytest.fixture(scope="module")

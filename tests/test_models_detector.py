@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks.models.blazepose import BlazePoseLandmark, crop_roi, project_to_image, to_input_tensor
-from harvest_tasks.models.blazepose_detector import (
+from harvest_tasks.heatmaps.models.blazepose import BlazePoseLandmark, crop_roi, project_to_image, to_input_tensor
+from harvest_tasks.heatmaps.models.blazepose_detector import (
     NUM_ANCHORS,
     BlazePoseDetector,
     PoseDetection,
@@ -19,8 +19,8 @@ from harvest_tasks.models.blazepose_detector import (
     ssd_anchors,
     weighted_nms,
 )
-from harvest_tasks.models.cache import FetchError
-from harvest_tasks.models.fetch import pull_demo_video, pull_models
+from harvest_tasks.heatmaps.models.cache import FetchError
+from harvest_tasks.heatmaps.models.fetch import pull_demo_video, pull_models
 
 # ai-edge-litert 2.3.0 (XNNPACK) on BlazePoseDetector.preprocess(cam01 frame 0):
 # the six best anchors, their score logits and raw regressors.

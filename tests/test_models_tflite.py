@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks.models.tflite_graph import densify
-from harvest_tasks.models.tflite_torch import (
+from harvest_tasks.heatmaps.models.tflite_graph import densify
+from harvest_tasks.heatmaps.models.tflite_torch import (
     SPEC_FORMAT,
     TFLiteModule,
     _resize_bilinear_legacy,

@@ -9,23 +9,34 @@ import math
 import cv2
 import numpy as np
 import pytest
-from conftest import write_noise_video_session
 import torch
+from conftest import write_noise_video_session
 
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.model_registry import StackedHourglass, load_heatmap_model, state_dict_sha256
-from harvest_tasks.models.blazepose import Roi
-from harvest_tasks.models.cache import FetchError
-from harvest_tasks.personalize import (
-    PersonalizeConfig, TrainingSet, augment_sample, augmentation_affine, crop_affine, gaussian_heatmaps,
-    masked_heatmap_loss, next_round_config, personalize_round, project_to_heatmaps, spec_with_checkpoint,
-    split_frames, training_step, view_annotations,
+from harvest_tasks.heatmaps.models.blazepose import Roi
+from harvest_tasks.heatmaps.models.cache import FetchError
+from harvest_tasks.heatmaps.registry import StackedHourglass, load_heatmap_model, state_dict_sha256
+from harvest_tasks.heatmaps.tracking import crop_matrix, heatmap_affine
+from harvest_tasks.products.personalize import (
+    PersonalizeConfig,
+    TrainingSet,
+    augment_sample,
+    augmentation_affine,
+    crop_affine,
+    gaussian_heatmaps,
+    masked_heatmap_loss,
+    next_round_config,
+    personalize_round,
+    project_to_heatmaps,
+    spec_with_checkpoint,
+    split_frames,
+    training_step,
+    view_annotations,
 )
-from harvest_tasks.session import SessionError, load_session
-from harvest_tasks.store import open_session, round_group
-from harvest_tasks.synthetic import make_synthetic_session, person_roi, walking_sequence
-from harvest_tasks.tracking import crop_matrix, heatmap_affine
+from harvest_tasks.session.loading import SessionError, load_session
+from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.synthetic.scenes import make_synthetic_session, person_roi, walking_sequence
 from storage_schemas.configs import PipelineConfig
 from storage_schemas.skeleton import load_skeleton
 

@@ -6,17 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
-from harvest_tasks.model_registry import StackedHourglass
-from harvest_tasks.session import load_session
-from harvest_tasks.store import open_session, round_group
-from harvest_tasks.synthetic import make_synthetic_session
 from test_personalize import FAST, SKELETON, _fake_round, _video_session, rig  # noqa: F401 - fixtures
+
+from harvest_tasks.heatmaps.registry import StackedHourglass
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 
 
 @pytest.fixture
 def tiny(tmp_path, rig):  # noqa: F811
-    from harvest_tasks.model_registry import load_heatmap_model
+    from harvest_tasks.heatmaps.registry import load_heatmap_model
 
     root = _video_session(tmp_path, rig)
     session = load_session(root)
@@ -43,7 +43,7 @@ def fake_harvest(calls, group):
 
 def test_flow_harvests_each_round_with_the_previous_rounds_model(tiny, monkeypatch, prefect_harness):
     import flows.personalize as module
-    from harvest_tasks.personalize import PersonalizeConfig
+    from harvest_tasks.products.personalize import PersonalizeConfig
     from storage_schemas.configs import PipelineConfig
 
     root, store, group = tiny

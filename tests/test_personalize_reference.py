@@ -14,11 +14,12 @@ from conftest import write_noise_video_session
 from harvest_tasks import stages
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.personalize.evaluate import reference_figures, reference_joint_errors, unseen_camera_errors
-from harvest_tasks.personalize.targets import gaussian_heatmaps
-from harvest_tasks.session import SessionError, load_session
-from harvest_tasks.store import open_session, round_group
-from harvest_tasks.synthetic import make_synthetic_session, person_roi, walking_sequence
+from harvest_tasks.products.personalize.evaluate import reference_figures, reference_joint_errors, unseen_camera_errors
+from harvest_tasks.products.personalize.targets import gaussian_heatmaps
+from harvest_tasks.session.loading import SessionError, load_session
+from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.synthetic.scenes import make_synthetic_session, person_roi, walking_sequence
 from storage_schemas.configs import PipelineConfig
 from storage_schemas.skeleton import load_skeleton
 
@@ -52,7 +53,7 @@ def harvests(tmp_path_factory):
 
 
 def test_heldout_figures_skip_leave_one_camera_out_below_three_cameras(harvests):
-    from harvest_tasks.personalize import heldout_figures
+    from harvest_tasks.products.personalize import heldout_figures
 
     synthetic, full, subset, root, _ = harvests
     three = heldout_figures(subset, str(root / "store-subset"), 0, np.arange(4, 8))
@@ -75,20 +76,20 @@ def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those
     np.testing.assert_array_equal(subset.rig[names[2]].projection_matrix(), full.rig[names[2]].projection_matrix())
     assert subset.input_digest() != full.input_digest()
     assert subset.external_camera_map == [2, 0, 1]
-    group = stages.read_round(str(root / "store-subset"), subset.session_id, 0)
+    group = finished_round_group(str(root / "store-subset"), subset.session_id, 0)
     assert group["peaks"].shape[1] == 3 and list(ctx.group.attrs["camera_names"]) == subset.camera_names
     error = np.linalg.norm(group["mean"][:] - synthetic.joints3d, axis=-1)
     assert np.nanmedian(error) < 0.06  # three cameras still harvest the walk to a few centimetres
 
 
 def test_evaluate_round_against_a_reference_harvest(harvests, tmp_path):
-    from harvest_tasks.evaluation import evaluate_round
+    from harvest_tasks.products.evaluation import evaluate_round
 
     synthetic, full, subset, root, _ = harvests
     result = evaluate_round(root / "store-subset", subset, loco=False, write=False,
                             reference_store=root / "store-full", reference_session=full)
-    subset_group = stages.read_round(str(root / "store-subset"), subset.session_id, 0)
-    full_group = stages.read_round(str(root / "store-full"), full.session_id, 0)
+    subset_group = finished_round_group(str(root / "store-subset"), subset.session_id, 0)
+    full_group = finished_round_group(str(root / "store-full"), full.session_id, 0)
     errors = reference_joint_errors(subset_group, full_group, np.arange(8))
     assert result.reference.mpjpe_all == pytest.approx(np.nanmean(errors), rel=1e-5)
     assert result.groundtruth is not None and result.reference_source.endswith("round 0")

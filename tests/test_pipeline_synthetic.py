@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
-import zarr
 
 from harvest_tasks import stages
-from harvest_tasks.session import load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 CONFIG = PipelineConfig(chunk_frames=8)

@@ -24,13 +24,14 @@ from harvest_tasks.ps import (
 )
 from harvest_tasks.ps.convolution import fft_shell_correlate
 from harvest_tasks.ps.direct import direct_shell_correlate
-from harvest_tasks.ps.synthetic import (
+from harvest_tasks.ps.tree import children_lists, leaves_to_root_order, root_to_leaves_order, validate_parents
+from harvest_tasks.synthetic.ps_problems import (
     COCO17_PARENTS,
     coco17_pose_voxels,
     limb_lengths_from_pose,
     peaked_unaries,
 )
-from harvest_tasks.ps.tree import children_lists, leaves_to_root_order, root_to_leaves_order, validate_parents
+
 
 def random_tree(num_joints: int, seed: int) -> tuple[int, ...]:
     """Random labelled tree: joints taken in random order, each attached to an earlier one."""

@@ -14,14 +14,22 @@ import pytest
 import torch
 
 from harvest_tasks import stages
-from harvest_tasks.report import (
-    build_report, joint_colors, load_groundtruth, load_round, render_pictures, reprojection_overlay, round_figures,
-    viewer_data, write_bytes, write_pictures,
+from harvest_tasks.products.report import (
+    build_report,
+    joint_colors,
+    load_groundtruth,
+    render_pictures,
+    reprojection_overlay,
+    round_figures,
+    viewer_data,
+    write_bytes,
+    write_pictures,
 )
-from harvest_tasks.report.html import DATA_ELEMENT_ID
-from harvest_tasks.report.pictures import PEAK_RGB, _scale
-from harvest_tasks.session import load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.products.report.html import DATA_ELEMENT_ID
+from harvest_tasks.products.report.pictures import PEAK_RGB, _scale
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 NUM_FRAMES = 8
@@ -45,7 +53,7 @@ def harvested(tmp_path_factory):
 @pytest.fixture(scope="module")
 def data(harvested):
     session, store, _ = harvested
-    return load_round(store, session.session_id)
+    return read_finished_round(store, session.session_id)
 
 
 def _png(blob: bytes) -> np.ndarray:

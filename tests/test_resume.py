@@ -11,8 +11,8 @@ import torch
 import zarr
 
 from harvest_tasks import stages
-from harvest_tasks.session import load_session
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 CONFIG = PipelineConfig(chunk_frames=2)
@@ -20,7 +20,7 @@ RUNNER = """
 import sys, torch
 torch.set_num_threads(1)
 from harvest_tasks import stages
-from harvest_tasks.session import load_session
+from harvest_tasks.session.loading import load_session
 from storage_schemas.configs import PipelineConfig
 ctx = stages.HarvestContext(load_session(sys.argv[1]), sys.argv[2], PipelineConfig(chunk_frames=2))
 for name in stages.STAGES:

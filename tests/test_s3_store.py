@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from harvest_tasks import stages
-from harvest_tasks.session import load_session
-from harvest_tasks.store import mark_done, open_session, pending_chunks, require_array, reset_stage, round_group
-from harvest_tasks.synthetic import make_synthetic_session
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.layout import mark_done, open_session, pending_chunks, require_array, reset_stage, round_group
+from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
 try:
@@ -100,7 +101,7 @@ def test_stages_on_synthetic_session_with_s3_store(bucket, tmp_path):
     assert results[-1].uri.startswith(f"s3://{bucket}/stores/run/")
 
     session_id = ctx.session.session_id
-    mean = stages.read_round(store_uri, session_id)["mean"][:]
+    mean = finished_round_group(store_uri, session_id)["mean"][:]
     assert mean.shape == synthetic.joints3d.shape
     error = np.linalg.norm(mean - synthetic.joints3d, axis=-1)
     assert np.isfinite(error).all() and error.mean() < 0.06

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from harvest_tasks.limbs import estimate_limb_lengths, limb_distances
-from harvest_tasks.selection import covariance_uncertainty, select, select_most_confident
+from harvest_tasks.ps.limbs import estimate_limb_lengths, limb_distances
+from harvest_tasks.selection.rules import covariance_uncertainty, select, select_most_confident
 
 
 def test_select_most_confident_per_joint():

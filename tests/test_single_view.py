@@ -6,20 +6,30 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import write_noise_video_session
 import torch
+from conftest import write_noise_video_session
 
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.models.blazepose import Roi
-from harvest_tasks.personalize import crop_affine
-from harvest_tasks.session import load_session
-from harvest_tasks.single_view import (
-    SingleView3D, SingleViewConfig, SingleViewPredictor, SingleViewSet, camera_targets, load_single_view, make_batch,
-    masked_l2_loss, root_indices, save_single_view, single_view_samples, train3d,
+from harvest_tasks.heatmaps.models.blazepose import Roi
+from harvest_tasks.products.personalize import crop_affine
+from harvest_tasks.products.single_view import (
+    SingleView3D,
+    SingleViewConfig,
+    SingleViewPredictor,
+    SingleViewSet,
+    camera_targets,
+    load_single_view,
+    make_batch,
+    masked_l2_loss,
+    root_indices,
+    save_single_view,
+    single_view_samples,
+    train3d,
 )
-from harvest_tasks.store import open_session, round_group
-from harvest_tasks.synthetic import person_roi, walking_sequence
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.synthetic.scenes import person_roi, walking_sequence
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
@@ -164,7 +174,7 @@ def test_train3d_from_a_harvested_round(rig, tmp_path):
 
 
 def test_sessions_without_video_are_refused(tmp_path):
-    from harvest_tasks.synthetic import make_synthetic_session
+    from harvest_tasks.synthetic.scenes import make_synthetic_session
 
     synthetic = make_synthetic_session(tmp_path / "syn", num_frames=4)
     with pytest.raises(ValueError, match="heatmaps but no videos"):

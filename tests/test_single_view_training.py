@@ -8,11 +8,21 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks.single_view import (
-    SingleView3D, SingleViewConfig, SingleViewPredictor, SingleViewSet, evaluate_single_view, load_single_view,
-    make_batch, mean_pose, mean_pose_errors, save_single_view, target_statistics, train_single_view,
+from harvest_tasks.products.single_view import (
+    SingleView3D,
+    SingleViewConfig,
+    SingleViewPredictor,
+    SingleViewSet,
+    evaluate_single_view,
+    load_single_view,
+    make_batch,
+    mean_pose,
+    mean_pose_errors,
+    save_single_view,
+    target_statistics,
+    train_single_view,
 )
-from harvest_tasks.single_view.train import CHECKPOINT_FORMAT
+from harvest_tasks.products.single_view.train import CHECKPOINT_FORMAT
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
@@ -156,8 +166,8 @@ def test_checkpoint_keeps_the_normalisation_and_old_or_foreign_checkpoints_are_r
 
 
 def test_single_view_holds_out_the_frames_personalisation_holds_out():
-    from harvest_tasks.personalize import PersonalizeConfig, split_frames
-    from harvest_tasks.single_view.pipeline import heldout_mask
+    from harvest_tasks.products.personalize import PersonalizeConfig, split_frames
+    from harvest_tasks.products.single_view.pipeline import heldout_mask
 
     for block, every in ((20, 2), (7, 3)):
         _, held = split_frames(100, PersonalizeConfig(block_frames=block, holdout_every=every))

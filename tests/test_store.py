@@ -3,9 +3,16 @@ import uuid
 import numpy as np
 import pytest
 
-from harvest_tasks.store import (
-    STORE_FORMAT_VERSION, ChunkPlan, StoreError, mark_done, open_session, pending_chunks, require_array,
-    reset_stage, round_group,
+from harvest_tasks.store.layout import (
+    STORE_FORMAT_VERSION,
+    ChunkPlan,
+    StoreError,
+    mark_done,
+    open_session,
+    pending_chunks,
+    require_array,
+    reset_stage,
+    round_group,
 )
 
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from conftest import demo_inputs
 
-from harvest_tasks.heatmap_inference import infer_heatmaps, triangulation_summary
-from harvest_tasks.tracking import tracker_state_from_heatmaps
+from harvest_tasks.heatmaps.inference import infer_heatmaps, triangulation_summary
+from harvest_tasks.heatmaps.tracking import tracker_state_from_heatmaps
 from storage_schemas.configs import HeatmapConfig
 
 FRAMES = range(0, 100, 4)

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.models.blazepose import COCO17_NAMES, Roi
-from harvest_tasks.models.blazepose_detector import PoseDetection
-from harvest_tasks.synthetic import body_frame_pose
-from harvest_tasks.tracking import (
+from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, Roi
+from harvest_tasks.heatmaps.models.blazepose_detector import PoseDetection
+from harvest_tasks.heatmaps.tracking import (
     Tracker,
     TrackerState,
     TrackingParams,
@@ -23,6 +22,7 @@ from harvest_tasks.tracking import (
     tracker_state_from_heatmaps,
     triangulate_heatmaps,
 )
+from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.skeleton import load_skeleton
 
 SIZE = (1920, 1080)

@@ -3,15 +3,21 @@ import math
 import numpy as np
 import torch
 
-from harvest_tasks import synthetic
 from harvest_tasks.fusion.grid import voxel_centres
 from harvest_tasks.fusion.unaries import (
-    coarse_log_unaries, fusion_cameras, heatmap_coordinates, log_unaries, owned_view_log_likelihood, unaries_from_log,
-    unaries_in_cells, view_log_likelihood,
+    coarse_log_unaries,
+    fusion_cameras,
+    heatmap_coordinates,
+    log_unaries,
+    owned_view_log_likelihood,
+    unaries_from_log,
+    unaries_in_cells,
+    view_log_likelihood,
 )
-from harvest_tasks.inference import harvest_frame
-from storage_schemas.configs import FusionConfig, PSConfig
 from harvest_tasks.geometry.camera import random_rig
+from harvest_tasks.ps.frame import harvest_frame
+from harvest_tasks.synthetic import scenes as synthetic
+from storage_schemas.configs import FusionConfig, PSConfig
 from storage_schemas.skeleton import load_skeleton
 
 

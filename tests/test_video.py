@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from harvest_tasks.models.cache import FetchError
-from harvest_tasks.models.fetch import pull_demo_video
-from harvest_tasks.video import (
+from harvest_tasks.heatmaps.models.cache import FetchError
+from harvest_tasks.heatmaps.models.fetch import pull_demo_video
+from harvest_tasks.heatmaps.video import (
     ImageFolderSource,
     VideoError,
     VideoSource,
@@ -113,7 +113,7 @@ def test_truncated_video_keeps_its_first_frames(demo_video, reference_frames, tm
     assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 100  # the header still claims every frame
     cap.release()
 
-    with caplog.at_level(logging.WARNING, logger="harvest_tasks.video"):
+    with caplog.at_level(logging.WARNING, logger="harvest_tasks.heatmaps.video"):
         n = count_frames(cut)
     assert 10 < n < 100
     assert any("header says 100 frames" in r.getMessage() and str(cut) in r.getMessage() for r in caplog.records)
@@ -130,7 +130,7 @@ def test_truncated_video_keeps_its_first_frames(demo_video, reference_frames, tm
     other = tmp_path / "cam02.mp4"
     shutil.copyfile(demo_video, other)
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="harvest_tasks.video"):
+    with caplog.at_level(logging.WARNING, logger="harvest_tasks.heatmaps.video"):
         assert common_frame_count({"cam01": cut, "cam02": other}) == n
     assert any(f"cam01 ({n} frames)" in r.getMessage() and "limited to" in r.getMessage() for r in caplog.records)
 

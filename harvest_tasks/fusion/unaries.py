@@ -12,8 +12,8 @@ import torch
 import torch.nn.functional as F
 
 from harvest_tasks.fusion.grid import voxel_centres
-from harvest_tasks.geometry.distortion import distort_normalized, normalized_to_pixels
 from harvest_tasks.geometry.camera import CameraGroup, CameraTensors
+from harvest_tasks.geometry.distortion import distort_normalized, normalized_to_pixels
 from harvest_tasks.geometry.projection import world_to_camera
 
 

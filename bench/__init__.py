@@ -1,0 +1,20 @@
+"""Benchmarks (not tests): each module measures one thing and prints one JSON object, from its
+own `python bench/<module>.py` or, for the registered ones, `harvest bench NAME [--json]`."""
+
+from __future__ import annotations
+
+import importlib
+
+# name -> (module, function returning one JSON-serialisable dict)
+BENCHMARKS = {
+    "ps": ("bench.bench_ps", "bench_ps"),
+    "pipeline": ("bench.bench_pipeline", "bench_pipeline"),
+    "single-view": ("bench.bench_single_view", "bench_single_view"),
+}
+
+
+def run_benchmark(name: str) -> dict:
+    if name not in BENCHMARKS:
+        raise ValueError(f"unknown benchmark {name!r} ({', '.join(BENCHMARKS)})")
+    module, function = BENCHMARKS[name]
+    return getattr(importlib.import_module(module), function)()

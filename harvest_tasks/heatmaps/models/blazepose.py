@@ -1,0 +1,188 @@
+"""BlazePose (MediaPipe ``pose_landmark_full``) as a fine-tunable PyTorch module.
+
+The network is the original TFLite graph executed by
+:class:`~harvest_tasks.heatmaps.models.tflite_torch.TFLiteModule` (weights converted
+to trainable parameters), so outputs match TFLite/OpenCV to float precision.
+
+Input: ``(B, 3, 256, 256)`` RGB float in ``[0, 1]`` -- a person crop (MediaPipe
+feeds a rotated square ROI, 1.25x the detector's body box; see
+:func:`crop_roi` / :mod:`harvest_tasks.heatmaps.models.blazepose_detector`).
+
+Outputs of :meth:`BlazePoseLandmark.forward` (dict):
+
+* ``landmarks`` ``(B, 39, 5)``: x, y (crop pixels, 0..256), z (same scale,
+  relative to hips), visibility logit, presence logit.  The first 33 are the
+  BlazePose body landmarks, the last 6 auxiliary ROI points.
+* ``heatmap_logits`` ``(B, 39, 64, 64)`` NCHW, one channel per landmark.
+* ``segmentation_logits`` ``(B, 1, 256, 256)``.
+* ``world_landmarks`` ``(B, 39, 3)`` metres, hip-centred.
+* ``pose_presence`` ``(B,)`` probability (already through a sigmoid in the graph).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Mapping
+
+import numpy as np
+import torch
+
+from .tflite_torch import TFLiteModule
+
+__all__ = [
+    "BLAZEPOSE_LANDMARK_NAMES",
+    "COCO17_FROM_BLAZEPOSE",
+    "COCO17_NAMES",
+    "NUM_LANDMARKS",
+    "NUM_BODY_LANDMARKS",
+    "INPUT_SIZE",
+    "HEATMAP_SIZE",
+    "BlazePoseLandmark",
+    "coco17_heatmaps",
+    "coco17_landmarks",
+    "heatmap_argmax",
+    "Roi",
+    "crop_roi",
+    "project_to_image",
+    "to_input_tensor",
+]
+
+INPUT_SIZE = 256
+HEATMAP_SIZE = 64
+NUM_LANDMARKS = 39  # 33 body + 6 auxiliary
+NUM_BODY_LANDMARKS = 33
+
+BLAZEPOSE_LANDMARK_NAMES = (
+    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
+    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
+    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
+    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip",
+    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel",
+    "right_heel", "left_foot_index", "right_foot_index",
+)
+COCO17_NAMES = (
+    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder", "right_shoulder",
+    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip",
+    "left_knee", "right_knee", "left_ankle", "right_ankle",
+)
+# BlazePose landmark index of each COCO-17 keypoint (COCO order)
+COCO17_FROM_BLAZEPOSE = (0, 2, 5, 7, 8, 11, 12, 13, 14, 15, 16, 23, 24, 25, 26, 27, 28)
+
+# friendly name -> TFLite output tensor name of pose_landmark_full.tflite
+_OUTPUTS = {
+    "landmarks": "Identity",
+    "pose_presence": "Identity_1",
+    "segmentation_logits": "Identity_2",
+    "heatmap_logits": "Identity_3",
+    "world_landmarks": "Identity_4",
+}
+
+
+class BlazePoseLandmark(TFLiteModule):
+    """BlazePose-Full landmark network; its state dict is the converted ``.pt`` as is."""
+
+    cached_name = "pose_landmark_full"
+
+    def __init__(self, spec: Mapping, state_dict: Mapping[str, torch.Tensor] | None = None):
+        super().__init__(spec, state_dict)
+        missing = set(_OUTPUTS.values()) - set(self.output_names)
+        if missing:
+            raise ValueError(f"spec is not a BlazePose landmark graph (missing outputs {sorted(missing)})")
+
+    def forward(self, x: torch.Tensor, outputs: Iterable[str] | None = None) -> dict[str, torch.Tensor]:  # type: ignore[override]
+        if x.dim() != 4 or x.shape[1] != 3 or x.shape[2:] != (INPUT_SIZE, INPUT_SIZE):
+            raise ValueError(f"expected (B, 3, {INPUT_SIZE}, {INPUT_SIZE}) RGB in [0, 1], got {tuple(x.shape)}")
+        names = list(_OUTPUTS) if outputs is None else list(outputs)
+        unknown = [n for n in names if n not in _OUTPUTS]
+        if unknown:
+            raise KeyError(f"unknown outputs {unknown}; choose from {list(_OUTPUTS)}")
+        raw = super().forward(x, outputs=[_OUTPUTS[n] for n in names])
+        b = x.shape[0]
+        out: dict[str, torch.Tensor] = {}
+        for n in names:
+            v = raw[_OUTPUTS[n]]
+            if n == "landmarks":
+                v = v.reshape(b, NUM_LANDMARKS, 5)
+            elif n == "world_landmarks":
+                v = v.reshape(b, NUM_LANDMARKS, 3)
+            elif n == "pose_presence":
+                v = v.reshape(b)
+            out[n] = v
+        return out
+
+
+def coco17_heatmaps(heatmap_logits: torch.Tensor) -> torch.Tensor:
+    """``(B, 39, H, W)`` BlazePose heatmaps -> ``(B, 17, H, W)`` in COCO-17 order."""
+    idx = torch.as_tensor(COCO17_FROM_BLAZEPOSE, device=heatmap_logits.device)
+    return heatmap_logits.index_select(1, idx)
+
+
+def coco17_landmarks(landmarks: torch.Tensor) -> torch.Tensor:
+    """``(B, 39, C)`` BlazePose landmarks -> ``(B, 17, C)`` in COCO-17 order."""
+    idx = torch.as_tensor(COCO17_FROM_BLAZEPOSE, device=landmarks.device)
+    return landmarks.index_select(1, idx)
+
+
+def heatmap_argmax(heatmaps: torch.Tensor, input_size: int = INPUT_SIZE) -> torch.Tensor:
+    """Per-channel argmax ``(B, K, 2)`` as (x, y) in input-crop pixels (cell centres)."""
+    b, k, h, w = heatmaps.shape
+    flat = heatmaps.reshape(b, k, h * w).argmax(-1)
+    ys, xs = flat // w, flat % w
+    return torch.stack(((xs + 0.5) * (input_size / w), (ys + 0.5) * (input_size / h)), -1)
+
+
+# --------------------------------------------------------------------------- crops
+
+@dataclass(frozen=True)
+class Roi:
+    """Rotated square crop in *image pixels* (centre, side, rotation in radians).
+
+    Same geometry as MediaPipe's ``NormalizedRect`` after ``square_long``:
+    a crop point ``(u, v)`` (continuous crop pixels, ``0..size``) maps to
+    ``centre + side * R(rotation) @ ((u, v) / size - 0.5)`` in the image.
+    """
+
+    x_center: float
+    y_center: float
+    side: float
+    rotation: float = 0.0
+
+    def crop_to_image_matrix(self, size: int = INPUT_SIZE) -> np.ndarray:
+        """2x3 affine from crop *pixel indices* to image pixel indices (centre convention)."""
+        c, s = math.cos(self.rotation), math.sin(self.rotation)
+        k = self.side / size
+        lin = np.array([[c * k, -s * k], [s * k, c * k]])
+        # index i has continuous coordinate i + 0.5 in both spaces
+        off = np.array([self.x_center, self.y_center]) - lin @ np.array([size / 2, size / 2]) + lin @ [0.5, 0.5] - 0.5
+        return np.hstack([lin, off[:, None]])
+
+
+def crop_roi(image: np.ndarray, roi: Roi, size: int = INPUT_SIZE, border: str = "replicate") -> np.ndarray:
+    """Sample ``roi`` out of an ``HxWx3`` image into a ``size x size`` crop (bilinear)."""
+    import cv2
+
+    mode = {"replicate": cv2.BORDER_REPLICATE, "zero": cv2.BORDER_CONSTANT}[border]
+    m = roi.crop_to_image_matrix(size)
+    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=mode, borderValue=0)
+
+
+def project_to_image(xy: np.ndarray | torch.Tensor, roi: Roi, size: int = INPUT_SIZE) -> np.ndarray:
+    """Crop-pixel (x, y) (continuous, as output by the network) -> image pixels."""
+    xy = np.asarray(xy.detach().cpu() if isinstance(xy, torch.Tensor) else xy, dtype=np.float64)
+    c, s = math.cos(roi.rotation), math.sin(roi.rotation)
+    rel = xy[..., :2] / size - 0.5
+    x = (c * rel[..., 0] - s * rel[..., 1]) * roi.side + roi.x_center
+    y = (s * rel[..., 0] + c * rel[..., 1]) * roi.side + roi.y_center
+    return np.stack([x, y], -1)
+
+
+def to_input_tensor(crops_rgb: np.ndarray) -> torch.Tensor:
+    """``(B, H, W, 3)`` or ``(H, W, 3)`` uint8 RGB crops -> ``(B, 3, H, W)`` float in [0, 1]."""
+    a = np.asarray(crops_rgb)
+    if a.ndim == 3:
+        a = a[None]
+    if a.dtype == np.uint8:
+        a = a.astype(np.float32) / 255.0
+    return torch.from_numpy(np.ascontiguousarray(a.transpose(0, 3, 1, 2), dtype=np.float32))

@@ -1,0 +1,604 @@
+"""Where the subject is in every view: detector bootstrap, then 3D-guided crops.
+
+* Bootstrap (first frame, or when the subject is lost): the BlazePose detector runs on every view;
+  each pair of views proposes 3D points (mid-hip, mid-shoulder) from a pair of detections, every
+  view votes with its closest detection, and the subject is the proposal most views agree on --
+  or, when there is a previous 3D estimate, the agreeing proposal closest to it (bystanders are
+  never preferred over the person tracked so far). The heatmap model then runs on the chosen
+  detections' crops and robust triangulation of their peaks gives the first 3D pose.
+* Tracking: the crops of the next frames come from the current 3D pose (extrapolated with its
+  velocity) projected into every view: a square around the projected joints' box with
+  `crop_margin` of its size added on every side, turned so the body is upright (hips below
+  shoulders, as BlazePose expects). Each frame's heatmap peaks are triangulated
+  (`CameraGroup.triangulate_ransac`) into the new 3D pose.
+* A view that loses the subject (too few inlier peaks, its projected box outside the image) is
+  re-detected (its crop is taken from a detection consistent with the 3D pose, when one is); when
+  fewer than two views keep the subject, when too few joints triangulate, or when the pose jumps by
+  more than `max_jump` world units per frame (median over joints), the next frame bootstraps again,
+  preferring the previous pose.
+
+ROIs follow DESIGN.md: a 2x3 affine A with [u, v] = A @ [x, y, 1] from image pixels (OpenCV, pixel
+centres at integers) to heatmap pixels. `TrackerState` is small and JSON-serialisable, so a later
+chunk resumes where the previous one stopped (`to_dict` / `from_dict`), or rebuilds it from stored
+heatmaps (`tracker_state_from_heatmaps`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field, replace
+from itertools import combinations
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from harvest_tasks.fusion.peaks import heatmap_peaks
+from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, Roi
+
+if TYPE_CHECKING:
+    from harvest_tasks.heatmaps.models.blazepose_detector import BlazePoseDetector, PoseDetection
+    from harvest_tasks.heatmaps.registry import HeatmapModel
+
+__all__ = [
+    "TrackingParams",
+    "TrackerState",
+    "Tracker",
+    "heatmap_affine",
+    "crop_matrix",
+    "crop_images",
+    "roi_from_points",
+    "triangulate_heatmaps",
+    "tracker_state_from_heatmaps",
+    "load_detector",
+]
+
+STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrackingParams:
+    """Tracking thresholds. Distances are in world units (metres for Pose2Sim/Qualisys rigs)."""
+
+    peak_threshold: float = 0.3  # heatmap peaks below this score are not triangulated
+    ransac_threshold_hm: float = 2.5  # RANSAC inlier threshold in heatmap pixels (converted per frame)
+    min_joints: int = 6  # triangulated joints for a 3D pose
+    min_view_joints: int = 5  # inlier joints for a view to keep the subject
+    max_jump: float = 0.5  # largest plausible median joint move per frame
+    min_visible: float = 0.3  # share of a view's projected box inside the image for the view to see the subject
+    detection_score: float = 0.5  # detector score threshold
+    max_detections: int = 5  # per view, best first
+    consistency: float = 0.4  # bootstrap: reprojection error / torso length for a detection to agree
+    redetect_interval: int = 5  # frames between re-detections in a view that stays lost
+    upright_crops: bool = True  # turn crops so that the body is upright (False: rotation 0)
+
+
+# --------------------------------------------------------------------------- ROI geometry
+
+def heatmap_affine(roi: Roi, heatmap_size: int, heatmap_offset: float) -> np.ndarray:
+    """(2, 3) image pixel -> heatmap pixel affine of a rotated square crop.
+
+    A crop point at normalised crop coordinate n (0..1) is image point centre + side R (n - 0.5)
+    in continuous image coordinates (pixel index + 0.5); heatmap cell u covers n = (u + offset) / H.
+    """
+    c, s = math.cos(roi.rotation), math.sin(roi.rotation)
+    rt = np.array([[c, s], [-s, c]])  # R^T
+    k = heatmap_size / roi.side
+    linear = k * rt
+    offset = linear @ (np.array([0.5, 0.5]) - np.array([roi.x_center, roi.y_center])) + heatmap_size * 0.5 - heatmap_offset
+    return np.hstack([linear, offset[:, None]])
+
+
+def crop_matrix(roi: Roi, input_size: int) -> np.ndarray:
+    """(2, 3) crop pixel -> image pixel affine (for cv2.warpAffine with WARP_INVERSE_MAP)."""
+    return roi.crop_to_image_matrix(input_size)
+
+
+def crop_images(images: Sequence[np.ndarray], rois: Sequence[Roi], input_size: int,
+                swap_red_blue: bool = False) -> np.ndarray:
+    """Bilinear crops (B, S, S, 3) uint8 of `rois` out of `images` (border replicated);
+    `swap_red_blue` turns BGR images into RGB crops (cheaper than converting whole frames)."""
+    out = np.empty((len(rois), input_size, input_size, 3), np.uint8)
+    for i, (image, roi) in enumerate(zip(images, rois)):
+        cv2.warpAffine(image, crop_matrix(roi, input_size), (input_size, input_size), dst=out[i],
+                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        if swap_red_blue:
+            cv2.cvtColor(out[i], cv2.COLOR_BGR2RGB, dst=out[i])
+    return out
+
+
+def roi_from_points(points: np.ndarray, margin: float, up: tuple[np.ndarray, np.ndarray] | None = None,
+                    min_side: float = 32.0) -> Roi | None:
+    """Square crop around image points (N, 2) (pixel indices; NaN ignored) with `margin` of the
+    box's larger side added on every side. `up` = (lower, upper) image points (e.g. mid-hip,
+    mid-shoulder) turns the crop so that lower -> upper points up in the crop. None: no point."""
+    points = np.asarray(points, np.float64)
+    points = points[np.isfinite(points).all(-1)]
+    if len(points) == 0:
+        return None
+    rotation = 0.0
+    if up is not None and np.isfinite(up[0]).all() and np.isfinite(up[1]).all():
+        dx, dy = np.asarray(up[1]) - np.asarray(up[0])
+        if math.hypot(dx, dy) > 1e-6:
+            rotation = math.pi / 2 - math.atan2(-dy, dx)
+            rotation -= 2 * math.pi * math.floor((rotation + math.pi) / (2 * math.pi))
+    c, s = math.cos(rotation), math.sin(rotation)
+    rot = np.array([[c, -s], [s, c]])
+    anchor = points.mean(0)
+    local = (points - anchor) @ rot  # R^T (p - anchor), as rows
+    lo, hi = local.min(0), local.max(0)
+    side = max(float((hi - lo).max()) * (1.0 + 2.0 * margin), min_side)
+    centre = anchor + rot @ ((lo + hi) / 2)
+    return Roi(float(centre[0] + 0.5), float(centre[1] + 0.5), side, float(rotation))
+
+
+def _image_roi(size: tuple[int, int]) -> Roi:
+    """The whole image, letterboxed into a square."""
+    width, height = size
+    return Roi(width / 2.0, height / 2.0, float(max(width, height)), 0.0)
+
+
+def _visible_share(points: np.ndarray, size: tuple[int, int]) -> float:
+    """Share of the box around image points (N, 2) that lies inside a (width, height) image."""
+    points = points[np.isfinite(points).all(-1)]
+    if len(points) == 0:
+        return 0.0
+    (x0, y0), (x1, y1) = points.min(0) - 0.5, points.max(0) + 0.5
+    ix = max(0.0, min(x1, size[0] - 0.5) - max(x0, -0.5))
+    iy = max(0.0, min(y1, size[1] - 0.5) - max(y0, -0.5))
+    return float(ix * iy / ((x1 - x0) * (y1 - y0)))
+
+
+# --------------------------------------------------------------------------- state
+
+def _joint_index(joint_names: Sequence[str], names: Sequence[str]) -> list[int]:
+    return [joint_names.index(n) for n in names if n in joint_names]
+
+
+@dataclass
+class TrackerState:
+    """The subject's latest 3D pose and which views see it; small, JSON-serialisable.
+
+    `frame`: frame of `joints3d` (-1: none yet). `lost`: frames since the last accepted pose.
+    `view_ok[c]`: view c had the subject in its last frame. `detected[c]`: last frame a
+    re-detection ran in view c.
+    """
+
+    num_cameras: int
+    frame: int = -1
+    joints3d: np.ndarray | None = None  # (J, 3), NaN where unknown
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world units per frame
+    view_ok: np.ndarray | None = None  # (C,) bool
+    detected: np.ndarray | None = None  # (C,) int
+    lost: int = 0
+
+    def __post_init__(self) -> None:
+        c = self.num_cameras
+        self.view_ok = np.zeros(c, bool) if self.view_ok is None else np.asarray(self.view_ok, bool).reshape(c)
+        self.detected = (np.full(c, -(10**9), np.int64) if self.detected is None
+                         else np.asarray(self.detected, np.int64).reshape(c))
+        self.velocity = np.asarray(self.velocity, np.float64).reshape(3)
+        if self.joints3d is not None:
+            self.joints3d = np.asarray(self.joints3d, np.float64).reshape(-1, 3)
+
+    @property
+    def has_pose(self) -> bool:
+        return self.joints3d is not None and bool(np.isfinite(self.joints3d).all(-1).any())
+
+    @property
+    def tracking(self) -> bool:
+        """A current pose seen by at least two views: the next frames need no bootstrap."""
+        return self.has_pose and self.lost == 0 and int(self.view_ok.sum()) >= min(2, self.num_cameras)
+
+    def predicted(self, frame: int) -> np.ndarray:
+        """joints3d extrapolated to `frame` with the velocity."""
+        steps = max(frame - self.frame, 0) if self.lost == 0 else 0
+        return self.joints3d + self.velocity * steps
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe (NaN as None), e.g. for zarr attributes."""
+        def clean(a):
+            return None if a is None else [[None if not np.isfinite(v) else float(v) for v in row] for row in a]
+        return {
+            "version": STATE_VERSION,
+            "num_cameras": self.num_cameras,
+            "frame": int(self.frame),
+            "joints3d": clean(self.joints3d),
+            "velocity": [float(v) for v in self.velocity],
+            "view_ok": [bool(v) for v in self.view_ok],
+            "detected": [int(v) for v in self.detected],
+            "lost": int(self.lost),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "TrackerState":
+        if data.get("version", STATE_VERSION) != STATE_VERSION:
+            raise ValueError(f"tracker state version {data.get('version')} is not {STATE_VERSION}")
+        joints = data.get("joints3d")
+        if joints is not None:
+            joints = np.array([[np.nan if v is None else v for v in row] for row in joints], np.float64)
+        return cls(int(data["num_cameras"]), int(data.get("frame", -1)), joints,
+                   np.asarray(data.get("velocity", [0, 0, 0]), np.float64), data.get("view_ok"),
+                   data.get("detected"), int(data.get("lost", 0)))
+
+    @classmethod
+    def coerce(cls, state: "TrackerState | Mapping | None", num_cameras: int) -> "TrackerState":
+        if state is None:
+            return cls(num_cameras)
+        if isinstance(state, Mapping):
+            state = cls.from_dict(state)
+        if state.num_cameras != num_cameras:
+            raise ValueError(f"tracker state is for {state.num_cameras} cameras, the rig has {num_cameras}")
+        return replace(state, joints3d=None if state.joints3d is None else state.joints3d.copy(),
+                       view_ok=state.view_ok.copy(), detected=state.detected.copy())
+
+
+# --------------------------------------------------------------------------- triangulation
+
+@dataclass
+class FrameEstimate:
+    points3d: np.ndarray  # (J, 3), NaN where not triangulated
+    inliers: np.ndarray  # (C, J) bool
+    pixels: np.ndarray  # (C, J, 2) heatmap peaks in image pixels
+    scores: np.ndarray  # (C, J)
+
+    @property
+    def num_joints(self) -> int:
+        return int(np.isfinite(self.points3d).all(-1).sum())
+
+    @property
+    def view_joints(self) -> np.ndarray:
+        return self.inliers.sum(1)
+
+
+def triangulate_heatmaps(rig: CameraGroup, heatmaps: np.ndarray, rois: np.ndarray,
+                         params: TrackingParams = TrackingParams(), views: np.ndarray | None = None) -> FrameEstimate:
+    """One frame's heatmaps (C, J, H, W) with rois (C, 2, 3) -> robustly triangulated joints.
+
+    Peaks below `params.peak_threshold`, and views not in `views` (bool (C,)), are left out; the
+    RANSAC threshold is `ransac_threshold_hm` heatmap pixels in the median view's image pixels.
+    """
+    heatmaps = np.asarray(heatmaps, np.float32)
+    rois = np.asarray(rois, np.float64)
+    pixels, scores = heatmap_peaks(heatmaps, rois)
+    use = np.isfinite(scores) & (scores >= params.peak_threshold)
+    if views is not None:
+        use &= np.asarray(views, bool)[:, None]
+    points2d = np.where(use[..., None], pixels, np.nan)
+    hm_per_px = np.sqrt(np.abs(np.linalg.det(rois[:, :, :2])))
+    threshold = params.ransac_threshold_hm / float(np.median(hm_per_px if views is None else hm_per_px[views]))
+    result = rig.triangulate_ransac(points2d, np.where(use, scores, 0.0), threshold_px=threshold, min_views=2)
+    return FrameEstimate(result.points3d, result.inliers, pixels, scores)
+
+
+# --------------------------------------------------------------------------- detector
+
+@functools.lru_cache(maxsize=4)
+def load_detector(device: str = "cpu") -> "BlazePoseDetector":
+    from harvest_tasks.heatmaps.models.blazepose_detector import BlazePoseDetector
+
+    return BlazePoseDetector.from_pretrained().to(device).eval()
+
+
+def _detection_points(d: "PoseDetection", size: tuple[int, int]) -> np.ndarray:
+    """(2, 2) mid-hip and mid-shoulder in pixel indices."""
+    return d.keypoints[[0, 2]] * np.asarray(size, np.float64) - 0.5
+
+
+# --------------------------------------------------------------------------- the tracker
+
+class Tracker:
+    """3D-guided person localisation over a rig; the state lives in `TrackerState`."""
+
+    def __init__(self, rig: CameraGroup, model: "HeatmapModel", image_sizes: Sequence[tuple[int, int]],
+                 crop_margin: float = 0.25, params: TrackingParams | None = None,
+                 detector: "BlazePoseDetector | None" = None, images_bgr: bool = False):
+        self.rig = rig
+        self.model = model
+        self.sizes = [tuple(int(v) for v in s) for s in image_sizes]
+        if len(self.sizes) != len(rig):
+            raise ValueError(f"{len(self.sizes)} image sizes for {len(rig)} cameras")
+        self.margin = float(crop_margin)
+        self.params = params or TrackingParams()
+        self._detector = detector
+        self.images_bgr = images_bgr  # the images handed to bootstrap / redetect are OpenCV BGR
+        names = list(model.joint_names)
+        self.hips = _joint_index(names, ("left_hip", "right_hip"))
+        self.shoulders = _joint_index(names, ("left_shoulder", "right_shoulder"))
+        self.stats = {"bootstraps": 0, "bootstrap_failures": 0, "redetections": 0, "rejected_jumps": 0,
+                      "lost_frames": 0, "detector_runs": 0}
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.rig)
+
+    @property
+    def detector(self) -> "BlazePoseDetector":
+        if self._detector is None:
+            self._detector = load_detector(str(self.model.device))
+        return self._detector
+
+    # ---- crops from a 3D pose
+
+    def _mid(self, joints: np.ndarray, index: list[int]) -> np.ndarray:
+        if not index:
+            return np.full(joints.shape[:-2] + (joints.shape[-1],), np.nan)
+        with np.errstate(invalid="ignore"):
+            return np.nanmean(joints[..., index, :], axis=-2) if np.isfinite(joints[..., index, :]).any() \
+                else np.full(joints.shape[:-2] + (joints.shape[-1],), np.nan)
+
+    def project_pose(self, joints3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J, 3) -> pixels (C, J, 2), NaN behind a camera; and visible share (C,)."""
+        pixels, depth = self.rig.project_with_depth(np.nan_to_num(joints3d, nan=0.0))
+        pixels = np.where(((depth > 0) & np.isfinite(joints3d).all(-1)[None])[..., None], pixels, np.nan)
+        visible = np.array([_visible_share(pixels[c], self.sizes[c]) for c in range(self.num_cameras)])
+        return pixels, visible
+
+    def rois_from_pose(self, joints3d: np.ndarray) -> tuple[list[Roi | None], np.ndarray]:
+        """Per view the crop around the projected pose (None where nothing projects) and the visible share."""
+        pixels, visible = self.project_pose(joints3d)
+        rois = []
+        for c in range(self.num_cameras):
+            up = None
+            if self.params.upright_crops and self.hips and self.shoulders:
+                up = (self._mid(pixels[c], self.hips), self._mid(pixels[c], self.shoulders))
+            rois.append(roi_from_points(pixels[c], self.margin, up))
+        return rois, visible
+
+    def plan(self, state: TrackerState, frames: Sequence[int]) -> list[list[Roi]]:
+        """Crops for `frames` from the state's pose (extrapolated); the whole image where none."""
+        out = []
+        for f in frames:
+            rois = [None] * self.num_cameras
+            if state.has_pose:
+                rois, _ = self.rois_from_pose(state.predicted(f))
+            out.append([r if r is not None else _image_roi(self.sizes[c]) for c, r in enumerate(rois)])
+        return out
+
+    # ---- model on crops
+
+    def run_model(self, images: Sequence[np.ndarray], rois: Sequence[Roi]) -> tuple[np.ndarray, np.ndarray]:
+        """Heatmaps (B, J, H, W) float32 and rois (B, 2, 3) for one crop per (image, roi)."""
+        m = self.model
+        crops = crop_images(images, rois, m.input_size, swap_red_blue=self.images_bgr)
+        x = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div_(255.0)
+        heatmaps = m.heatmaps(x).float().cpu().numpy()
+        affines = np.stack([heatmap_affine(r, m.heatmap_size, m.heatmap_offset) for r in rois])
+        return heatmaps, affines
+
+    # ---- updates
+
+    def _estimate_ok(self, estimate: FrameEstimate) -> bool:
+        return estimate.num_joints >= min(self.params.min_joints, estimate.points3d.shape[0])
+
+    def update(self, state: TrackerState, frame: int, heatmaps: np.ndarray, rois: np.ndarray) -> tuple[TrackerState, bool]:
+        """Fold one frame's heatmaps (C, J, H, W) / rois (C, 2, 3) into the state.
+
+        Returns (new state, replan): replan is True when the crops planned from the old state for
+        later frames should not be used (subject lost somewhere, or a rejected jump)."""
+        p = self.params
+        estimate = triangulate_heatmaps(self.rig, heatmaps, rois, p)
+        new = TrackerState.coerce(state, self.num_cameras)
+        if not self._estimate_ok(estimate):
+            return self._lose(new, frame), True
+        points = estimate.points3d
+        found = np.isfinite(points).all(-1)
+        if state.has_pose:
+            prior = state.predicted(frame)
+            both = found & np.isfinite(prior).all(-1)
+            if both.any():
+                move = float(np.median(np.linalg.norm(points[both] - prior[both], axis=-1)))
+                steps = max(frame - state.frame, 1)
+                if move > p.max_jump * steps:
+                    self.stats["rejected_jumps"] += 1
+                    return self._lose(new, frame), True
+            shift = np.nanmedian(points[both] - prior[both], axis=0) if both.any() else np.zeros(3)
+            filled = np.where(found[:, None], points, prior + shift)
+            if state.frame >= 0 and state.lost == 0 and frame > state.frame:
+                old_centre = np.nanmean(state.joints3d[both], axis=0) if both.any() else None
+                if old_centre is not None:
+                    velocity = (np.nanmean(points[both], axis=0) - old_centre) / (frame - state.frame)
+                    velocity = 0.5 * velocity + 0.5 * state.velocity
+                    speed = float(np.linalg.norm(velocity))
+                    new.velocity = velocity * min(1.0, p.max_jump / speed) if speed > 0 else velocity
+            else:
+                new.velocity = np.zeros(3)
+        else:
+            filled = points
+            new.velocity = np.zeros(3)
+        _, visible = self.project_pose(filled)
+        was_ok = state.view_ok.copy()
+        new.joints3d = filled
+        new.frame = frame
+        new.lost = 0
+        new.view_ok = (estimate.view_joints >= p.min_view_joints) & (visible >= p.min_visible)
+        newly_lost = was_ok & ~new.view_ok & (visible >= p.min_visible)
+        few_views = int(new.view_ok.sum()) < min(2, self.num_cameras)
+        return new, bool(newly_lost.any() or few_views)
+
+    def _lose(self, state: TrackerState, frame: int) -> TrackerState:
+        """No pose accepted at `frame`: keep the old pose as a prior, bootstrap next."""
+        self.stats["lost_frames"] += 1
+        state.lost += 1
+        state.view_ok = np.zeros(self.num_cameras, bool)
+        return state
+
+    # ---- detection
+
+    def _detect(self, image: np.ndarray) -> list["PoseDetection"]:
+        self.stats["detector_runs"] += 1
+        if self.images_bgr:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        return self.detector.detect(image, min_score=self.params.detection_score,
+                                    max_detections=self.params.max_detections)
+
+    def redetect(self, state: TrackerState, frame: int, images: Sequence[np.ndarray]) -> dict[int, Roi]:
+        """Crops from detections for views that lost the subject but should see it (and were not
+        re-detected in the last `redetect_interval` frames): detections consistent with the pose."""
+        if not state.has_pose:
+            return {}
+        prior = state.predicted(frame)
+        pixels, visible = self.project_pose(prior)
+        overrides: dict[int, Roi] = {}
+        for c in range(self.num_cameras):
+            if state.view_ok[c] or visible[c] < self.params.min_visible:
+                continue
+            if frame - state.detected[c] < self.params.redetect_interval:
+                continue
+            state.detected[c] = frame
+            self.stats["redetections"] += 1
+            expected = np.stack([self._mid(pixels[c], self.hips), self._mid(pixels[c], self.shoulders)])
+            if not np.isfinite(expected).all():
+                continue
+            torso = max(float(np.linalg.norm(expected[1] - expected[0])), 1.0)
+            best, best_error = None, self.params.consistency
+            for d in self._detect(images[c]):
+                error = float(np.linalg.norm(_detection_points(d, self.sizes[c]) - expected, axis=-1).mean()) / torso
+                if error < best_error:
+                    best, best_error = d, error
+            if best is not None:
+                overrides[c] = best.to_roi(*self.sizes[c])
+        return overrides
+
+    def _vote(self, points: list[list[np.ndarray]], projected: np.ndarray, depth: np.ndarray) -> dict[int, tuple[int, float]]:
+        """Per view the detection closest to a projected (mid-hip, mid-shoulder) pair (C, 2, 2), if
+        within `consistency` torso lengths: {view: (detection, error)}."""
+        votes: dict[int, tuple[int, float]] = {}
+        for c in range(self.num_cameras):
+            if not (depth[c] > 0).all() or not np.isfinite(projected[c]).all():
+                continue
+            for k, pts in enumerate(points[c]):
+                torso = max(float(np.linalg.norm(pts[1] - pts[0])), 1.0)
+                error = float(np.linalg.norm(projected[c] - pts, axis=-1).mean()) / torso
+                if error < self.params.consistency and (c not in votes or error < votes[c][1]):
+                    votes[c] = (k, error)
+        return votes
+
+    def _triangulate_votes(self, points, votes) -> np.ndarray:
+        observed = np.full((self.num_cameras, 2, 2), np.nan)
+        for c, (k, _) in votes.items():
+            observed[c] = points[c][k]
+        return self.rig.triangulate(observed)
+
+    def choose_subject(self, detections: list[list["PoseDetection"]], prior: np.ndarray | None) -> dict[int, "PoseDetection"]:
+        """One detection per agreeing view: the cross-view consistent person (closest to `prior`
+        (3,), the previous mid-torso point, when given). Empty when no two views agree.
+
+        Every pair of detections in two views proposes (mid-hip, mid-shoulder) in 3D; each view
+        votes with its closest detection; a proposal's voters are refitted and re-vote until
+        stable, so a proposal mixing two people converges to one of them."""
+        num_cameras = self.num_cameras
+        points = [[_detection_points(d, self.sizes[c]) for d in dets] for c, dets in enumerate(detections)]
+        proposals = [(a, i, b, j) for a, b in combinations(range(num_cameras), 2)
+                     for i in range(len(points[a])) for j in range(len(points[b]))]
+        if not proposals:
+            return {}
+        observed = np.full((num_cameras, len(proposals), 2, 2), np.nan)
+        for n, (a, i, b, j) in enumerate(proposals):
+            observed[a, n], observed[b, n] = points[a][i], points[b][j]
+        hyp = self.rig.triangulate(observed)  # (N, 2, 3)
+        projected, depth = self.rig.project_with_depth(np.nan_to_num(hyp))
+        seeds: set[tuple] = set()
+        for n, (a, i, b, j) in enumerate(proposals):
+            if not np.isfinite(hyp[n]).all():
+                continue
+            votes = self._vote(points, projected[:, n], depth[:, n])
+            if votes.get(a, (None,))[0] == i and votes.get(b, (None,))[0] == j:  # the pair itself agrees
+                seeds.add(tuple(sorted((c, k) for c, (k, _) in votes.items())))
+        people: dict[tuple, tuple[np.ndarray, dict]] = {}
+        for seed in seeds:
+            votes = {c: (k, 0.0) for c, k in seed}
+            for _ in range(4):
+                if len(votes) < 2:
+                    break
+                x = self._triangulate_votes(points, votes)
+                if not np.isfinite(x).all():
+                    votes = {}
+                    break
+                pix, dep = self.rig.project_with_depth(x)
+                new = self._vote(points, pix, dep)
+                same = {c: k for c, (k, _) in new.items()} == {c: k for c, (k, _) in votes.items()}
+                votes = new
+                if same:
+                    break
+            if len(votes) >= 2:
+                key = tuple(sorted((c, k) for c, (k, _) in votes.items()))
+                people[key] = (self._triangulate_votes(points, votes), votes)
+        if not people:
+            return {}
+
+        def strength(item) -> tuple:
+            _, votes = item
+            total = sum(detections[c][k].score for c, (k, _) in votes.items())
+            return (len(votes), total, -sum(e for _, e in votes.values()))
+
+        items = list(people.values())
+        if prior is not None and np.isfinite(prior).all():
+            def key(item):
+                x, votes = item
+                distance = float(np.linalg.norm(x.mean(0) - prior))
+                return (distance + 0.25 * (num_cameras - len(votes)),) + tuple(-v for v in strength(item))
+            _, chosen = min(items, key=key)
+        else:
+            _, chosen = max(items, key=strength)
+        return {c: detections[c][k] for c, (k, _) in chosen.items()}
+
+    def bootstrap(self, state: TrackerState, frame: int, images: Sequence[np.ndarray]) -> tuple[TrackerState, list[Roi] | None]:
+        """Find the subject at `frame` from detections in every view.
+
+        Returns (state, fallback): on success a state with a pose at `frame` and fallback None; on
+        failure the state unchanged (but for `lost`) and crops to use for this frame anyway
+        (around the previous pose, or the best detection, or the whole image)."""
+        self.stats["bootstraps"] += 1
+        detections = [self._detect(image) for image in images]
+        state.detected[:] = frame
+        prior = None
+        if state.has_pose:
+            prior = np.nanmean(np.concatenate([state.joints3d[self.hips], state.joints3d[self.shoulders]]), axis=0) \
+                if self.hips and self.shoulders else np.nanmean(state.joints3d, axis=0)
+        chosen = self.choose_subject(detections, prior)
+        if chosen:
+            views = sorted(chosen)
+            rois = [chosen[c].to_roi(*self.sizes[c]) for c in views]
+            heatmaps, affines = self.run_model([images[c] for c in views], rois)
+            full_hm = np.zeros((self.num_cameras,) + heatmaps.shape[1:], np.float32)
+            full_rois = np.tile(np.array([[1.0, 0, 0], [0, 1.0, 0]]), (self.num_cameras, 1, 1))
+            full_hm[views], full_rois[views] = heatmaps, affines
+            mask = np.zeros(self.num_cameras, bool)
+            mask[views] = True
+            estimate = triangulate_heatmaps(self.rig, full_hm, full_rois, self.params, views=mask)
+            if self._estimate_ok(estimate):
+                new = TrackerState.coerce(state, self.num_cameras)
+                new.joints3d, new.frame, new.lost = estimate.points3d, frame, 0
+                new.velocity = np.zeros(3)
+                new.view_ok = mask & (estimate.view_joints >= self.params.min_view_joints)
+                return new, None
+        self.stats["bootstrap_failures"] += 1
+        if state.has_pose:
+            fallback = self.plan(state, [frame])[0]
+        else:
+            fallback = []
+            for c, dets in enumerate(detections):
+                fallback.append(dets[0].to_roi(*self.sizes[c]) if dets else _image_roi(self.sizes[c]))
+        return state, fallback
+
+
+def tracker_state_from_heatmaps(rig: CameraGroup, heatmaps_last_frame: np.ndarray, rois_last_frame: np.ndarray,
+                                frame: int = -1, params: TrackingParams | None = None,
+                                joint_names: Sequence[str] = COCO17_NAMES) -> TrackerState:
+    """Rebuild a tracker state from stored outputs of one frame: heatmaps (C, J, H, W), rois (C, 2, 3).
+
+    `frame` is that frame's index (the next chunk starts at frame + 1). Without enough triangulated
+    joints the state has no pose and the next chunk bootstraps."""
+    params = params or TrackingParams()
+    estimate = triangulate_heatmaps(rig, heatmaps_last_frame, rois_last_frame, params)
+    state = TrackerState(len(rig), frame=frame)
+    if estimate.num_joints >= min(params.min_joints, len(joint_names)):
+        state.joints3d = estimate.points3d
+        state.view_ok = estimate.view_joints >= params.min_view_joints
+    else:
+        state.lost = 1
+    return state

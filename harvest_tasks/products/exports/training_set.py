@@ -1,0 +1,143 @@
+"""A training-set store of a finished round, for fine-tuning the 2D model on its own harvest
+(PAPER.md step 5): the model's input crop of every frame and view, the selected joints projected
+into its heatmap, and a mask of the joints to train on.
+
+    export_training_set(store_uri, session, "walk-train.zarr")
+    ts = open_training_set("walk-train.zarr"); ts["crops"][f, c]  # (S, S, 3) uint8 RGB
+
+Layout (zarr v3 group, local folder; written beside its target and swapped in whole)::
+
+    crops        (frame, camera, S, S, 3)  uint8    RGB model input crop (S = input_size, 256)
+    targets      (frame, camera, joint, 2) float32  u, v heatmap pixels (H = heatmap_size, 64) of
+                                                    the harvested mean projected into the view
+    mask         (frame, camera, joint)    bool     train on this joint: selected, in front of the
+                                                    camera, inside the heatmap
+    rois         (frame, camera, 2, 3)     float64  image pixel -> heatmap pixel affine (the store's)
+    crop_affine  (frame, camera, 2, 3)     float64  image pixel -> crop pixel affine
+    frames       (frame,)                  int64    session frame indices
+    attrs: harvest_training_set (format version), session_id, round, source_store, joint_names,
+           camera_names, skeleton, input_size, heatmap_size, heatmap_offset, heatmap_model
+
+Crop and heatmap: heatmap cell u covers normalised crop coordinate (u + offset) / H
+(harvest_tasks.heatmaps.registry), so crop pixel p = (S / H) (u + offset) - 0.5 (pixel centres at
+integers in both) and `crop_affine` = (S / H) * rois with that shift. `heatmap_offset` is the
+round's model's (BlazePose 0, cell centres 0.5), 0.5 when the round's heatmaps were brought by the
+user. Targets are NaN where the mean is missing or behind the camera. Needs a session recorded as
+videos or image folders.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from harvest_tasks.products.exports._common import ExportError, atomic_dir, check_session, has_video, local_target
+from harvest_tasks.products.personalize.crops import crop_affine, read_context_crops
+from harvest_tasks.products.personalize.targets import project_to_heatmaps
+from harvest_tasks.session.loading import Session
+from harvest_tasks.store.rounds import read_finished_round
+
+FORMAT_VERSION = 1
+DEFAULT_OFFSET = 0.5
+
+
+def model_heatmap_offset(model_id: str | None) -> float:
+    """The heatmap_offset of a model spec without loading its weights (DEFAULT_OFFSET when the
+    round's heatmaps came from the user's heatmaps.zarr)."""
+    if not model_id:
+        return DEFAULT_OFFSET
+    head = model_id.partition("@")[0]
+    if head == "blazepose-full":
+        return 0.0
+    if head == "hourglass":
+        return 0.5
+    if head.startswith("torch:"):
+        import importlib
+
+        module_name, _, class_name = head[len("torch:"):].partition(":")
+        cls = getattr(importlib.import_module(module_name), class_name)
+        return float(getattr(cls, "heatmap_offset", 0.5))
+    raise ExportError(f"heatmap model {model_id!r}: unknown heatmap offset, pass heatmap_offset explicitly")
+
+
+def _check_target(out: Path) -> None:
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    try:
+        attrs = zarr.open_group(str(out), mode="r").attrs
+    except Exception:  # noqa: BLE001 - anything else is not ours to replace
+        attrs = {}
+    if "harvest_training_set" not in attrs:
+        raise ExportError(f"{out} exists and is not a Harvest training set: choose a new path")
+
+
+def export_training_set(store_uri: str | os.PathLike, session: Session, out: str | os.PathLike,
+                        round_index: int = 0, input_size: int | None = None, heatmap_offset: float | None = None,
+                        block_frames: int = 16, progress=None) -> Path:
+    """Write the training-set store (see the module doc). Refuses an unfinished round and a
+    heatmap-only session before anything is written. progress(done_frames, total_frames)."""
+    out = local_target(out, "training-set")
+    data = read_finished_round(str(store_uri), session.session_id, round_index)
+    check_session(session, data)
+    if not has_video(session):
+        raise ExportError(f"session {session.session_id} has no video: a training set needs images")
+    if data.rois is None or data.group is None or "heatmaps" not in data.group:
+        raise ExportError(f"session {session.session_id} round {round_index} has no heatmaps/rois")
+    _check_target(out)
+    heatmap_size = int(data.group["heatmaps"].shape[-1])
+    size = int(input_size or 4 * heatmap_size)
+    model_id = data.group.attrs.get("heatmap_model")
+    offset = float(model_heatmap_offset(model_id) if heatmap_offset is None else heatmap_offset)
+    rois = np.asarray(data.rois, dtype=np.float64)  # (F, C, 2, 3)
+    affines = crop_affine(rois, size, heatmap_size, offset)
+    targets, valid = project_to_heatmaps(session.rig, data.mean, rois)  # (F, C, J, 2), (F, C, J)
+    inside = valid & (targets >= -0.5).all(-1) & (targets <= heatmap_size - 0.5).all(-1)
+    mask = inside & data.selected[:, None, :]
+    targets = targets.astype(np.float32)
+    num_frames, num_cameras = rois.shape[:2]
+    frames = np.arange(data.frame_start, data.frame_start + num_frames, dtype=np.int64)
+
+    from harvest_tasks.heatmaps.video import open_frames
+
+    with atomic_dir(out) as root:
+        group = zarr.open_group(str(root), mode="w")
+        group.attrs.update({
+            "harvest_training_set": FORMAT_VERSION, "session_id": session.session_id, "round": round_index,
+            "source_store": str(store_uri), "joint_names": list(data.joint_names),
+            "camera_names": list(data.camera_names), "skeleton": data.skeleton.model_dump(mode="json"),
+            "input_size": size, "heatmap_size": heatmap_size, "heatmap_offset": offset,
+            "heatmap_model": model_id,
+        })
+        crops = group.create_array("crops", shape=(num_frames, num_cameras, size, size, 3), dtype=np.uint8,
+                                   chunks=(1, 1, size, size, 3))
+        group.create_array("targets", data=targets, chunks=(block_frames, *targets.shape[1:]))
+        group.create_array("mask", data=mask, chunks=(block_frames, *mask.shape[1:]))
+        group.create_array("rois", data=rois, chunks=(block_frames, *rois.shape[1:]))
+        group.create_array("crop_affine", data=affines, chunks=(block_frames, *affines.shape[1:]))
+        group.create_array("frames", data=frames)
+        sources = [open_frames(session.root / session.manifest.videos[c]) for c in data.camera_names]
+        try:
+            for start in range(0, num_frames, block_frames):
+                stop = min(start + block_frames, num_frames)
+                crops[start:stop] = read_context_crops(sources, frames[start:stop], affines[start:stop], size, 1.0,
+                                                       batch_frames=block_frames)
+                if progress is not None:
+                    progress(stop, num_frames)
+        finally:
+            for source in sources:
+                source.close()
+    return out
+
+
+def open_training_set(path: str | os.PathLike) -> zarr.Group:
+    """A training-set store, read-only; refuses anything else with a one-line error."""
+    try:
+        group = zarr.open_group(str(path), mode="r")
+    except FileNotFoundError:
+        raise ExportError(f"no training set at {path}") from None
+    if group.attrs.get("harvest_training_set") != FORMAT_VERSION:
+        raise ExportError(f"{path} is not a Harvest training set (format {FORMAT_VERSION})")
+    return group

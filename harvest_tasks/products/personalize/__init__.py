@@ -1,0 +1,43 @@
+"""Personalisation (PAPER.md section 5): fine-tune the 2D model on its own harvested annotations,
+then harvest again with it.
+
+    from harvest_tasks.products.personalize import PersonalizeConfig, personalize_round, next_round_config
+
+    result = personalize_round(session, store, config, round_index=0, pconfig=PersonalizeConfig(arm="ps-sel"))
+    harvest_session(session_path, store, next_round_config(config, result.model_spec), round_index=1)
+
+Pieces: `targets` (projected annotations -> Gaussian heatmaps, the four ablation arms), `crops`
+(the model's crops rebuilt from the stored ROIs), `augment` (rotation, scale, flip with joint swap),
+`finetune` (masked MSE, RMSprop), `rounds` (hold-out split, versioned cached checkpoints),
+`evaluate` (held-out leave-one-camera-out 2D error and reprojection error).
+"""
+
+from harvest_tasks.products.personalize.augment import augment_sample, augmentation_affine
+from harvest_tasks.products.personalize.config import ARMS, PersonalizeConfig
+from harvest_tasks.products.personalize.crops import crop_affine, crop_to_heatmap, heatmap_to_crop, read_context_crops
+from harvest_tasks.products.personalize.evaluate import heldout_figures, loco_errors, reprojection_errors
+from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune, masked_heatmap_loss, training_step
+from harvest_tasks.products.personalize.rounds import (
+    PERSONALIZE_VERSION,
+    PersonalizeResult,
+    check_personalizable,
+    models_dir,
+    next_round_config,
+    personalize_round,
+    spec_with_checkpoint,
+    split_frames,
+)
+from harvest_tasks.products.personalize.targets import (
+    ViewAnnotations,
+    gaussian_heatmaps,
+    project_to_heatmaps,
+    view_annotations,
+)
+
+__all__ = [
+    "ARMS", "PERSONALIZE_VERSION", "PersonalizeConfig", "PersonalizeResult", "TrainingSet", "ViewAnnotations",
+    "augment_sample", "augmentation_affine", "check_personalizable", "crop_affine", "crop_to_heatmap",
+    "fine_tune", "gaussian_heatmaps", "heatmap_to_crop", "heldout_figures", "loco_errors", "masked_heatmap_loss",
+    "models_dir", "next_round_config", "personalize_round", "project_to_heatmaps", "read_context_crops",
+    "reprojection_errors", "spec_with_checkpoint", "split_frames", "training_step", "view_annotations",
+]

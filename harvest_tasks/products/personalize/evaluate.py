@@ -1,0 +1,208 @@
+"""Held-out evaluation of a harvested round without ground truth (the rounds are compared on frames
+never used for fine-tuning).
+
+* Leave-one-camera-out (LOCO) 2D error: for each frame and camera c, harvest the frame (unaries +
+  exact PS, the round's cube and limb lengths) from the other cameras only, project that pose into
+  c and measure the distance to c's own heatmap peaks, in image pixels. The held-out view is
+  judged against a 3D pose it did not vote for.
+* Reprojection error: the round's harvested pose (all cameras) projected into every view against
+  that view's heatmap peaks, in image pixels, over all joints and over the selected ones.
+
+Both measure agreement with the round's own harvest, so they favour arms that train on more
+joints whatever those joints' accuracy. `reference_figures` measures against something the round
+did not produce: a reference harvest of the same recording from more cameras (the cameras a
+`cameras` list in session.toml left out), in 3D, and in the left-out cameras' images, which the
+round neither fine-tuned on nor harvested from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from harvest_tasks.products.evaluation import no_groundtruth
+from harvest_tasks.products.report.figures import RoundData
+from harvest_tasks.session.loading import Session
+from harvest_tasks.store.rounds import finished_round_group
+from storage_schemas.configs import PipelineConfig
+
+__all__ = ["loco_errors", "reprojection_errors", "heldout_figures", "summarise", "target_agreement", "round_crop_heatmaps",
+           "reference_joint_errors", "unseen_camera_errors", "reference_figures"]
+
+
+def _stats(errors: np.ndarray, prefix: str) -> dict[str, float]:
+    e = np.asarray(errors, np.float64)
+    e = e[np.isfinite(e)]
+    if len(e) == 0:
+        return {f"{prefix}_count": 0}
+    return {f"{prefix}_median_px": round(float(np.median(e)), 3), f"{prefix}_mean_px": round(float(e.mean()), 3),
+            f"{prefix}_p90_px": round(float(np.percentile(e, 90)), 3),
+            f"{prefix}_within_10px": round(float((e <= 10).mean()), 4),
+            f"{prefix}_within_20px": round(float((e <= 20).mean()), 4), f"{prefix}_count": int(len(e))}
+
+
+def summarise(errors: np.ndarray, prefix: str) -> dict[str, float]:
+    """Median, mean, 90th percentile and the share within 10 / 20 px of finite errors."""
+    return _stats(errors, prefix)
+
+
+def reprojection_errors(session: Session, group, frames: np.ndarray) -> np.ndarray:
+    """(F, C, J) pixel distance between the round's pose projected into each view and its peaks."""
+    sel = (np.asarray(frames),)
+    mean = np.asarray(group["mean"].get_orthogonal_selection(sel), np.float64)
+    peaks = np.asarray(group["peaks"].get_orthogonal_selection(sel), np.float64)
+    projected = np.moveaxis(session.rig.project(np.nan_to_num(mean)), 0, 1)  # (F, C, J, 2)
+    error = np.linalg.norm(projected - peaks[..., :2], axis=-1)
+    return np.where(np.isfinite(mean).all(-1)[:, None], error, np.nan)
+
+
+def loco_errors(session: Session, group, frames: np.ndarray, config: PipelineConfig,
+                progress: Callable[[str, int, int], None] | None = None,
+                device: torch.device | str | None = None) -> np.ndarray:
+    """(F, C, J) leave-one-camera-out 2D error in image pixels (module doc), one camera at a time
+    through harvest_tasks.products.evaluation's LOCO."""
+    data = RoundData.from_group(group)
+    if len(session.camera_names) < 3:
+        raise ValueError(f"leave-one-camera-out needs at least 3 cameras, session {session.session_id} has "
+                         f"{len(session.camera_names)}")
+    device = torch.device(device) if device is not None else None
+    per_camera = []
+    for camera in session.camera_names:
+        report = (lambda d, t, camera=camera: progress(f"leave-one-camera-out ({camera})", d, t)) if progress else None
+        per_camera.append(no_groundtruth.loco_errors(data, session.rig, camera, frames, config, device=device,
+                                                     progress=report))
+    return np.stack(per_camera, axis=1)
+
+
+def heldout_figures(session: Session, store_uri: str, round_index: int, frames: np.ndarray,
+                    config: PipelineConfig | None = None, loco: bool = True,
+                    progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Figures of a finished round on store-local `frames` (module doc): LOCO 2D error (all joints,
+    and per camera; skipped, saying why, with fewer than 3 cameras), reprojection error (all joints
+    and selected ones)."""
+    config = config or PipelineConfig()
+    group = finished_round_group(store_uri, session.session_id, round_index)
+    frames = np.asarray(frames, dtype=np.int64)
+    figures: dict = {"round": round_index, "frames": int(len(frames)),
+                     "model": group.attrs.get("heatmap_model")}
+    reprojection = reprojection_errors(session, group, frames)
+    selected = np.asarray(group["selected"].get_orthogonal_selection((frames,)), bool)
+    figures.update(_stats(reprojection, "reprojection"))
+    figures.update(_stats(np.where(selected[:, None], reprojection, np.nan), "reprojection_selected"))
+    figures["selected_fraction"] = round(float(selected.mean()), 4)
+    if loco and len(session.camera_names) < 3:
+        figures["loco_skipped"] = f"{len(session.camera_names)} cameras; leave-one-camera-out needs at least 3"
+    elif loco:
+        errors = loco_errors(session, group, frames, config, progress)
+        figures.update(_stats(errors, "loco"))
+        figures["loco_median_px_per_camera"] = {
+            name: round(float(np.nanmedian(errors[:, c])), 3) for c, name in enumerate(session.camera_names)}
+    return figures
+
+
+def round_crop_heatmaps(model, session: Session, group, frames: np.ndarray, cameras: list[str] | None = None,
+                        batch_size: int = 16) -> np.ndarray:
+    """(F, C, J, H, W) heatmap scores of `model` on the crops of a round's stored ROIs (store-local
+    `frames`; `cameras` of the session that harvested the round, all by default), joints in the
+    session skeleton's order."""
+    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.products.personalize.crops import crop_affine, read_context_crops
+
+    frames = np.asarray(frames, np.int64)
+    cameras = list(session.camera_names if cameras is None else cameras)
+    columns = [session.camera_names.index(c) for c in cameras]
+    rois = np.asarray(group["rois"].get_orthogonal_selection((frames, columns)), np.float64)
+    affines = crop_affine(rois, model.input_size, model.heatmap_size, model.heatmap_offset)
+    start = int(group.attrs.get("frame_start", session.frames.start))
+    sources = [open_frames(session.root / session.manifest.videos[c]) for c in cameras]
+    try:
+        crops = read_context_crops(sources, start + frames, affines, model.input_size, 1.0)
+    finally:
+        for s in sources:
+            s.close()
+    joints = [list(model.joint_names).index(j) for j in session.skeleton.joint_names]
+    flat = crops.reshape(-1, *crops.shape[2:])
+    out = []
+    for i in range(0, len(flat), batch_size):
+        x = torch.from_numpy(flat[i:i + batch_size]).permute(0, 3, 1, 2).float().div_(255.0)
+        out.append(model.heatmaps(x).float().cpu().numpy()[:, joints])
+    heatmaps = np.concatenate(out) if out else np.zeros((0, len(joints), model.heatmap_size, model.heatmap_size), np.float32)
+    return heatmaps.reshape(len(frames), len(cameras), *heatmaps.shape[1:])
+
+
+def target_agreement(model, session: Session, group, frames: np.ndarray, arm: str = "ps-sel", sigma: float = 1.0,
+                     batch_size: int = 16) -> dict:
+    """How well a heatmap model reproduces a round's targets on its crops: masked heatmap MSE and the
+    distance (heatmap pixels) from each masked joint's heatmap peak to its target. Every model is
+    run on the same crops (the round's ROIs) against the same targets, so two models compare directly."""
+    from harvest_tasks.fusion.peaks import heatmap_peaks
+    from harvest_tasks.products.personalize.finetune import masked_heatmap_loss
+    from harvest_tasks.products.personalize.targets import gaussian_heatmaps, view_annotations
+
+    frames = np.asarray(frames, np.int64)
+    ann = view_annotations(group, session.rig, frames, arm, model.heatmap_size)
+    scores = round_crop_heatmaps(model, session, group, frames, batch_size=batch_size)
+    scores = scores.reshape(-1, *scores.shape[2:])
+    uv = ann.uv.reshape(-1, *ann.uv.shape[2:])
+    mask = ann.mask.reshape(-1, ann.mask.shape[-1])
+    loss = masked_heatmap_loss(torch.from_numpy(scores), torch.from_numpy(gaussian_heatmaps(uv, model.heatmap_size, sigma)),
+                               torch.from_numpy(mask), logits=False)
+    identity = np.broadcast_to(np.array([[1.0, 0, 0], [0, 1.0, 0]]), (len(scores), 2, 3))
+    peaks, _ = heatmap_peaks(scores, identity)
+    d = np.linalg.norm(peaks - uv, axis=-1)[mask]
+    return {"target_mse": round(float(loss), 7), "peak_to_target_median_hm_px": round(float(np.median(d)), 3),
+            "peak_to_target_mean_hm_px": round(float(d.mean()), 3), "joints": int(len(d))}
+
+
+def reference_joint_errors(group, reference_group, frames: np.ndarray) -> np.ndarray:
+    """(F, J) distance (world units) between a round's PS means and a reference round's, on
+    store-local `frames` of both (the two stores must cover the same frame range)."""
+    from harvest_tasks.products.evaluation.metrics import joint_errors
+
+    for attr in ("frame_start", "frame_stop"):
+        if group.attrs.get(attr) != reference_group.attrs.get(attr):
+            raise ValueError(f"the reference round covers frames {reference_group.attrs.get('frame_start')}:"
+                             f"{reference_group.attrs.get('frame_stop')}, the round {group.attrs.get('frame_start')}:"
+                             f"{group.attrs.get('frame_stop')}: harvest both over the same frames")
+    sel = (np.asarray(frames, np.int64),)
+    return joint_errors(group["mean"].get_orthogonal_selection(sel), reference_group["mean"].get_orthogonal_selection(sel))
+
+
+def unseen_camera_errors(model, reference_session: Session, reference_group, cameras: list[str],
+                         frames: np.ndarray) -> np.ndarray:
+    """(F, C, J) image-pixel distance, in each of `cameras`, between `model`'s heatmap peaks on the
+    reference round's crops and the reference pose projected into that camera."""
+    from harvest_tasks.fusion.peaks import heatmap_peaks
+
+    frames = np.asarray(frames, np.int64)
+    columns = [reference_session.camera_names.index(c) for c in cameras]
+    scores = round_crop_heatmaps(model, reference_session, reference_group, frames, cameras)
+    rois = np.asarray(reference_group["rois"].get_orthogonal_selection((frames, columns)), np.float64)
+    peaks, _ = heatmap_peaks(scores, rois)
+    mean = np.asarray(reference_group["mean"].get_orthogonal_selection((frames,)), np.float64)
+    projected = np.moveaxis(reference_session.rig.subset(cameras).project(np.nan_to_num(mean)), 0, 1)
+    error = np.linalg.norm(peaks - projected, axis=-1)
+    return np.where(np.isfinite(mean).all(-1)[:, None], error, np.nan)
+
+
+def reference_figures(session: Session, group, reference_session: Session, reference_group, frames: np.ndarray,
+                      model=None) -> dict:
+    """A round against a reference harvest on store-local `frames` (module doc): 3D joint error
+    (world units) over all joints and over the joints the reference selected, with its share under
+    0.05 and 0.1 world units (5 and 10 cm on metric rigs); and, given the round's `model`, the 2D
+    error in the reference's cameras that the round's session left out (image px)."""
+    errors = reference_joint_errors(group, reference_group, frames)
+    selected = np.asarray(reference_group["selected"].get_orthogonal_selection((np.asarray(frames, np.int64),)), bool)
+    figures: dict = {}
+    for name, e in (("reference_3d", errors), ("reference_3d_selected", np.where(selected, errors, np.nan))):
+        e = e[np.isfinite(e)]
+        figures.update({f"{name}_mean": round(float(e.mean()), 5), f"{name}_median": round(float(np.median(e)), 5),
+                        f"{name}_within_0.05": round(float((e <= 0.05).mean()), 4),
+                        f"{name}_within_0.1": round(float((e <= 0.1).mean()), 4), f"{name}_count": int(len(e))})
+    unseen = [c for c in reference_session.camera_names if c not in session.camera_names]
+    if model is not None and unseen:
+        figures.update(_stats(unseen_camera_errors(model, reference_session, reference_group, unseen, frames), "unseen_camera"))
+        figures["unseen_cameras"] = unseen
+    return figures

@@ -1,0 +1,88 @@
+"""Reports of a harvesting round: summary figures, pictures and a self-contained HTML page.
+
+    report = build_report(store_uri, session, stage_results=results)
+    report.figures.mpjpe_selected, report.pictures["uncertainty.png"], report.html
+
+Files go beside the store, in `<store>/<session_id>.report/round-<k>/` unless `out` says otherwise
+(a local directory or any fsspec URI). Nothing here needs Prefect; flows/artifacts.py publishes a
+report as Prefect artifacts.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from harvest_tasks.products.report._io import join, write_bytes
+from harvest_tasks.products.report.figures import (
+    JointFigures,
+    RoundData,
+    RoundFigures,
+    align_groundtruth,
+    load_groundtruth,
+    round_figures,
+)
+from harvest_tasks.products.report.html import report_html, viewer_data, write_report_html
+from harvest_tasks.products.report.pictures import (
+    joint_colors,
+    render_pictures,
+    reprojection_overlay,
+    skeleton3d_png,
+    uncertainty_png,
+    video_backgrounds,
+    write_pictures,
+)
+from harvest_tasks.store.rounds import read_finished_round
+
+__all__ = [
+    "JointFigures", "Report", "RoundData", "RoundFigures", "align_groundtruth", "build_report", "default_report_dir",
+    "joint_colors", "load_groundtruth", "render_pictures", "report_html", "reprojection_overlay",
+    "round_figures", "skeleton3d_png", "uncertainty_png", "video_backgrounds", "viewer_data", "write_bytes",
+    "write_pictures", "write_report_html",
+]
+
+REPORT_NAME = "report.html"
+FIGURES_NAME = "figures.json"
+
+
+@dataclass
+class Report:
+    figures: RoundFigures
+    out_dir: str
+    html: str  # path or URI of the HTML report
+    figures_json: str  # path or URI of the figures as JSON
+    pictures: dict[str, str] = field(default_factory=dict)  # file name -> path or URI
+
+
+def default_report_dir(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> str:
+    """`<store>/<session_id>.report/round-<k>`: beside the session's zarr store, not inside it."""
+    return join(store_uri, f"{session_id}.report/round-{round_index}")
+
+
+def build_report(
+    store_uri: str | os.PathLike,
+    session,
+    round_index: int = 0,
+    out: str | os.PathLike | None = None,
+    stage_results: Iterable[Any] | Mapping[str, float] | None = None,
+    frame: int | None = None,
+) -> Report:
+    """Figures, pictures and the HTML report of a session's round (`session`: a loaded
+    harvest_tasks.session.loading.Session, for the rig, ground truth, fps and videos). `frame`: the store
+    frame of the overlays and the 3D plot (default: the middle one)."""
+    data = read_finished_round(store_uri, session.session_id, round_index)
+    gt_path = session.root / session.manifest.groundtruth if session.manifest.groundtruth else None
+    groundtruth = None
+    if gt_path is not None and gt_path.exists():
+        groundtruth = align_groundtruth(load_groundtruth(gt_path, data.joint_names), data.frame_start, data.num_frames)
+    figures = round_figures(data, session.rig, groundtruth, stage_results)
+    frame = data.num_frames // 2 if frame is None else frame
+    pngs = render_pictures(data, session.rig, frame, groundtruth, video_backgrounds(session, frame))
+    out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)
+    pictures = write_pictures(pngs, out_dir)
+    figures_json = write_bytes(figures.model_dump_json(indent=1).encode(), join(out_dir, FIGURES_NAME))
+    text = report_html(data, figures, pngs, session.rig, fps=session.manifest.fps, frame=frame)
+    html_path = write_report_html(text, join(out_dir, REPORT_NAME))
+    return Report(figures=figures, out_dir=out_dir, html=html_path, figures_json=figures_json, pictures=pictures)

@@ -1,0 +1,246 @@
+"""A self-contained HTML report of a round: summary tables, the pictures as base64 PNG and an
+interactive 3D viewer (plain JavaScript on a <canvas>, data embedded as JSON). Nothing is fetched
+from the network: no external scripts, styles, fonts or images."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+from harvest_tasks.products.report._io import write_bytes
+from harvest_tasks.products.report.figures import RoundData, RoundFigures
+from harvest_tasks.products.report.pictures import joint_side
+
+DATA_ELEMENT_ID = "harvest-data"
+
+_STYLE = """
+body{font:14px/1.4 system-ui,sans-serif;margin:24px;color:#222;max-width:1200px}
+h1{font-size:22px}h2{font-size:18px;margin-top:28px;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;margin:8px 0}td,th{padding:2px 10px;border-bottom:1px solid #eee;text-align:right}
+th:first-child,td:first-child{text-align:left}
+#viewer{background:#1b1d23;border-radius:4px;cursor:grab;touch-action:none;display:block}
+.controls{margin:6px 0}.controls input[type=range]{width:420px;vertical-align:middle}
+.pics img{max-width:100%;margin:4px 0;border:1px solid #ddd}.grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}
+.note{color:#666}
+"""
+
+# The viewer: orbit (drag), zoom (wheel), frame slider with play/pause. World Z is up.
+_VIEWER_JS = r"""
+(function () {
+  const D = JSON.parse(document.getElementById("harvest-data").textContent);
+  const canvas = document.getElementById("viewer"), g = canvas.getContext("2d");
+  const slider = document.getElementById("frame"), label = document.getElementById("frame-label");
+  const play = document.getElementById("play"), showCams = document.getElementById("cameras");
+  const COLOURS = {l: "#ff8c00", r: "#288cff", c: "#3cdc5a"};
+  const F = D.joints.length, J = D.joint_names.length;
+  let yaw = -0.7, pitch = 0.35, zoom = 1.0, frame = 0, timer = null;
+
+  // Frame the view on every harvested joint of the session (and the cameras when shown).
+  function bounds(withCameras) {
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+    const add = p => { if (p) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[k]); hi[k] = Math.max(hi[k], p[k]); } };
+    D.joints.forEach(f => f.forEach(add));
+    if (withCameras) D.cameras.forEach(c => add(c.center));
+    if (!isFinite(lo[0])) return {centre: [0, 0, 0], radius: 1, floor: 0};
+    const centre = lo.map((v, k) => (v + hi[k]) / 2);
+    const radius = Math.max(0.5, Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) / 2);
+    return {centre: centre, radius: radius, floor: lo[2]};
+  }
+  let box = bounds(false);
+  const floor = bounds(false).floor;
+
+  function project(p) {
+    const x = p[0] - box.centre[0], y = p[1] - box.centre[1], z = p[2] - box.centre[2];
+    const cy = Math.cos(yaw), sy = Math.sin(yaw), cp = Math.cos(pitch), sp = Math.sin(pitch);
+    const xr = cy * x - sy * y, yr = sy * x + cy * y;          // turn about Z
+    const up = yr * sp + z * cp, depth = yr * cp - z * sp;    // tilt: the eye looks down by `pitch`
+    const eye = 3 * box.radius / zoom;
+    const d = depth + eye;
+    if (d <= 1e-6) return null;
+    const s = 1.35 * Math.min(canvas.width, canvas.height) / d;     // the body's radius fills ~45 % at zoom 1
+    return [canvas.width / 2 + xr * s, canvas.height / 2 - up * s, d];
+  }
+
+  function line(a, b, colour, width) {
+    const p = project(a), q = project(b);
+    if (!p || !q) return;
+    g.strokeStyle = colour; g.lineWidth = width;
+    g.beginPath(); g.moveTo(p[0], p[1]); g.lineTo(q[0], q[1]); g.stroke();
+  }
+
+  function drawFloor() {
+    const r = box.radius * 1.2, c = box.centre, n = 8;
+    for (let i = 0; i <= n; i++) {
+      const t = -r + 2 * r * i / n;
+      line([c[0] + t, c[1] - r, floor], [c[0] + t, c[1] + r, floor], "#3a3e48", 1);
+      line([c[0] - r, c[1] + t, floor], [c[0] + r, c[1] + t, floor], "#3a3e48", 1);
+    }
+    const o = [c[0] - r, c[1] - r, floor], a = 0.3 * r;   // axes at the floor's corner
+    line(o, [o[0] + a, o[1], o[2]], "#e05050", 2);
+    line(o, [o[0], o[1] + a, o[2]], "#50c050", 2);
+    line(o, [o[0], o[1], o[2] + a], "#5080ff", 2);
+  }
+
+  function draw() {
+    g.fillStyle = "#1b1d23"; g.fillRect(0, 0, canvas.width, canvas.height);
+    drawFloor();
+    if (showCams.checked) {
+      g.fillStyle = "#aab"; g.font = "11px sans-serif";
+      D.cameras.forEach(c => {
+        const p = project(c.center);
+        if (p) { g.fillRect(p[0] - 4, p[1] - 4, 8, 8); g.fillText(c.name, p[0] + 6, p[1] - 6); }
+      });
+    }
+    const pose = D.joints[frame], sel = D.selected[frame];
+    D.edges.forEach(e => {
+      if (pose[e[0]] && pose[e[1]]) line(pose[e[0]], pose[e[1]], COLOURS[D.side[e[1]]], 3);
+    });
+    for (let j = 0; j < J; j++) {
+      if (!pose[j]) continue;
+      const p = project(pose[j]);
+      if (!p) continue;
+      g.beginPath(); g.arc(p[0], p[1], sel[j] ? 5 : 4, 0, 2 * Math.PI);
+      if (sel[j]) { g.fillStyle = COLOURS[D.side[j]]; g.fill(); g.strokeStyle = "#fff"; g.lineWidth = 1.5; g.stroke(); }
+      else { g.strokeStyle = COLOURS[D.side[j]]; g.lineWidth = 1.5; g.stroke(); }
+    }
+    const chosen = sel.reduce((a, b) => a + b, 0);
+    label.textContent = "frame " + D.frames[frame] + "  (" + (frame + 1) + "/" + F + ", " + chosen + "/" + J + " joints selected)";
+  }
+
+  function setFrame(f) { frame = ((f % F) + F) % F; slider.value = frame; draw(); }
+  slider.max = F - 1;
+  slider.addEventListener("input", () => setFrame(+slider.value));
+  play.addEventListener("click", () => {
+    if (timer) { clearInterval(timer); timer = null; play.textContent = "Play"; }
+    else { timer = setInterval(() => setFrame(frame + 1), 1000 / D.fps); play.textContent = "Pause"; }
+  });
+  showCams.addEventListener("change", () => { box = bounds(showCams.checked); draw(); });
+  let drag = null;
+  canvas.addEventListener("pointerdown", e => { drag = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
+  canvas.addEventListener("pointerup", () => { drag = null; });
+  canvas.addEventListener("pointermove", e => {
+    if (!drag) return;
+    yaw += (e.clientX - drag[0]) * 0.01;
+    pitch = Math.max(-1.5, Math.min(1.5, pitch + (e.clientY - drag[1]) * 0.01));
+    drag = [e.clientX, e.clientY]; draw();
+  });
+  canvas.addEventListener("wheel", e => {
+    e.preventDefault();
+    zoom = Math.max(0.2, Math.min(20, zoom * Math.exp(-e.deltaY * 0.001)));
+    draw();
+  }, {passive: false});
+  setFrame(D.start_frame || 0);
+})();
+"""
+
+
+def _number(value: float | None, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{value:.{digits}g}" if abs(value) < 1e4 else f"{value:.0f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def viewer_data(data: RoundData, rig=None, fps: float | None = None, max_frames: int = 3000,
+                start_frame: int | None = None) -> dict:
+    """The JSON the viewer embeds: joints (frames x J x [x, y, z] or null), selected (frames x J
+    0/1), session frame numbers, skeleton edges, joint sides, cameras. Long rounds are subsampled
+    to at most `max_frames` frames (evenly strided)."""
+    stride = max(1, math.ceil(data.num_frames / max_frames))
+    frames = np.arange(0, data.num_frames, stride)
+    joints = []
+    for f in frames:
+        pose = data.mean[f]
+        joints.append([[round(float(v), 4) for v in p] if np.isfinite(p).all() else None for p in pose])
+    cameras = [] if rig is None else [{"name": c.name, "center": [round(float(v), 4) for v in c.center]} for c in rig]
+    start = 0 if start_frame is None else int(np.argmin(np.abs(frames - start_frame)))
+    return {
+        "session_id": data.session_id,
+        "round": data.round_index,
+        "fps": float(fps or 30.0) / stride,
+        "frames": [int(data.frame_start + f) for f in frames],
+        "start_frame": start,
+        "joint_names": list(data.joint_names),
+        "side": [joint_side(n)[0] for n in data.joint_names],
+        "edges": [list(e) for e in data.edges],
+        "joints": joints,
+        "selected": data.selected[frames].astype(int).tolist(),
+        "cameras": cameras,
+    }
+
+
+def _embed_json(value: dict) -> str:
+    # "<" escaped so no string in the data can close the <script> element.
+    return json.dumps(value, separators=(",", ":"), allow_nan=False).replace("<", "\\u003c")
+
+
+def report_html(data: RoundData, figures: RoundFigures, pictures: Mapping[str, bytes] | None = None,
+                rig=None, fps: float | None = None, max_frames: int = 3000, frame: int | None = None) -> str:
+    """The report as one HTML string (no network references)."""
+    f = figures
+    title = f"Harvest report: {f.session_id} round {f.round_index}"
+    gt = f.mpjpe_all is not None
+    summary = [
+        ["frames", f"{f.num_frames} ({f.frame_start}–{f.frame_start + f.num_frames - 1})"],
+        ["cameras × joints", f"{f.num_cameras} × {f.num_joints}"],
+        ["selected joints", f"{100 * f.selected_fraction:.1f} %"],
+        ["median reprojection error (all / selected)", f"{_number(f.reprojection_px)} / {_number(f.reprojection_px_selected)} px"],
+        ["median limb-length variation", f"{_number(f.limb_stability_pct_median)} %"],
+    ]
+    if gt:
+        summary.append(["MPJPE all / selected (world units)", f"{_number(f.mpjpe_all)} / {_number(f.mpjpe_selected)}"])
+    if f.total_seconds is not None:
+        summary.append(["total stage time", f"{_number(f.total_seconds)} s"])
+    joint_header = ["joint", "selected %", "reprojection px", "mean log det cov"] + (["MPJPE all", "MPJPE selected"] if gt else [])
+    joint_rows = [[j.joint, f"{100 * j.selected_fraction:.1f}", _number(j.reprojection_px), _number(j.log_det_cov, 4)]
+                  + ([_number(j.mpjpe_all), _number(j.mpjpe_selected)] if gt else []) for j in f.joints]
+    limb_rows = [[limb, _number(length), _number(f.limb_stability_pct.get(limb))] for limb, length in f.limb_lengths.items()]
+    parts = [
+        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{html.escape(title)}</title><style>{_STYLE}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+        "<h2>Summary</h2>", _table(["figure", "value"], summary),
+        "<h2>3D viewer</h2>",
+        '<p class="note">Drag to orbit, wheel to zoom. Filled: selected (harvested) joints; hollow: not selected.</p>',
+        '<canvas id="viewer" width="900" height="560"></canvas>',
+        '<div class="controls"><button id="play" type="button">Play</button> '
+        '<input id="frame" type="range" min="0" max="0" value="0" step="1"> <span id="frame-label"></span> '
+        '<label><input id="cameras" type="checkbox"> cameras</label></div>',
+        "<h2>Joints</h2>", _table(joint_header, joint_rows),
+        "<h2>Limbs</h2>", _table(["limb", "length (world units)", "std / median (%)"], limb_rows),
+    ]
+    if f.stage_seconds:
+        parts += ["<h2>Stages</h2>", _table(["stage", "seconds"], [[k, _number(v)] for k, v in f.stage_seconds.items()])]
+    if pictures:
+        parts.append('<h2>Pictures</h2><div class="pics">')
+        overlays = {k: v for k, v in pictures.items() if k.startswith("overlay-")}
+        others = {k: v for k, v in pictures.items() if k not in overlays}
+        for group, cls in ((overlays, "grid"), (others, "")):
+            if group:
+                parts.append(f'<div class="{cls}">')
+                for name, png in group.items():
+                    b64 = base64.b64encode(png).decode("ascii")
+                    parts.append(f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{b64}">'
+                                 f"<figcaption>{html.escape(name)}</figcaption></figure>")
+                parts.append("</div>")
+        parts.append("</div>")
+    data_json = _embed_json(viewer_data(data, rig, fps, max_frames, frame))
+    parts += [f'<script type="application/json" id="{DATA_ELEMENT_ID}">{data_json}</script>',
+              f"<script>{_VIEWER_JS}</script>", "</body></html>"]
+    return "\n".join(parts)
+
+
+def write_report_html(text: str, target: str | os.PathLike) -> str:
+    """Write the report: atomically (temp file, then rename) for local paths, via fsspec otherwise."""
+    return write_bytes(text.encode("utf-8"), target)

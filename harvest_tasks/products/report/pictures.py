@@ -1,0 +1,232 @@
+"""Report pictures of a round: reprojection overlays per view, a 3D skeleton plot of a frame and a
+per-joint selection/uncertainty plot over time. Each is rendered to PNG bytes (`*_png`) and written
+beside the store by `write_pictures` (local directory or fsspec URI)."""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Mapping
+
+import cv2
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # Figure + Agg canvas: no pyplot, no GUI backend
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from harvest_tasks.products.report._io import join, safe_name, write_bytes
+from harvest_tasks.products.report.figures import RoundData
+
+# RGB, by the side of the joint (bones take their child's colour).
+LEFT_RGB, RIGHT_RGB, CENTRE_RGB = (255, 140, 0), (40, 140, 255), (60, 220, 90)
+PEAK_RGB = (255, 0, 255)
+CANVAS_GREY = 64
+
+
+def joint_side(name: str) -> str:
+    return "left" if name.startswith("left") else "right" if name.startswith("right") else "centre"
+
+
+def joint_colors(joint_names) -> np.ndarray:
+    """(J, 3) uint8 RGB colour of each joint (left orange, right blue, centre green)."""
+    table = {"left": LEFT_RGB, "right": RIGHT_RGB, "centre": CENTRE_RGB}
+    return np.array([table[joint_side(n)] for n in joint_names], dtype=np.uint8)
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("could not encode PNG")
+    return buffer.tobytes()
+
+
+def heatmap_background(heatmaps: np.ndarray, roi: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) RGB: the max over joints of one view's heatmaps (J, h, w), warped back from the
+    heatmap crop into the image with the ROI (image -> heatmap affine), over a grey canvas."""
+    width, height = size
+    heat = np.clip(np.max(heatmaps, axis=0), 0, 1).astype(np.float32)
+    # WARP_INVERSE_MAP: the matrix maps destination (image) pixels to source (heatmap) pixels.
+    warped = cv2.warpAffine(heat, np.asarray(roi, dtype=np.float64), (width, height),
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    inside = cv2.warpAffine(np.ones_like(heat), np.asarray(roi, dtype=np.float64), (width, height),
+                            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    colour = cv2.applyColorMap((warped * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1].astype(np.float32)
+    canvas = np.full((height, width, 3), CANVAS_GREY, np.float32)
+    alpha = 0.7 * inside[..., None]
+    return (canvas * (1 - alpha) + colour * alpha).astype(np.uint8)
+
+
+def _scale(size: tuple[int, int]) -> int:
+    return max(2, round(min(size) / 160))
+
+
+def reprojection_overlay(data: RoundData, rig, frame: int, camera: int | str,
+                         background: np.ndarray | None = None, peaks: bool = True, label: bool = True) -> np.ndarray:
+    """(H, W, 3) RGB uint8 of one view at store frame `frame`: the harvested skeleton projected into
+    the image (bones from the skeleton tree; selected joints filled, unselected hollow) and the
+    view's heatmap peaks as small crosses. Background: the given RGB image (e.g. the video frame),
+    else the view's heatmaps warped back into the image, else a grey canvas of the camera's size."""
+    c = rig.index(camera) if isinstance(camera, str) else int(camera)
+    cam = rig[c]
+    width, height = cam.size
+    if background is not None:
+        image = np.ascontiguousarray(background[..., :3], dtype=np.uint8).copy()
+    else:
+        heatmaps = data.heatmaps(frame)
+        if heatmaps is not None and data.rois is not None:
+            image = heatmap_background(heatmaps[c], data.rois[frame, c], (width, height))
+        else:
+            image = np.full((height, width, 3), CANVAS_GREY, np.uint8)
+    r = _scale((width, height))
+    colors = [tuple(int(v) for v in rgb) for rgb in joint_colors(data.joint_names)]
+    means = data.mean[frame]
+    finite = np.isfinite(means).all(-1)
+    pixels, depth = cam.project_with_depth(np.where(finite[:, None], means, 0.0))
+    visible = finite & (depth > 0) & np.isfinite(pixels).all(-1)
+    shift = 4  # sub-pixel drawing: cv2 takes fixed-point coordinates with `shift` fractional bits
+    points = np.round(np.where(visible[:, None], pixels, 0) * (1 << shift)).astype(np.int64)
+    points = np.clip(points, -(1 << 28), 1 << 28)
+
+    def at(j: int) -> tuple[int, int]:
+        return int(points[j, 0]), int(points[j, 1])
+
+    for p, ch in data.edges:
+        if visible[p] and visible[ch]:
+            cv2.line(image, at(p), at(ch), colors[ch], max(1, r // 2 + 1), cv2.LINE_AA, shift)
+    if peaks and data.peaks is not None:
+        for j in range(data.num_joints):
+            x, y, _ = data.peaks[frame, c, j]
+            if np.isfinite(x) and np.isfinite(y):
+                cv2.drawMarker(image, (int(round(x)), int(round(y))), PEAK_RGB, cv2.MARKER_CROSS, 3 * r, max(1, r // 2))
+    for j in range(data.num_joints):
+        if not visible[j]:
+            continue
+        if data.selected[frame, j]:
+            cv2.circle(image, at(j), (r + 1) << shift, colors[j], -1, cv2.LINE_AA, shift)
+        else:
+            cv2.circle(image, at(j), (r + 1) << shift, colors[j], max(1, r // 2), cv2.LINE_AA, shift)
+    if label:
+        text = f"{cam.name}  frame {data.frame_start + frame}"
+        cv2.putText(image, text, (2 * r, 5 * r), cv2.FONT_HERSHEY_SIMPLEX, r / 6, (255, 255, 255), max(1, r // 2), cv2.LINE_AA)
+    return image
+
+
+def video_backgrounds(session, frame: int) -> dict[str, np.ndarray]:
+    """RGB video frames of store frame `frame` per camera, for sessions recorded as videos or image
+    folders; {} for heatmap-only sessions or when a video cannot be read."""
+    videos = getattr(session.manifest, "videos", None) or {}
+    if session.manifest.heatmaps is not None or not videos:
+        return {}
+    from harvest_tasks.heatmaps.video import VideoError, open_frames
+
+    out = {}
+    for camera in session.camera_names:
+        if camera not in videos:
+            continue
+        try:
+            with open_frames(session.root / videos[camera]) as source:
+                out[camera] = source.read([session.frames.start + frame])[0]
+        except (VideoError, OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def _figure_png(fig: Figure, dpi: int = 100) -> bytes:
+    FigureCanvasAgg(fig)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    return buffer.getvalue()
+
+
+def skeleton3d_png(data: RoundData, frame: int, rig=None, groundtruth: np.ndarray | None = None,
+                   size_px: int = 600) -> bytes:
+    """PNG of the harvested skeleton of store frame `frame` in 3D (Z up, equal axes): bones by side,
+    selected joints filled, unselected hollow; the cameras' positions as small markers if `rig` is
+    given; the (round-aligned) ground truth dashed if given."""
+    fig = Figure(figsize=(size_px / 100, size_px / 100))
+    ax = fig.add_subplot(projection="3d")
+    means = data.mean[frame]
+    colors = joint_colors(data.joint_names) / 255.0
+    clouds = [means[np.isfinite(means).all(-1)]]
+    for p, c in data.edges:
+        segment = means[[p, c]]
+        if np.isfinite(segment).all():
+            ax.plot(segment[:, 0], segment[:, 1], segment[:, 2], color=colors[c], linewidth=2.5)
+    if groundtruth is not None:
+        gt = groundtruth[frame]
+        for p, c in data.edges:
+            segment = gt[[p, c]]
+            if np.isfinite(segment).all():
+                ax.plot(segment[:, 0], segment[:, 1], segment[:, 2], color="0.4", linewidth=1, linestyle="--")
+    chosen = data.selected[frame] & np.isfinite(means).all(-1)
+    other = ~data.selected[frame] & np.isfinite(means).all(-1)
+    ax.scatter(*means[chosen].T, s=30, c=colors[chosen], depthshade=False)
+    ax.scatter(*means[other].T, s=30, facecolors="none", edgecolors=colors[other], depthshade=False)
+    handles = [Line2D([], [], marker="o", linestyle="", color="0.2", label="selected"),
+               Line2D([], [], marker="o", linestyle="", markerfacecolor="none", color="0.2", label="not selected")]
+    if rig is not None:
+        centres = np.array([cam.center for cam in rig])
+        ax.scatter(*centres.T, marker="^", s=25, c="0.3", depthshade=False)
+        handles.append(Line2D([], [], marker="^", linestyle="", color="0.3", label="cameras"))
+        for cam, centre in zip(rig, centres):
+            ax.text(*centre, f" {cam.name}", fontsize=7, color="0.3")
+        clouds.append(centres)
+    cloud = np.concatenate(clouds) if any(len(x) for x in clouds) else np.zeros((1, 3))
+    lo, hi = cloud.min(0), cloud.max(0)
+    centre, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 0.5) * 1.05
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("X")
+    ax.set_ylabel("Y")
+    ax.set_zlabel("Z")
+    ax.set_title(f"{data.session_id} round {data.round_index} frame {data.frame_start + frame}")
+    if groundtruth is not None:
+        handles.append(Line2D([], [], linestyle="--", color="0.4", label="ground truth"))
+    ax.legend(handles=handles, loc="upper left", fontsize=7)
+    return _figure_png(fig)
+
+
+def uncertainty_png(data: RoundData, width_px: int = 900) -> bytes:
+    """PNG of log det(cov) per joint over time (top) and the harvested selection (bottom)."""
+    log_det = data.log_det_cov()
+    fig = Figure(figsize=(width_px / 100, 0.17 * data.num_joints * 2 + 1.6))
+    axes = fig.subplots(2, 1, sharex=True)
+    extent = (data.frame_start - 0.5, data.frame_start + data.num_frames - 0.5, data.num_joints - 0.5, -0.5)
+    image = axes[0].imshow(log_det.T, aspect="auto", interpolation="nearest", cmap="viridis", extent=extent)
+    fig.colorbar(image, ax=axes[0], label="log det cov")
+    axes[0].set_title("uncertainty per joint (smaller is surer)")
+    selection = axes[1].imshow(data.selected.T.astype(float), aspect="auto", interpolation="nearest", cmap="Greens",
+                               vmin=0, vmax=1, extent=extent)
+    fig.colorbar(selection, ax=axes[1], ticks=[0, 1], label="selected")
+    axes[1].set_title(f"selected ({100 * data.selected.mean():.0f} % of joints)")
+    axes[1].set_xlabel("frame")
+    for ax in axes:
+        ax.set_yticks(range(data.num_joints), data.joint_names, fontsize=6)
+    fig.tight_layout()
+    return _figure_png(fig)
+
+
+def render_pictures(data: RoundData, rig, frame: int | None = None, groundtruth: np.ndarray | None = None,
+                    backgrounds: Mapping[str, np.ndarray] | None = None, show_cameras: bool = False) -> dict[str, bytes]:
+    """{file name: PNG bytes}: one overlay per view and the 3D skeleton of `frame` (default: the
+    middle frame; cameras drawn if `show_cameras`, which makes the body small), and the
+    uncertainty plot. `backgrounds`: RGB images per camera name (see `video_backgrounds`)."""
+    frame = data.num_frames // 2 if frame is None else int(frame)
+    if not 0 <= frame < data.num_frames:
+        raise ValueError(f"frame {frame} is outside the round's {data.num_frames} frames")
+    backgrounds = backgrounds or {}
+    tag = f"f{data.frame_start + frame:06d}"
+    out = {}
+    for cam in rig:
+        image = reprojection_overlay(data, rig, frame, cam.name, backgrounds.get(cam.name))
+        out[f"overlay-{safe_name(cam.name)}-{tag}.png"] = encode_png(image)
+    out[f"skeleton3d-{tag}.png"] = skeleton3d_png(data, frame, rig if show_cameras else None, groundtruth)
+    out["uncertainty.png"] = uncertainty_png(data)
+    return out
+
+
+def write_pictures(pictures: Mapping[str, bytes], out_dir: str | os.PathLike) -> dict[str, str]:
+    """Write rendered pictures under a local directory or URI prefix; {file name: path or URI}."""
+    return {name: write_bytes(png, join(out_dir, name)) for name, png in pictures.items()}

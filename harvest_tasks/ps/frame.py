@@ -1,0 +1,108 @@
+"""One frame from heatmaps to joint marginals: unaries on the frame's cube, exact PS, moments.
+
+Pure maths over tensors; the PS stage and the limb-length estimation both call it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from harvest_tasks.fusion.grid import grid_origin, voxel_size
+from harvest_tasks.fusion.unaries import (
+    FusionCamera,
+    coarse_log_unaries,
+    log_unaries,
+    unaries_from_log,
+    unaries_in_cells,
+)
+from harvest_tasks.ps import Window, tree_marginal_windows, tree_marginals, window_moments
+from storage_schemas.configs import FusionConfig, PSConfig
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@dataclass
+class FrameMarginals:
+    mean: np.ndarray  # (J, 3) world
+    covariance: np.ndarray  # (J, 3, 3) world units squared
+    window: np.ndarray  # (J, W, W, W) marginal probabilities in a window of the grid
+    window_origin: np.ndarray  # (J, 3) grid index of the window's first voxel
+    window_mass: np.ndarray  # (J,) share of each marginal's mass inside its window
+
+
+def fixed_windows(marginals: list[Window], centre_index: np.ndarray, grid_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Marginal windows of any size -> fixed W^3 windows around (J, 3) voxel indices, clipped to the grid."""
+    window = min(window, grid_size)
+    origin = np.clip(np.round(centre_index).astype(int) - window // 2, 0, grid_size - window)
+    out = np.zeros((len(marginals), window, window, window), np.float32)
+    for joint, (marginal, target) in enumerate(zip(marginals, origin)):
+        source = np.asarray(marginal.origin)
+        values = marginal.values.detach().cpu().numpy()
+        lo = np.maximum(source, target)
+        hi = np.minimum(source + values.shape, target + window)
+        if (hi <= lo).any():
+            continue
+        src = tuple(slice(a, b) for a, b in zip(lo - source, hi - source))
+        dst = tuple(slice(a, b) for a, b in zip(lo - target, hi - target))
+        out[(joint, *dst)] = values[src]
+    return out, origin
+
+
+def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
+                  parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor, fusion: FusionConfig,
+                  ps: PSConfig) -> torch.Tensor:
+    """(J, G, G, G) unaries, each scaled to maximum 1; zero where they cannot matter.
+
+    With pruning on, the PS model is first solved on a grid `stride` times coarser; the fine
+    unaries are evaluated only in the cells (and their neighbours) where a joint's coarse
+    marginal reaches `prune_threshold` of its maximum. Pruning on the coarse posterior rather
+    than on the unaries keeps a weak unary mode that the limbs support (a left/right swap in two
+    views), which a unary cut would drop.
+    """
+    grid_size, stride = fusion.grid_size, fusion.coarse_stride
+    if fusion.prune_threshold <= 0 or grid_size % stride:
+        return unaries_from_log(log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor))
+    coarse = unaries_from_log(coarse_log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, stride))
+    # A coarse cell centre is up to half a cell diagonal from the fine voxels it stands for, so the
+    # coarse shell is widened by that much: its prior admits every fine configuration.
+    coarse_eps = ps.eps_voxels / stride + 0.5 * 3 ** 0.5
+    # Dense messages: the coarse pass must not prune what it is there to find.
+    coarse_marginals = tree_marginals(coarse, parents, limb_lengths_voxels / stride, coarse_eps, method="fft")
+    peak = coarse_marginals.flatten(1).max(dim=1).values
+    cells = coarse_marginals >= fusion.prune_threshold * peak[:, None, None, None]
+    cells = F.max_pool3d(cells[None].float(), 3, stride=1, padding=1)[0] > 0
+    return unaries_in_cells(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, cells)
+
+
+def frame_marginals(unaries: torch.Tensor, parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor,
+                    ps: PSConfig) -> list[Window]:
+    """Marginals of every joint as windows (the whole grid for the dense methods)."""
+    if ps.method == "sparse":
+        return tree_marginal_windows(unaries, parents, limb_lengths_voxels, ps.eps_voxels,
+                                     unary_threshold=ps.unary_threshold, message_tolerance=ps.message_tolerance)
+    dense = tree_marginals(unaries, parents, limb_lengths_voxels, ps.eps_voxels, method=ps.method)
+    return [Window((0, 0, 0), marginal) for marginal in dense]
+
+
+def harvest_frame(
+    heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
+    parents: tuple[int, ...], limb_lengths: np.ndarray, fusion: FusionConfig, ps: PSConfig,
+) -> FrameMarginals:
+    """heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,), limb_lengths (J,) world units (root ignored)."""
+    grid_size = fusion.grid_size
+    size = float(voxel_size(cube, grid_size))
+    lengths_voxels = torch.as_tensor(np.nan_to_num(limb_lengths, nan=0.0) / size, dtype=torch.float64)
+    unaries = frame_unaries(heatmaps, rois, cameras, cube, parents, lengths_voxels, fusion, ps)
+    marginals = frame_marginals(unaries, parents, lengths_voxels, ps)
+    origin = grid_origin(cube, grid_size).to(torch.float64).cpu()
+    mean, covariance = window_moments(marginals, origin, size)
+    mean, covariance = mean.numpy(), covariance.numpy()
+    windows, window_origin = fixed_windows(marginals, (mean - origin.numpy()) / size, grid_size, ps.window)
+    return FrameMarginals(mean=mean, covariance=covariance, window=windows, window_origin=window_origin,
+                          window_mass=windows.reshape(len(windows), -1).sum(axis=1))

@@ -1,0 +1,222 @@
+"""A recorded session on disk: its manifest (session.toml or inferred), rig, frames and inputs.
+
+Everything a run needs is checked here, before any output is written, so bad input fails with one
+line naming the problem and leaves the store untouched.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import zarr
+from pydantic import ValidationError
+
+from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.session.calibration import CalibrationError, find_calibration, load_calibration
+from storage_schemas.manifest import FrameRange, SessionManifest
+from storage_schemas.skeleton import Skeleton, load_skeleton
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
+
+
+class SessionError(ValueError):
+    """A session that cannot be processed as it is; the message names the file and the problem."""
+
+
+def _find_videos(root: Path) -> dict[str, str]:
+    videos: dict[str, str] = {}
+    if (root / "videos").is_dir():
+        for p in sorted((root / "videos").iterdir()):
+            if p.suffix.lower() in VIDEO_SUFFIXES:
+                videos[p.stem] = str(p.relative_to(root))
+    if (root / "images").is_dir():
+        for p in sorted((root / "images").iterdir()):
+            if p.is_dir():
+                videos.setdefault(p.name, str(p.relative_to(root)))
+    return videos
+
+
+def infer_manifest(root: Path) -> SessionManifest:
+    """session.toml where present (missing fields inferred), else everything from the directory."""
+    data: dict = {}
+    if (root / "session.toml").exists():
+        try:
+            with open(root / "session.toml", "rb") as f:
+                data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as err:
+            raise SessionError(f"{root / 'session.toml'} is not valid TOML: {err}") from None
+    data.setdefault("session_id", root.name)
+    if "calibration" not in data:
+        try:
+            data["calibration"] = str(find_calibration(root).relative_to(root))
+        except CalibrationError as err:
+            raise SessionError(str(err)) from None
+    if not data.get("videos"):
+        data["videos"] = _find_videos(root)
+    if "heatmaps" not in data and (root / "heatmaps.zarr").exists():
+        data["heatmaps"] = "heatmaps.zarr"
+    if "groundtruth" not in data and (root / "groundtruth.npz").exists():
+        data["groundtruth"] = "groundtruth.npz"
+    try:
+        return SessionManifest.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        raise SessionError(f"{root / 'session.toml'}: field {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+
+
+def file_digest(path: Path, digest: "hashlib._Hash | None" = None) -> "hashlib._Hash":
+    """sha256 over a file, or over every file under a directory in sorted order (names included)."""
+    digest = digest or hashlib.sha256()
+    paths = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for p in paths:
+        digest.update(str(p.relative_to(path.parent)).encode())
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    return digest
+
+
+@dataclass
+class Session:
+    root: Path
+    manifest: SessionManifest
+    rig: CameraGroup
+    skeleton: Skeleton
+
+    @property
+    def session_id(self) -> str:
+        return self.manifest.session_id
+
+    @property
+    def camera_names(self) -> list[str]:
+        return self.rig.names
+
+    @cached_property
+    def external_heatmaps(self) -> zarr.Group | None:
+        if self.manifest.heatmaps is None:
+            return None
+        return zarr.open_group(str(self.root / self.manifest.heatmaps), mode="r")
+
+    @cached_property
+    def external_joint_map(self) -> list[int]:
+        """For each skeleton joint, its channel in the external heatmaps (matched by name)."""
+        names = list(self.external_heatmaps.attrs["joint_names"])
+        missing = [j for j in self.skeleton.joint_names if j not in names]
+        if missing:
+            raise SessionError(f"{self.manifest.heatmaps}: no heatmaps for skeleton joints {missing}")
+        return [names.index(j) for j in self.skeleton.joint_names]
+
+    @cached_property
+    def external_camera_map(self) -> list[int]:
+        names = list(self.external_heatmaps.attrs["camera_names"])
+        return [names.index(c) for c in self.camera_names]
+
+    @cached_property
+    def recorded_frames(self) -> int:
+        """Frames available in the inputs (the shortest camera decides)."""
+        if self.external_heatmaps is not None:
+            return int(self.external_heatmaps["heatmaps"].shape[0])
+        from harvest_tasks.heatmaps.video import VideoError, common_frame_count
+
+        try:
+            return common_frame_count({c: self.root / self.manifest.videos[c] for c in self.camera_names})
+        except VideoError as err:
+            raise SessionError(str(err)) from None
+
+    @cached_property
+    def frames(self) -> FrameRange:
+        stop = self.manifest.frames.stop or self.recorded_frames
+        if stop > self.recorded_frames:
+            raise SessionError(f"session {self.session_id}: frame range ends at {stop}, the recordings have {self.recorded_frames}")
+        return FrameRange(start=self.manifest.frames.start, stop=stop)
+
+    def input_digest(self) -> str:
+        """Content hash of everything the harvest reads: calibration, heatmaps or videos, manifest."""
+        # an unset `cameras` stays out, so stores harvested before the field existed keep their keys
+        exclude = {"cameras"} if self.manifest.cameras is None else set()
+        digest = hashlib.sha256(self.manifest.model_dump_json(exclude=exclude).encode())
+        file_digest(self.root / self.manifest.calibration, digest)
+        if self.manifest.heatmaps is not None:
+            file_digest(self.root / self.manifest.heatmaps, digest)
+        else:
+            for camera in self.camera_names:
+                file_digest(self.root / self.manifest.videos[camera], digest)
+        return digest.hexdigest()[:16]
+
+    def groundtruth(self) -> dict[str, np.ndarray] | None:
+        if self.manifest.groundtruth is None:
+            return None
+        with np.load(self.root / self.manifest.groundtruth) as data:
+            names = [str(n) for n in data["joint_names"]]
+            index = [names.index(j) for j in self.skeleton.joint_names if j in names]
+            return {"joints3d": data["joints3d"][:, index], "joint_names": np.array([names[i] for i in index])}
+
+
+def _check_external_heatmaps(session: Session) -> None:
+    group = session.external_heatmaps
+    where = session.manifest.heatmaps
+    for name in ("heatmaps", "rois"):
+        if name not in group:
+            raise SessionError(f"{where}: missing array {name!r} (expected heatmaps[f, c, j, v, u] and rois[f, c, 2, 3])")
+    for attr in ("joint_names", "camera_names"):
+        if attr not in group.attrs:
+            raise SessionError(f"{where}: missing group attribute {attr!r}")
+    cameras = list(group.attrs["camera_names"])
+    missing = [c for c in session.camera_names if c not in cameras]
+    # a `cameras` list in the manifest may leave out cameras the heatmaps have
+    extra = [] if session.manifest.cameras is not None else [c for c in cameras if c not in session.camera_names]
+    if missing or extra:
+        raise SessionError(
+            f"{where}: cameras {cameras} do not match the calibration's {session.camera_names}"
+            + (f" (no heatmaps for {missing})" if missing else "")
+            + (f" (not calibrated: {extra})" if extra else "")
+        )
+    heatmaps, rois = group["heatmaps"], group["rois"]
+    if heatmaps.ndim != 5 or heatmaps.shape[1] != len(cameras) or heatmaps.shape[2] != len(group.attrs["joint_names"]):
+        raise SessionError(f"{where}: heatmaps shape {heatmaps.shape} does not match (frames, {len(cameras)} cameras, "
+                           f"{len(group.attrs['joint_names'])} joints, height, width)")
+    if tuple(rois.shape) != (heatmaps.shape[0], heatmaps.shape[1], 2, 3):
+        raise SessionError(f"{where}: rois shape {rois.shape}, expected {(heatmaps.shape[0], heatmaps.shape[1], 2, 3)}")
+    session.external_joint_map  # raises on joints missing by name
+
+
+def load_session(path: str | Path, frames: FrameRange | None = None) -> Session:
+    root = Path(path)
+    if not root.is_dir():
+        raise SessionError(f"session directory {root} does not exist")
+    manifest = infer_manifest(root)
+    if frames is not None:
+        manifest = manifest.model_copy(update={"frames": frames})
+    calibration = root / manifest.calibration
+    try:
+        rig = load_calibration(calibration)
+    except CalibrationError as err:
+        raise SessionError(str(err)) from None
+    except FileNotFoundError:
+        raise SessionError(f"session {root}: calibration {manifest.calibration} does not exist") from None
+    if manifest.cameras is not None:
+        unknown = [c for c in manifest.cameras if c not in rig.names]
+        if unknown or len(set(manifest.cameras)) != len(manifest.cameras):
+            raise SessionError(f"session {root}: cameras {manifest.cameras} must be distinct calibrated cameras "
+                               f"(calibrated: {rig.names}" + (f"; unknown: {unknown})" if unknown else ")"))
+        rig = rig.subset(manifest.cameras)
+    try:
+        skeleton = load_skeleton(manifest.skeleton)
+    except (FileNotFoundError, ValueError) as err:
+        raise SessionError(f"session {root}: {err}") from None
+    session = Session(root=root, manifest=manifest, rig=rig, skeleton=skeleton)
+    if manifest.heatmaps is not None:
+        if not (root / manifest.heatmaps).exists():
+            raise SessionError(f"session {root}: heatmaps {manifest.heatmaps} does not exist")
+        _check_external_heatmaps(session)
+    else:
+        missing = [c for c in rig.names if c not in manifest.videos]
+        if missing:
+            raise SessionError(f"session {root}: no video for calibrated cameras {missing} (found {sorted(manifest.videos)})")
+    session.frames  # validates the frame range against the recordings
+    return session

@@ -1,0 +1,113 @@
+"""The one reader of a round: its small arrays (means, covariances, selection, peaks, ROIs, limb
+lengths) read once into a RoundData, with a handle on the group for per-frame heatmaps, and the
+check that a round has finished before anything is exported or reported from it."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zarr
+
+from harvest_tasks.selection.rules import covariance_uncertainty
+from harvest_tasks.store.layout import StoreError, open_session, round_group
+from storage_schemas.skeleton import Skeleton
+
+# det(cov) is clamped here before the log: a marginal on one voxel has a zero determinant.
+LOG_DET_FLOOR = 1e-30
+
+
+@dataclass
+class RoundData:
+    """The small arrays of a round (read once) and a handle on the group for per-frame heatmaps."""
+
+    session_id: str
+    round_index: int
+    frame_start: int
+    joint_names: list[str]
+    camera_names: list[str]
+    skeleton: Skeleton
+    mean: np.ndarray  # (F, J, 3) float64
+    cov: np.ndarray  # (F, J, 3, 3) float64
+    selected: np.ndarray  # (F, J) bool
+    peaks: np.ndarray | None  # (F, C, J, 3): x, y image px, score
+    rois: np.ndarray | None  # (F, C, 2, 3) image -> heatmap affine
+    limb_lengths: np.ndarray | None  # (J,) limb from each joint's parent
+    group: zarr.Group | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def num_joints(self) -> int:
+        return int(self.mean.shape[1])
+
+    @property
+    def edges(self) -> list[tuple[int, int]]:
+        """(parent, child) joint indices of the skeleton tree."""
+        return [(int(p), int(c)) for p, c in self.skeleton.edge_indices]
+
+    def log_det_cov(self) -> np.ndarray:
+        """(F, J) log det(cov), det clamped at LOG_DET_FLOOR; NaN where the covariance is missing."""
+        valid = np.isfinite(self.cov).all(axis=(-1, -2))
+        det = covariance_uncertainty(np.where(valid[..., None, None], self.cov, np.eye(3)))
+        return np.where(valid, np.log(np.maximum(det, LOG_DET_FLOOR)), np.nan)
+
+    def heatmaps(self, frame: int) -> np.ndarray | None:
+        """(C, J, H, W) float32 heatmaps of store frame `frame`, or None if the round has none."""
+        if self.group is None or "heatmaps" not in self.group:
+            return None
+        return np.asarray(self.group["heatmaps"][frame], dtype=np.float32)
+
+    @classmethod
+    def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None) -> "RoundData":
+        """From a round group; the session attributes (joints, cameras, skeleton) are read from the
+        parent group unless given."""
+        if session_attrs is None:
+            parent = group.path.rsplit("/", 1)[0] if "/" in group.path else ""
+            session_attrs = dict(zarr.open_group(store=group.store, path=parent, mode="r").attrs)
+        missing = [name for name in ("mean", "cov", "selected") if name not in group]
+        if missing:
+            raise ValueError(f"round {group.path} has no {', '.join(missing)}: run the ps and selection stages first")
+
+        def read(name: str, dtype=None) -> np.ndarray | None:
+            return np.asarray(group[name][:], dtype=dtype) if name in group else None
+
+        name = group.path.rsplit("/", 1)[-1]
+        return cls(
+            session_id=str(session_attrs.get("session_id", "")),
+            round_index=int(name.split("-")[-1]) if name.startswith("round-") else 0,
+            frame_start=int(group.attrs.get("frame_start", 0)),
+            joint_names=list(session_attrs["joint_names"]),
+            camera_names=list(session_attrs["camera_names"]),
+            skeleton=Skeleton.model_validate(session_attrs["skeleton"]),
+            mean=read("mean", np.float64),
+            cov=read("cov", np.float64),
+            selected=read("selected", bool),
+            peaks=read("peaks", np.float64),
+            rois=read("rois", np.float64),
+            limb_lengths=read("limb_lengths", np.float64),
+            group=group,
+        )
+
+
+def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> zarr.Group:
+    """A finished round's group, read-only; refuses (one-line StoreError) a round whose PS or
+    selection has not finished, so nothing is written for it."""
+    group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)
+    for stage in ("ps", "selection"):
+        name = f"done/{stage}"
+        if name not in group or not np.asarray(group[name][:]).all():
+            raise StoreError(f"session {session_id} round {round_index}: stage {stage} has not finished; "
+                             "run `harvest run` first")
+    return group
+
+
+def read_finished_round(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> RoundData:
+    """The small arrays of a finished round (see finished_round_group)."""
+    group = finished_round_group(store_uri, session_id, round_index)
+    return RoundData.from_group(group, dict(open_session(store_uri, session_id, mode="r").attrs))
