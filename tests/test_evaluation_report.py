@@ -17,7 +17,8 @@ from harvest_tasks.products.evaluation import (
     loco_means,
 )
 from harvest_tasks.products.report import default_report_dir
-from harvest_tasks.session.loading import SessionError, load_session
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.layout import StoreError
 from harvest_tasks.store.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
@@ -59,7 +60,8 @@ def test_loco_every_camera_small_error(harvested, loco):
         assert camera.count > 0.9 * len(result.frames) * data.num_joints
         assert camera.median_px < 2.5 * floor, (camera, floor)
         assert camera.median_px < 20.0  # 1920x1080 views, ~8 px per heatmap cell
-        assert camera.in_sample_px is not None and camera.in_sample_px <= camera.median_px + 1.0
+        assert camera.in_sample_px is not None
+        assert camera.in_sample_px <= camera.median_px + 1.0
     assert result.median_px < 2 * floor
 
 
@@ -79,12 +81,16 @@ def test_evaluate_round_writes_json_markdown_png(harvested):
     assert loaded == result
     g = result.groundtruth
     assert g is not None
-    assert 0 < g.mpjpe_selected < 0.05 and 0 < g.mpjpe_all < 0.06  # metres, synthetic subject
+    assert 0 < g.mpjpe_selected < 0.05
+    assert 0 < g.mpjpe_all < 0.06  # metres, synthetic subject
     assert g.pa_mpjpe_all <= g.mpjpe_all + 1e-9
-    assert g.pcp > 0.9 and set(g.pcp_limbs) <= set(g.pcp_per_limb)
+    assert g.pcp > 0.9
+    assert set(g.pcp_limbs) <= set(g.pcp_per_limb)
     assert set(g.mpjpe_per_joint) == set(harvested["session"].skeleton.joint_names)
-    assert result.loco is not None and len(result.loco.cameras) == 4
-    assert result.reprojection_px is not None and result.limb_stability_pct_median is not None
+    assert result.loco is not None
+    assert len(result.loco.cameras) == 4
+    assert result.reprojection_px is not None
+    assert result.limb_stability_pct_median is not None
     def leaves(value):
         if isinstance(value, dict):
             return [v for item in value.values() for v in leaves(item)]
@@ -93,10 +99,13 @@ def test_evaluate_round_writes_json_markdown_png(harvested):
         return [value]
 
     numbers = [v for v in leaves(json.loads(open(result.files["evaluation.json"]).read())) if not isinstance(v, str)]
-    assert all(v is None or type(v) in (int, float, bool) for v in numbers) and len(numbers) > 100
+    assert all(v is None or type(v) in (int, float, bool) for v in numbers)
+    assert len(numbers) > 100
     assert open(result.files["evaluation.png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     text = open(result.files["evaluation.md"]).read()
-    assert text == result.markdown() and "MPJPE" in text and "| cam01 |" in text
+    assert text == result.markdown()
+    assert "MPJPE" in text
+    assert "| cam01 |" in text
 
 
 def test_compare_rounds_table_and_plot(harvested, tmp_path):
@@ -107,14 +116,15 @@ def test_compare_rounds_table_and_plot(harvested, tmp_path):
     assert comparison.labels == ["generic", "fine-tuned"]
     assert comparison.table["MPJPE selected"]["fine-tuned"] == 0.001
     assert "LOCO px" not in comparison.table  # no arm has it
-    assert "| MPJPE selected |" in comparison.markdown and "**0.001**" in comparison.markdown
+    assert "| MPJPE selected |" in comparison.markdown
+    assert "**0.001**" in comparison.markdown
     assert (tmp_path / "cmp" / "comparison.png").read_bytes()[:4] == b"\x89PNG"
     saved = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
     assert EvaluationResult.model_validate(saved["evaluations"]["generic"]) == base
 
 
 def test_unfinished_round_one_line_error_nothing_written(harvested, tmp_path):
-    with pytest.raises(SessionError, match="stage ps has not finished"):
+    with pytest.raises(StoreError, match="stage ps has not finished"):
         evaluate_round(harvested["unfinished"], harvested["session"], out=tmp_path / "report")
     assert not (tmp_path / "report").exists()
 
@@ -123,16 +133,20 @@ def test_cli_evaluate(harvested, tmp_path, capfd):
     code = main(["evaluate", str(harvested["path"]), "--store", harvested["store"], "--out", str(tmp_path / "ev")])
     out, err = capfd.readouterr()
     assert code == 0, err
-    assert "leave-one-camera-out error" in out and "MPJPE" in out and "reprojection error" in out
+    assert "leave-one-camera-out error" in out
+    assert "MPJPE" in out
+    assert "reprojection error" in out
     result = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
-    assert result["session_id"] == "walk" and len(result["loco"]["cameras"]) == 4
+    assert result["session_id"] == "walk"
+    assert len(result["loco"]["cameras"]) == 4
     assert result["loco"]["frames"] == list(range(NUM_FRAMES))
 
     report = default_report_dir(harvested["unfinished"], "walk", 0)
     code = main(["evaluate", str(harvested["path"]), "--store", harvested["unfinished"]])
     out, err = capfd.readouterr()
     assert code == 2
-    assert err.strip().startswith("harvest: error:") and len(err.strip().splitlines()) == 1
+    assert err.strip().startswith("harvest: error:")
+    assert len(err.strip().splitlines()) == 1
     assert "stage ps has not finished" in err
     import os
 
@@ -140,4 +154,5 @@ def test_cli_evaluate(harvested, tmp_path, capfd):
 
     code = main(["evaluate", "walk", "--store", harvested["store"]])
     out, err = capfd.readouterr()
-    assert code == 2 and "needs the session directory" in err
+    assert code == 2
+    assert "needs the session directory" in err

@@ -6,6 +6,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
 
 from flows.cli import main
 from harvest_tasks import stages
@@ -20,7 +22,8 @@ from harvest_tasks.products.exports import (
     world_to_trc,
 )
 from harvest_tasks.products.exports.trc import pose2sim_marker_name, trc_text
-from harvest_tasks.session.loading import SessionError, load_session
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.layout import StoreError
 from harvest_tasks.store.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
@@ -65,7 +68,9 @@ def test_coco_json_structure(finished, tmp_path):
         dataset = json.loads(paths[camera].read_text())
         assert set(dataset) >= {"info", "licenses", "images", "annotations", "categories"}
         (category,) = dataset["categories"]
-        assert category["id"] == 1 and category["name"] == "person" and category["keypoints"] == names
+        assert category["id"] == 1
+        assert category["name"] == "person"
+        assert category["keypoints"] == names
         assert category["skeleton"] == [[names.index(p) + 1, names.index(ch) + 1] for p, ch in session.skeleton.edges]
         assert min(min(pair) for pair in category["skeleton"]) == 1
         width, height = session.rig[camera].size
@@ -76,7 +81,9 @@ def test_coco_json_structure(finished, tmp_path):
         assert len(dataset["annotations"]) == NUM_FRAMES  # the subject is in every view
         for ann in dataset["annotations"]:
             f = ann["image_id"] - 1
-            assert ann["id"] == ann["image_id"] and ann["category_id"] == 1 and ann["iscrowd"] == 0
+            assert ann["id"] == ann["image_id"]
+            assert ann["category_id"] == 1
+            assert ann["iscrowd"] == 0
             keypoints = np.array(ann["keypoints"], dtype=np.float64).reshape(-1, 3)
             assert keypoints.shape == (len(names), 3)
             v = keypoints[:, 2]
@@ -89,25 +96,31 @@ def test_coco_json_structure(finished, tmp_path):
             assert np.allclose(keypoints[v == 2, :2], px[v == 2], atol=0.006)
             assert ann["num_keypoints"] == int((v == 2).sum()) > 0
             x, y, w, h = ann["bbox"]
-            assert w > 0 and h > 0 and ann["area"] == pytest.approx(w * h, abs=0.01)
+            assert w > 0
+            assert h > 0
+            assert ann["area"] == pytest.approx(w * h, abs=0.01)
             labelled = keypoints[v == 2, :2]
-            assert (labelled[:, 0] >= x).all() and (labelled[:, 0] <= x + w).all()
-            assert (labelled[:, 1] >= y).all() and (labelled[:, 1] <= y + h).all()
-            assert 0 <= x and 0 <= y and x + w <= width + 0.01 and y + h <= height + 0.01
+            assert (labelled[:, 0] >= x).all()
+            assert (labelled[:, 0] <= x + w).all()
+            assert (labelled[:, 1] >= y).all()
+            assert (labelled[:, 1] <= y + h).all()
+            assert 0 <= x
+            assert 0 <= y
+            assert x + w <= width + 0.01
+            assert y + h <= height + 0.01
     assert (tmp_path / "coco" / "harvest_export.json").exists()
     assert not list(tmp_path.glob(".coco.*"))  # no temporary left
 
 
 def test_coco_loads_and_scores_perfectly_in_pycocotools(finished, tmp_path):
-    coco_module = pytest.importorskip("pycocotools.coco")
-    cocoeval = pytest.importorskip("pycocotools.cocoeval")
     camera = finished["session"].camera_names[0]
     path = export_coco(finished["store"], finished["session"], tmp_path / "coco")[camera]
-    gt = coco_module.COCO(str(path))
-    assert len(gt.getImgIds()) == NUM_FRAMES and len(gt.getAnnIds(catIds=[1])) == NUM_FRAMES
+    gt = COCO(str(path))
+    assert len(gt.getImgIds()) == NUM_FRAMES
+    assert len(gt.getAnnIds(catIds=[1])) == NUM_FRAMES
     results = [{"image_id": a["image_id"], "category_id": 1, "keypoints": a["keypoints"], "score": 1.0}
                for a in gt.loadAnns(gt.getAnnIds())]
-    evaluation = cocoeval.COCOeval(gt, gt.loadRes(results), iouType="keypoints")
+    evaluation = COCOeval(gt, gt.loadRes(results), iouType="keypoints")
     evaluation.evaluate()
     evaluation.accumulate()
     evaluation.summarize()
@@ -185,7 +198,8 @@ def test_trc_round_trip(finished, tmp_path):
     assert parsed.marker_names == list(data.joint_names)
     assert parsed.frames.tolist() == list(range(NUM_FRAMES))
     assert np.allclose(parsed.times, np.arange(NUM_FRAMES) / 30.0, atol=1e-6)
-    assert parsed.data_rate == 30.0 and parsed.units == "m"
+    assert parsed.data_rate == 30.0
+    assert parsed.units == "m"
     expected = np.where(data.selected[..., None], world_to_trc(data.mean), np.nan)
     assert np.array_equal(np.isnan(parsed.points), np.isnan(expected))
     assert np.nanmax(np.abs(parsed.points - expected)) < 1e-6
@@ -199,8 +213,10 @@ def test_trc_round_trip(finished, tmp_path):
 def test_trc_options(finished, tmp_path):
     store, sid = finished["store"], finished["session"].session_id
     keep = read_trc(export_trc(store, sid, tmp_path / "keep.trc", fps=60, unselected="keep", marker_names="pose2sim"))
-    assert not np.isnan(keep.points).any() and keep.data_rate == 60.0
-    assert keep.marker_names[:2] == ["Nose", "LEye"] and "RAnkle" in keep.marker_names
+    assert not np.isnan(keep.points).any()
+    assert keep.data_rate == 60.0
+    assert keep.marker_names[:2] == ["Nose", "LEye"]
+    assert "RAnkle" in keep.marker_names
     text = export_trc(store, sid, tmp_path / "nan.trc", fps=60, unselected="nan").read_text()
     assert "\tNaN" in text
     assert pose2sim_marker_name("left_big_toe") == "LBigToe"
@@ -224,7 +240,7 @@ def test_export_round_dispatch_and_npz(finished, tmp_path):
 @pytest.mark.parametrize("fmt", ["npz", "coco", "trc", "training-set"])
 def test_unfinished_round_is_refused_with_nothing_written(finished, tmp_path, fmt):
     out = tmp_path / "out"
-    with pytest.raises(SessionError, match="stage ps has not finished") as err:
+    with pytest.raises(StoreError, match="stage ps has not finished") as err:
         export_round(fmt, finished["unfinished"], finished["session"], out)
     assert "\n" not in str(err.value)
     assert list(tmp_path.iterdir()) == []
