@@ -9,15 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
 
+import flows  # noqa: F401 - Prefect's analytics off before Prefect loads
 from harvest_tasks.store.rounds import finished_round_group
-
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DO_NOT_TRACK", "1")
 
 
 def stored_ratio(array) -> float:
@@ -30,18 +27,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chunk", type=int, default=4)
     args = parser.parse_args(argv)
 
-    import torch
-
-    # Mapped chunk tasks run in threads; one torch thread each keeps the comparison with the
-    # direct run about orchestration, not about oversubscribed cores.
-    torch.set_num_threads(1)
-
     from prefect.testing.utilities import prefect_test_harness
 
     from flows.harvest_session import harvest_session
     from harvest_tasks import stages
     from harvest_tasks.session.loading import load_session
     from harvest_tasks.synthetic.scenes import make_synthetic_session
+    from harvest_tasks.threads import threads_for_tasks
     from storage_schemas.configs import PipelineConfig
 
     config = PipelineConfig(chunk_frames=args.chunk)
@@ -50,10 +42,12 @@ def main(argv: list[str] | None = None) -> int:
         session = make_synthetic_session(root / "walk", num_frames=args.frames, seed=0).path
 
         def direct(store: str, ps_chunks: list[int] | None = None) -> float:
+            """The stages one after the other in this process, with the threads of a lone task
+            (the flow's tasks set their own, from how many of them run at once)."""
+            threads_for_tasks(1)
             started = time.perf_counter()
             ctx = stages.HarvestContext(load_session(session), store, config)
-            for name in stages.STAGES:
-                run = getattr(stages, f"{name}_stage")
+            for name, run in stages.STAGE_FUNCTIONS.items():
                 if name == "ps" and ps_chunks is not None:
                     run(ctx, chunks=ps_chunks)
                     return time.perf_counter() - started

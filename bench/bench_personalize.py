@@ -1,4 +1,4 @@
-"""Personalisation on the real demo session (PAPER.md section 5; the issue's acceptance check).
+"""Personalisation on the real demo session (docs/method.md, Personalisation).
 
 Round 0 harvest with the generic BlazePose-Full; fine-tune it on round 0's annotations of the
 fine-tune frames only (alternate blocks of frames); harvest round 1 with the fine-tuned model; then,

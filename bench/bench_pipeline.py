@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from harvest_tasks.ps.frame import default_device
+from harvest_tasks.device import default_device
 
 
 def bench_pipeline(which: str = "Demo_SinglePerson", workdir: str | None = None) -> dict:

@@ -12,13 +12,14 @@ import time
 import numpy as np
 import torch
 
+from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
-from harvest_tasks.ps.frame import default_device, frame_marginals, frame_unaries, harvest_frame
+from harvest_tasks.ps.frame import frame_marginals, frame_unaries, harvest_frame
 from storage_schemas.configs import FusionConfig, PSConfig
 from storage_schemas.skeleton import load_skeleton
 
 
-def _synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
+def synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
     from harvest_tasks.geometry.camera import random_rig
     from harvest_tasks.synthetic import scenes as synthetic
 
@@ -43,7 +44,7 @@ def _synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
 
 def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64) -> dict:
     device = default_device()
-    rig, skeleton, frames, limb_lengths = _synthetic_frames(num_frames, num_cameras)
+    rig, skeleton, frames, limb_lengths = synthetic_frames(num_frames, num_cameras)
     cameras = fusion_cameras(rig, device)
     fusion, ps = FusionConfig(grid_size=grid_size), PSConfig()
 

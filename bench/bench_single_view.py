@@ -1,4 +1,5 @@
-"""The single-view 3D network on the demo session (PAPER.md section 6; `harvest bench single-view`).
+"""The single-view 3D network on the demo session (`harvest bench single-view`; docs/method.md,
+Single-view network).
 
 Harvest round 0 of the Pose2Sim demo with the generic BlazePose-Full (or reuse the finished round
 in WORKDIR/store-round0 that bench/bench_personalize.py leaves), train the single-view network
@@ -25,8 +26,8 @@ from pathlib import Path
 
 import torch
 
+from harvest_tasks.device import default_device
 from harvest_tasks.products.single_view import SingleViewConfig
-from harvest_tasks.ps.frame import default_device
 
 
 def bench_single_view(workdir: str | os.PathLike | None = None, config=None, out: str | os.PathLike | None = None,

@@ -3,8 +3,8 @@
     python deploy/create_buckets.py BUCKET...
 
 The endpoint comes from HARVEST_S3_ENDPOINT and the credentials from the standard AWS variables,
-exactly as the pipeline's store (harvest_tasks/store.py) reads them, so a bucket this script can
-create is one the worker can write to.
+exactly as the pipeline's store (harvest_tasks/store/layout.py) reads them, so a bucket this script
+can create is one the worker can write to.
 """
 
 from __future__ import annotations

@@ -17,29 +17,25 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from uuid import UUID
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DO_NOT_TRACK", "1")
-
-from prefect import task  # noqa: E402
-from prefect.artifacts import (  # noqa: E402
+from prefect import task
+from prefect.artifacts import (
     create_link_artifact,
     create_markdown_artifact,
     create_progress_artifact,
     create_table_artifact,
     update_progress_artifact,
 )
-from prefect.context import FlowRunContext, TaskRunContext  # noqa: E402
+from prefect.context import FlowRunContext, TaskRunContext
 
-from harvest_tasks.products.report import Report, RoundFigures, build_report  # noqa: E402
-from harvest_tasks.session.loading import load_session  # noqa: E402
-from harvest_tasks.stages import STAGES, StageResult  # noqa: E402
-from storage_schemas.manifest import FrameRange  # noqa: E402
+from harvest_tasks.products.report import Report, RoundFigures, build_report
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.stages import STAGES, StageResult
+from storage_schemas.manifest import FrameRange
 
 MAX_SLUG = 60
 
@@ -194,7 +190,7 @@ def publish_report(report: Report) -> dict[str, UUID]:
     return {k: v for k, v in ids.items() if v is not None}
 
 
-@task(name="report", task_run_name="report-{round_index}")
+@task(name="report", task_run_name="report round {round_index}")
 def report_task(session_path: str, store_uri: str, results: Sequence[StageResult] | None = None,
                 frames: FrameRange | None = None, round_index: int = 0, out: str | None = None) -> dict[str, str]:
     """Build a round's report beside the store and publish it; returns {name: path or URI}."""

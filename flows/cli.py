@@ -6,17 +6,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DO_NOT_TRACK", "1")
-
-from harvest_tasks.store.layout import DEFAULT_STORE  # noqa: E402
-
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, KeyError)
+from harvest_tasks.errors import HarvestError, user_error
+from harvest_tasks.store.layout import DEFAULT_STORE
 
 
 class ProgressPrinter:
@@ -38,7 +33,9 @@ class ProgressPrinter:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from flows.harvest_session import PROGRESS_LISTENERS, harvest_session
+    from flows.harvest_session import harvest_session
+    from flows.prefect_api import prefect_api
+    from flows.progress import reporting_to
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import load_config
     from storage_schemas.manifest import FrameRange
@@ -50,12 +47,11 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"frames {session.frames.start}:{session.frames.stop}, store {args.store}", file=sys.stderr)
     from flows.runners import task_runner
 
+    # Before prefect_api: an existing Dask cluster is checked against the API configured by the
+    # user, not against the temporary server that its remote workers could not reach.
     flow = harvest_session.with_options(task_runner=task_runner(args.runner, args.workers, args.dask_address))
-    PROGRESS_LISTENERS.append(ProgressPrinter())
-    try:
+    with prefect_api(), reporting_to(ProgressPrinter()):
         results = flow(str(args.session), args.store, config, frames)
-    finally:
-        PROGRESS_LISTENERS.clear()
     for result in results:
         figures = " ".join(f"{k}={v:.4g}" for k, v in result.figures.items())
         print(f"{result.stage:10s} {result.chunks_computed}/{result.chunks_total} chunks computed "
@@ -68,7 +64,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from flows.harvest_session import PROGRESS_LISTENERS, harvest_session
+    from flows.harvest_session import harvest_session
+    from flows.prefect_api import prefect_api
+    from flows.progress import reporting_to
     from harvest_tasks.heatmaps.models import pull_models
     from harvest_tasks.products.report import build_report
     from harvest_tasks.session.demo import build_demo_session
@@ -80,11 +78,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     session_path = build_demo_session(args.workdir, which=args.which)
     store = args.store or str(Path(args.workdir) / "store")
     printer = ProgressPrinter()
-    PROGRESS_LISTENERS.append(printer)
-    try:
+    with prefect_api(), reporting_to(printer):
         results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
-    finally:
-        PROGRESS_LISTENERS.clear()
     report = build_report(store, load_session(session_path), stage_results=results)
     figures = report.figures
     print(f"demo session {session_path.name}: harvested in {time.perf_counter() - printer.started:.1f} s")
@@ -123,10 +118,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def read_joint_names(store_uri: str, session_id: str) -> list[str]:
-    from harvest_tasks.store.layout import open_session
-
-    return list(open_session(store_uri, session_id, mode="r").attrs["joint_names"])
+def check_out(out: str | Path | None, folder: bool) -> None:
+    """Refuse a local --out of the wrong kind (a file for a folder, a folder for a file) before
+    the work that ends in writing it: minutes of evaluation or training."""
+    if out is None or "://" in str(out):
+        return
+    path = Path(out)
+    if folder and path.exists() and not path.is_dir():
+        raise HarvestError(f"--out {path} is a file, expected a folder (or a new path)")
+    if not folder and path.is_dir():
+        raise HarvestError(f"--out {path} is a directory, expected the file to write")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -134,11 +135,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from harvest_tasks.session.loading import load_session
 
     if not Path(args.session).is_dir():
-        raise ValueError(f"harvest evaluate needs the session directory (for its calibration), got {args.session}")
+        raise HarvestError(f"harvest evaluate needs the session directory (for its calibration), got {args.session}")
+    check_out(args.out, folder=True)
     session = load_session(args.session)
     printer = ProgressPrinter()
     if args.reference_session is not None and args.reference_store is None:
-        raise ValueError("--reference-session names the reference's session; give its store with --reference-store")
+        raise HarvestError("--reference-session names the reference's session; give its store with --reference-store")
     result = evaluate_round(args.store, session, args.round, out=args.out,
                             progress=lambda stage, done, total: printer(stage, done, total) if done == total else None,
                             reference_store=args.reference_store, reference_session=args.reference_session,
@@ -150,26 +152,26 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from bench import run_benchmark
+    from harvest_tasks.threads import threads_for_tasks
 
+    threads_for_tasks(args.concurrency)
     result = run_benchmark(args.what)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
 
 def cmd_personalize(args: argparse.Namespace) -> int:
-    from flows.harvest_session import PROGRESS_LISTENERS
     from flows.personalize import personalize
+    from flows.prefect_api import prefect_api
+    from flows.progress import reporting_to
     from harvest_tasks.products.personalize import PersonalizeConfig
     from storage_schemas.configs import load_config
 
     config = load_config(args.config)
-    pconfig = PersonalizeConfig(arm=args.arm, **({"epochs": args.epochs} if args.epochs else {}))
-    PROGRESS_LISTENERS.append(ProgressPrinter())
-    try:
+    pconfig = config_from_options(PersonalizeConfig, arm=args.arm, epochs=args.epochs)
+    with prefect_api(), reporting_to(ProgressPrinter()):
         summaries = personalize([str(s) for s in args.sessions], args.store, args.rounds, args.arm, config, pconfig,
                                 loco=not args.no_loco)
-    finally:
-        PROGRESS_LISTENERS.clear()
     for summary in summaries:
         for model in summary["models"]:
             print(f"{summary['session_id']} round {model['round_index']}: {model['model_spec']}"
@@ -181,20 +183,26 @@ def cmd_personalize(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_train3d(args: argparse.Namespace) -> int:
+def config_from_options(model: type, **options):
+    """`model` (a pydantic config) from the command's options, those not given left at their
+    defaults; a bad value is a one-line HarvestError naming its option."""
     from pydantic import ValidationError
 
+    try:
+        return model(**{name: value for name, value in options.items() if value is not None})
+    except ValidationError as err:
+        first = err.errors()[0]
+        option = "--" + str(first["loc"][0]).replace("_", "-") if first.get("loc") else model.__name__
+        raise HarvestError(f"{option} {first.get('input')!r}: {first['msg']}") from None
+
+
+def cmd_train3d(args: argparse.Namespace) -> int:
     from harvest_tasks.products.single_view import SingleViewConfig, train3d
 
     printer = ProgressPrinter()
-    overrides = {k: v for k, v in (("epochs", args.epochs), ("input_size", args.input_size),
-                                   ("learning_rate", args.learning_rate)) if v is not None}
-    try:
-        config = SingleViewConfig(**overrides)
-    except ValidationError as err:
-        first = err.errors()[0]
-        option = "--" + str(first["loc"][0]).replace("_", "-") if first.get("loc") else "train3d"
-        raise ValueError(f"{option} {first.get('input')!r}: {first['msg']}") from None
+    config = config_from_options(SingleViewConfig, epochs=args.epochs, input_size=args.input_size,
+                                 learning_rate=args.learning_rate)
+    check_out(args.out, folder=False)
     figures = train3d([str(s) for s in args.sessions], args.store, args.out, config,
                       round_index=args.round, progress=lambda stage, done, total: printer(stage, done, total)
                       if done == total else None)
@@ -295,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks, printed as JSON")
     bench.add_argument("what", choices=["ps", "pipeline", "single-view"])
     bench.add_argument("--json", action="store_true")
+    bench.add_argument("--concurrency", type=int, default=1,
+                       help="runs sharing this machine's cores at once (threads = cores // N)")
     bench.set_defaults(func=cmd_bench)
 
     personalize = sub.add_parser("personalize", help="fine-tune the 2D model on its own harvest, then harvest again")
@@ -340,18 +350,31 @@ def _show_warnings() -> None:
         logger.addHandler(handler)
 
 
+def _written_by(args: argparse.Namespace) -> str | None:
+    """Where the command writes (its --out, else its store), for an OSError that names no file."""
+    for option in ("out", "store", "workdir"):
+        if getattr(args, option, None) is not None:
+            return str(getattr(args, option))
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _show_warnings()
     try:
         return args.func(args)
-    except USER_ERRORS as err:
-        message = str(err).splitlines()[0] if str(err) else type(err).__name__
-        print(f"harvest: error: {message}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("harvest: interrupted; finished chunks are kept and the next run resumes after them", file=sys.stderr)
         return 130
+    except Exception as err:
+        # Only the project's errors and the environment's (read-only or full disk, unreachable
+        # endpoint) are the user's to fix; anything else is a bug and keeps its traceback.
+        reported = user_error(err, written=_written_by(args))
+        if reported is None:
+            raise
+        message = str(reported).splitlines()[0] if str(reported) else type(reported).__name__
+        print(f"harvest: error: {message}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,48 +1,62 @@
 """The harvest flow: wiring only. A planning task validates the session and records every stage's
 key in the store; each stage then runs as Prefect tasks (one per frame chunk for the chunked
-stages) that call harvest_tasks.stages and return small StageResults, never arrays."""
+stages) that call the stage functions of harvest_tasks.stages and return small StageResults,
+never arrays. The flow body itself reads and writes nothing in the store."""
 
 from __future__ import annotations
 
-import os
+from pathlib import Path
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DO_NOT_TRACK", "1")
+from prefect import flow, get_run_logger, task, unmapped
+from prefect.cache_policies import INPUTS, TASK_SOURCE
+from prefect.context import FlowRunContext
+from prefect.futures import as_completed
+from prefect.runtime import flow_run
+from pydantic import BaseModel
 
-from prefect import flow, task, unmapped  # noqa: E402
-from prefect.context import TaskRunContext  # noqa: E402
-from prefect.futures import as_completed  # noqa: E402
-from pydantic import BaseModel  # noqa: E402
+from flows.artifacts import RunProgress, report_task
+from flows.failures import quiet_user_errors, retry_transient
+from flows.prefect_api import configured_api_url, tie_temporary_servers_to_this_process
+from flows.progress import report as report_progress
+from flows.progress import report_within_chunk
+from flows.runners import tasks_at_once
+from harvest_tasks import stages
+from harvest_tasks.session.loading import SessionError, infer_manifest, load_session
+from harvest_tasks.store.layout import SessionLock
+from harvest_tasks.threads import threads_for_tasks
+from storage_schemas.configs import PipelineConfig
+from storage_schemas.manifest import FrameRange
 
-from flows.artifacts import RunProgress, report_task  # noqa: E402
-from harvest_tasks import stages  # noqa: E402
-from harvest_tasks.session.loading import load_session  # noqa: E402
-from harvest_tasks.store.layout import SessionLock  # noqa: E402
-from storage_schemas.configs import PipelineConfig  # noqa: E402
-from storage_schemas.manifest import FrameRange  # noqa: E402
-
-# Progress callbacks of the process that started the flow (the CLI's printer); tasks running in
-# other processes (Dask, workers) report through Prefect artifacts instead.
-PROGRESS_LISTENERS: list[stages.Progress] = []
 # Tag of the tasks that run the 2D model: a Prefect tag concurrency limit on it (created by
 # `harvest serve`) keeps parallel sessions from all loading the network at once.
 MODEL_TAG = "harvest-model"
 
+if configured_api_url() is None:  # Prefect will start a temporary server: it must not outlive us
+    tie_temporary_servers_to_this_process()
+quiet_user_errors()
 
-def _report(stage: str, done: int, total: int) -> None:
-    for listener in PROGRESS_LISTENERS:
-        listener(stage, done, total)
 
+class StageCall(BaseModel):
+    """What one stage task computes, all of it: its Prefect cache key is the hash of these
+    fields (and of the task's source), so no part of the identity can be left out of the key.
+    `key` covers the inputs' content, the config sections the stage reads, the frames and the
+    code version; `store_instance` which copy of the store it writes to; `round_index` and
+    `chunk` where in it."""
 
-def _report_within_chunk(stage: str, done: int, total: int) -> None:
-    """Progress inside one task ("heatmaps frames 0-15", "limbs (refine 1)"); the flow itself
-    reports chunk counts, which a task running a single chunk cannot know."""
-    if " " in stage:
-        _report(stage, done, total)
+    stage: str
+    key: str
+    store_instance: str
+    round_index: int
+    chunk: int | None = None  # None: the whole stage in one task
+    frames: tuple[int, int]  # first and last session frame it covers
+
+    def label(self) -> str:
+        return f"{self.stage} frames {self.frames[0]}-{self.frames[1]}"
 
 
 class HarvestRequest(BaseModel):
-    """Everything a stage task needs to rebuild its context; small enough to pass by value."""
+    """How a task process rebuilds the round's context; small enough to pass by value. What a
+    stage's outputs depend on is in its key, so the request itself is not part of a cache key."""
 
     session_path: str
     store_uri: str
@@ -51,41 +65,76 @@ class HarvestRequest(BaseModel):
     round_index: int = 0
     stage_keys: dict[str, str]
     store_instance: str
+    frame_start: int
+    frame_stop: int
     num_chunks: int
     sequential_heatmaps: bool = False
+    parallel_tasks: int | None = None  # the flow's thread pool size; None: tasks run in other processes
     model_timeout_s: float = 3600.0
 
     def context(self) -> stages.HarvestContext:
         session = load_session(self.session_path, self.frames)
-        return stages.HarvestContext(session, self.store_uri, self.config, self.round_index, progress=_report_within_chunk,
-                                     precomputed_keys=self.stage_keys)
+        return stages.HarvestContext(session, self.store_uri, self.config, self.round_index,
+                                     progress=report_within_chunk, precomputed_keys=self.stage_keys)
+
+    def call(self, stage: str, chunk: int | None = None) -> StageCall:
+        if chunk is None:
+            first, stop = self.frame_start, self.frame_stop
+        else:
+            first = self.frame_start + chunk * self.config.chunk_frames
+            stop = min(first + self.config.chunk_frames, self.frame_stop)
+        return StageCall(stage=stage, key=self.stage_keys[stage], store_instance=self.store_instance,
+                         round_index=self.round_index, chunk=chunk, frames=(first, stop - 1))
+
+    def tasks_at_once(self, stage: str) -> int:
+        """Tasks of `stage` running at the same time in one process."""
+        if self.parallel_tasks is None or stage not in stages.CHUNKED_STAGES:
+            return 1
+        if stage == "heatmaps" and self.sequential_heatmaps:
+            return 1
+        return max(1, min(self.parallel_tasks, self.num_chunks))
 
 
-def stage_cache_key(context: TaskRunContext, parameters: dict) -> str:
-    """A stage chunk is the same work when its key (inputs' hash, config, code version) and the
-    store copy it writes to are the same."""
-    request: HarvestRequest = parameters["request"]
-    stage, chunk = parameters["stage"], parameters.get("chunk")
-    return f"harvest-{stage}-{request.stage_keys[stage]}-{request.store_instance}-{chunk}"
+def session_id_of(session_path: str) -> str:
+    """The session's id from its session.toml or its folder name (no calibration or video read)."""
+    try:
+        return infer_manifest(Path(session_path)).session_id
+    except SessionError:
+        return Path(session_path).name  # the plan task reports what is wrong with the session
 
 
-@task(name="plan", retries=2, retry_delay_seconds=[2, 10])
+def _flow_run_name() -> str:
+    parameters = flow_run.parameters
+    return f"{session_id_of(parameters['session_path'])} round {parameters.get('round_index', 0)}"
+
+
+def _stage_run_name(parameters: dict) -> str:
+    return parameters["call"].label()
+
+
+@task(name="plan", task_run_name="plan round {round_index}", retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_transient)
 def plan_session(session_path: str, store_uri: str, config: PipelineConfig, frames: FrameRange | None,
-                 round_index: int = 0) -> HarvestRequest:
+                 round_index: int = 0, parallel_tasks: int | None = None) -> HarvestRequest:
     ctx = stages.HarvestContext(load_session(session_path, frames), store_uri, config, round_index)
     ctx.begin_all()
     return HarvestRequest(session_path=session_path, store_uri=store_uri, config=config, frames=frames,
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
-                          num_chunks=ctx.plan.num_chunks,
-                          sequential_heatmaps=ctx.session.external_heatmaps is None)
+                          frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
+                          sequential_heatmaps=ctx.session.external_heatmaps is None, parallel_tasks=parallel_tasks)
 
 
-@task(name="stage", task_run_name="{stage}-{chunk}", cache_key_fn=stage_cache_key, persist_result=True,
-      retries=1, retry_delay_seconds=5)
-def run_stage(stage: str, request: HarvestRequest, chunk: int | None = None) -> stages.StageResult:
+# The task's whole identity is its `call`; the request only says how to rebuild the context.
+STAGE_CACHE_POLICY = INPUTS - "request" + TASK_SOURCE
+
+
+@task(name="stage", task_run_name=_stage_run_name, cache_policy=STAGE_CACHE_POLICY, persist_result=True,
+      retries=1, retry_delay_seconds=5, retry_condition_fn=retry_transient)
+def run_stage(call: StageCall, request: HarvestRequest) -> stages.StageResult:
+    threads_for_tasks(request.tasks_at_once(call.stage))
+    run = stages.STAGE_FUNCTIONS[call.stage]
     ctx = request.context()
-    run = getattr(stages, f"{stage}_stage")
-    return run(ctx, chunks=[chunk]) if chunk is not None else run(ctx)
+    return run(ctx, chunks=[call.chunk]) if call.chunk is not None else run(ctx)
 
 
 def _outcome(state) -> stages.StageResult:
@@ -105,45 +154,63 @@ def merge_chunk_results(stage: str, results: list[stages.StageResult]) -> stages
 
 
 def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) -> stages.StageResult:
-    chunks = list(range(request.num_chunks))
+    calls = [request.call(stage, chunk) for chunk in range(request.num_chunks)]
     results: list[stages.StageResult] = []
     if stage == "heatmaps" and request.sequential_heatmaps:
         # The tracker carries the subject from one chunk to the next, so video chunks run in order.
         model_task = run_stage.with_options(tags=[MODEL_TAG], timeout_seconds=request.model_timeout_s)
-        for chunk in chunks:
-            results.append(_outcome(model_task(stage, request, chunk, return_state=True)))
-            progress(stage, len(results), len(chunks))
+        for call in calls:
+            results.append(_outcome(model_task(call, request, return_state=True)))
+            progress(stage, len(results), len(calls))
     else:
-        for future in as_completed(run_stage.map(unmapped(stage), unmapped(request), chunks)):
+        for future in as_completed(run_stage.map(calls, unmapped(request))):
             future.wait()
             results.append(_outcome(future.state))
-            progress(stage, len(results), len(chunks))
+            progress(stage, len(results), len(calls))
     return merge_chunk_results(stage, results)
 
 
-@flow(name="harvest-session", log_prints=True)
+def stage_summary(result: stages.StageResult) -> str:
+    """One line of a stage's figures for the run log."""
+    figures = "".join(f", {k}={v:.4g}" for k, v in result.figures.items())
+    if result.cached:
+        return f"{result.stage}: cached{figures}"
+    return f"{result.stage}: {result.chunks_computed}/{result.chunks_total} chunks computed in {result.seconds:.2f} s{figures}"
+
+
+@flow(name="harvest-session", flow_run_name=_flow_run_name, log_prints=True)
 def harvest_session(session_path: str, store_uri: str, config: PipelineConfig | None = None,
                     frames: FrameRange | None = None, round_index: int = 0,
                     report: bool = True) -> list[stages.StageResult]:
     """Harvest one session into the store: every stage, then the report and dashboard artifacts."""
     config = config or PipelineConfig()
-    session_id = load_session(session_path, frames).session_id
+    logger = get_run_logger()
+    session_id = session_id_of(session_path)
     artifact = RunProgress.create(session_id, round_index)
+    run_context = FlowRunContext.get()
 
     def progress(stage: str, done: int, total: int) -> None:
         artifact(stage, done, total)
-        _report(stage, done, total)
+        report_progress(stage, done, total)
 
     results: list[stages.StageResult] = []
     with SessionLock(store_uri, session_id):
-        request = plan_session(session_path, store_uri, config, frames, round_index)
+        request = plan_session(session_path, store_uri, config, frames, round_index,
+                               tasks_at_once(run_context.task_runner if run_context else None))
+        logger.info("%s round %d: frames %d-%d in %d chunks of %d, store %s", session_id, round_index,
+                    request.frame_start, request.frame_stop - 1, request.num_chunks, config.chunk_frames, store_uri)
         for stage in stages.STAGES:
             if stage in stages.CHUNKED_STAGES:
-                results.append(_run_chunks(stage, request, progress))
+                result = _run_chunks(stage, request, progress)
             else:
-                results.append(_outcome(run_stage(stage, request, return_state=True)))
+                result = _outcome(run_stage(request.call(stage), request, return_state=True))
                 progress(stage, 1, 1)
+            results.append(result)
+            logger.info(stage_summary(result))
     if report:
         report_task(session_path, store_uri, results, frames, round_index)
-    artifact.finish(f"{session_id}: {sum(r.chunks_computed for r in results)} chunks computed")
+    done = f"{session_id}: {sum(r.chunks_computed for r in results)} chunks computed"
+    artifact.finish(done)
+    logger.info(done)
     return results
+

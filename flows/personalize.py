@@ -1,20 +1,18 @@
-"""The personalisation flow (PAPER.md section 5): wiring only. For each session: harvest round 0,
-then `rounds` times fine-tune the 2D model on round k's annotations (fine-tune frames only) and
-harvest round k+1 with it; every round is evaluated on the held-out frames."""
+"""The personalisation flow (docs/method.md, Personalisation): wiring only. For each session:
+harvest round 0, then `rounds` times fine-tune the 2D model on round k's annotations (fine-tune
+frames only) and harvest round k+1 with it; every round is evaluated on the held-out frames."""
 
 from __future__ import annotations
 
-import os
+import numpy as np
+from prefect import flow, task
+from prefect.runtime import flow_run
+from pydantic import ValidationError
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DO_NOT_TRACK", "1")
-
-import numpy as np  # noqa: E402
-from prefect import flow, task  # noqa: E402
-from pydantic import ValidationError  # noqa: E402
-
-from flows.harvest_session import _report, harvest_session  # noqa: E402
-from harvest_tasks.products.personalize import (  # noqa: E402
+from flows.harvest_session import harvest_session, session_id_of
+from flows.progress import report
+from harvest_tasks.errors import HarvestError
+from harvest_tasks.products.personalize import (
     ARMS,
     PersonalizeConfig,
     PersonalizeResult,
@@ -24,26 +22,35 @@ from harvest_tasks.products.personalize import (  # noqa: E402
     personalize_round,
     split_frames,
 )
-from harvest_tasks.session.loading import load_session  # noqa: E402
-from storage_schemas.configs import PipelineConfig  # noqa: E402
-from storage_schemas.manifest import FrameRange  # noqa: E402
+from harvest_tasks.session.loading import load_session
+from harvest_tasks.threads import threads_for_tasks
+from storage_schemas.configs import PipelineConfig
+from storage_schemas.manifest import FrameRange
 
 
-@task(name="fine-tune", task_run_name="fine-tune-round-{round_index}")
+@task(name="fine-tune", task_run_name="fine-tune round {round_index}")
 def fine_tune_task(session_path: str, store_uri: str, config: PipelineConfig, round_index: int,
                    pconfig: PersonalizeConfig, frames: FrameRange | None = None) -> PersonalizeResult:
+    threads_for_tasks(1)
     session = load_session(session_path, frames)
-    return personalize_round(session, store_uri, config, round_index, pconfig, progress=_report)
+    return personalize_round(session, store_uri, config, round_index, pconfig, progress=report)
 
 
-@task(name="evaluate-heldout", task_run_name="evaluate-round-{round_index}")
+@task(name="evaluate-heldout", task_run_name="evaluate round {round_index}")
 def evaluate_task(session_path: str, store_uri: str, round_index: int, heldout: list[int], config: PipelineConfig,
                   frames: FrameRange | None = None, loco: bool = True) -> dict:
+    threads_for_tasks(1)
     session = load_session(session_path, frames)
-    return heldout_figures(session, store_uri, round_index, np.asarray(heldout), config, loco=loco, progress=_report)
+    return heldout_figures(session, store_uri, round_index, np.asarray(heldout), config, loco=loco, progress=report)
 
 
-@flow(name="personalize", log_prints=True)
+def _flow_run_name() -> str:
+    parameters = flow_run.parameters
+    sessions = ", ".join(session_id_of(p) for p in parameters["session_paths"])
+    return f"personalize {sessions} ({parameters.get('rounds', 1)} rounds, {parameters.get('arm', 'ps-sel')})"
+
+
+@flow(name="personalize", flow_run_name=_flow_run_name, log_prints=True)
 def personalize(session_paths: list[str], store_uri: str, rounds: int = 1, arm: str = "ps-sel",
                 config: PipelineConfig | None = None, pconfig: PersonalizeConfig | None = None,
                 frames: FrameRange | None = None, evaluate: bool = True, loco: bool = True) -> list[dict]:
@@ -53,7 +60,7 @@ def personalize(session_paths: list[str], store_uri: str, rounds: int = 1, arm: 
     try:  # the arm is checked here, before any work
         pconfig = PersonalizeConfig.model_validate({**(pconfig or PersonalizeConfig()).model_dump(), "arm": arm})
     except ValidationError:
-        raise ValueError(f"unknown personalisation arm {arm!r}; choose from {', '.join(ARMS)}") from None
+        raise HarvestError(f"unknown personalisation arm {arm!r}; choose from {', '.join(ARMS)}") from None
     sessions = [load_session(p, frames) for p in session_paths]
     for session in sessions:  # every session is checked before any is harvested
         check_personalizable(session)

@@ -3,19 +3,60 @@ existing Dask cluster given its scheduler address."""
 
 from __future__ import annotations
 
-from prefect.task_runners import ThreadPoolTaskRunner
+import socket
+from urllib.parse import urlsplit
+
+from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
+
+from harvest_tasks.errors import HarvestError
+
+DASK_SCHEDULER_PORT = 8786
 
 
 def task_runner(kind: str = "threads", workers: int = 1, address: str | None = None):
     """threads: `workers` threads here. dask: a local cluster of `workers` single-threaded
-    processes, or the cluster at `address` (tcp://host:8786) when given."""
+    processes, or the cluster at `address` (tcp://host:8786) when given, which is checked first
+    (check_dask_address)."""
     if kind == "threads":
         return ThreadPoolTaskRunner(max_workers=workers)
     if kind == "dask":
         from prefect_dask import DaskTaskRunner
 
         if address:
+            check_dask_address(address)
             return DaskTaskRunner(address=address)
         return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
                                               "dashboard_address": None})
     raise ValueError(f"unknown task runner {kind!r} (threads, dask)")
+
+
+def tasks_at_once(runner: TaskRunner | None) -> int | None:
+    """How many tasks `runner` runs at once in this process: a thread pool's size; None where
+    tasks run in other processes (Dask), which decide their own threads."""
+    if isinstance(runner, ThreadPoolTaskRunner):
+        return runner._max_workers
+    return None
+
+
+def check_dask_address(address: str, api_url: str | None = None, timeout_s: float = 5.0) -> None:
+    """Refuse, in one line, an existing Dask cluster that this run cannot use: one whose workers
+    would have no Prefect API to report to (with no PREFECT_API_URL every worker process would
+    start a temporary server of its own, which outlives it), or a scheduler that does not answer."""
+    if api_url is None:
+        from flows.prefect_api import configured_api_url
+
+        api_url = configured_api_url()
+    if api_url is None:
+        raise HarvestError(f"--dask-address {address}: the Dask workers need a Prefect server to report to; start one "
+                           "(prefect server start) and set PREFECT_API_URL to its API, here and on the workers")
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    try:
+        host, port = parts.hostname, parts.port or DASK_SCHEDULER_PORT
+    except ValueError as err:  # a port that is not a number
+        raise HarvestError(f"--dask-address {address}: {err}") from None
+    if not host:
+        raise HarvestError(f"--dask-address {address}: no host (expected tcp://HOST:PORT)")
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as err:
+        raise HarvestError(f"--dask-address {address}: no Dask scheduler answers at {host}:{port} ({err})") from None

@@ -9,7 +9,9 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from harvest_tasks.errors import HarvestError
 
 
 class StageConfig(BaseModel):
@@ -38,10 +40,22 @@ class CubeConfig(StageConfig):
     peak_threshold: float = Field(0.2, ge=0.0, le=1.0, description="peaks below this score are ignored")
     ransac_threshold_px: float = Field(4.0, gt=0, description="inlier threshold in heatmap pixels")
     min_joints: int = Field(6, ge=2, description="frames with fewer triangulated joints borrow their neighbours' cube")
-    margin: float = Field(0.25, ge=0, description="added on every side of the body's bounding box, world units")
-    min_side: float = Field(1.0, gt=0, description="smallest cube side, world units")
+    # World units are metres for these defaults. One person's cube: past 10 m (5 m of margin) its
+    # voxels are coarser than the limbs themselves (16 cm at the default 64 voxels), so PS has
+    # nothing left to resolve; a bigger value is a unit mistake (millimetres), not a setting.
+    margin: float = Field(0.25, ge=0, le=5.0, description="added on every side of the body's bounding box, world units")
+    min_side: float = Field(1.0, gt=0, le=10.0, description="smallest cube side, world units")
     max_jump: float = Field(0.3, gt=0, description="largest plausible centre move between frames, world units")
     smoothing_frames: int = Field(5, ge=1, description="odd window of the running median over cube centres")
+
+    @field_validator("smoothing_frames")
+    @classmethod
+    def _odd(cls, value: int) -> int:
+        # The median window is centred on its frame: an even one would take one more neighbour on
+        # one side (the running median reads value // 2 frames either way, so 4 acts as 5).
+        if value % 2 == 0:
+            raise ValueError(f"must be odd (a window centred on its frame), got {value}")
+        return value
 
 
 class FusionConfig(StageConfig):
@@ -60,7 +74,10 @@ class LimbConfig(StageConfig):
 
 
 class PSConfig(StageConfig):
-    eps_voxels: float = Field(1.0, gt=0, description="shell half-width of the limb-length prior, in voxels")
+    # A tolerance on the limb length, one voxel in the paper. Past 16 voxels (a quarter of the
+    # default grid) the shell of every limb is a ball over most of the cube, so it no longer
+    # constrains the pose, and its (2 (L + eps) + 1)^3 kernel outgrows the grid it runs on.
+    eps_voxels: float = Field(1.0, gt=0, le=16.0, description="shell half-width of the limb-length prior, in voxels")
     method: Literal["sparse", "fft", "direct"] = "sparse"
     unary_threshold: float = Field(1e-7, ge=0, lt=1, description="sparse method: unary values below this share of the maximum are not carried")
     message_tolerance: float = Field(1e-2, ge=0, description="sparse method: sup-norm error allowed on each message, relative to its max")
@@ -85,7 +102,7 @@ class PipelineConfig(StageConfig):
 
 
 def load_config(path: str | Path | None) -> PipelineConfig:
-    """Read a pipeline config TOML; a bad field raises ValueError naming it."""
+    """Read a pipeline config TOML; a bad field raises HarvestError naming it."""
     if path is None:
         return PipelineConfig()
     path = Path(path)
@@ -93,12 +110,12 @@ def load_config(path: str | Path | None) -> PipelineConfig:
         with open(path, "rb") as f:
             data = tomllib.load(f)
     except FileNotFoundError:
-        raise ValueError(f"config {path} does not exist") from None
+        raise HarvestError(f"config {path} does not exist") from None
     except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"config {path} is not valid TOML: {err}") from None
+        raise HarvestError(f"config {path} is not valid TOML: {err}") from None
     try:
         return PipelineConfig.model_validate(data)
     except ValidationError as err:
         first = err.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        raise ValueError(f"config {path}: field {where}: {first['msg']}") from None
+        raise HarvestError(f"config {path}: field {where}: {first['msg']}") from None

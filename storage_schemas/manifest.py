@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from harvest_tasks.errors import HarvestError
+
 
 class FrameRange(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -21,12 +23,12 @@ class FrameRange(BaseModel):
     def parse(cls, text: str) -> "FrameRange":
         """'A:B', 'A:' or ':B' as on the command line."""
         if ":" not in text:
-            raise ValueError(f"--frames must look like A:B, got {text!r}")
+            raise HarvestError(f"--frames must look like A:B, got {text!r}")
         a, b = text.split(":", 1)
         try:
             return cls(start=int(a) if a else 0, stop=int(b) if b else None)
         except ValueError as err:
-            raise ValueError(f"--frames {text!r}: {err}") from None
+            raise HarvestError(f"--frames {text!r}: {err}") from None
 
 
 class SessionManifest(BaseModel):

@@ -1,10 +1,6 @@
-import os
-
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("DO_NOT_TRACK", "1")
-
-import pytest  # noqa: E402
-from prefect.logging.configuration import setup_logging  # noqa: E402
+import flows  # noqa: F401, I001 - first: it turns Prefect's analytics off (flows/__init__.py) before Prefect loads
+import pytest
+from prefect.logging.configuration import setup_logging
 
 # Prefect's console handler keeps the stream it first sees; configure it now, on the session's
 # stream, not on the per-test capture stream of whichever test first runs a flow (closed after it).
@@ -65,3 +61,97 @@ def write_noise_video_session(root, rig, num_frames, rng):
             writer.write(cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), (9, 9), 3))
         writer.release()
     return root
+
+
+@pytest.fixture
+def rig():
+    """The 4-camera 320x240 rig of the tiny video sessions; a module that needs another rig defines its own."""
+    from harvest_tasks.geometry.camera import random_rig
+
+    return random_rig(4, radius=4.5, height=1.6, size=(320, 240), focal=180.0, seed=1, target=(0.0, 0.0, 0.9))
+
+
+def tiny_video_session(tmp_path, rig, num_frames=24):
+    """A noise-video session of the rig in tmp_path/tiny."""
+    import numpy as np
+
+    return write_noise_video_session(tmp_path / "tiny", rig, num_frames, np.random.default_rng(0))
+
+
+def fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
+    """A finished round 0 in a store of COCO-17 joints: walking-body means, 70% selected, ROIs, noisy peaks."""
+    import numpy as np
+
+    from harvest_tasks.store.layout import round_group
+    from harvest_tasks.synthetic.scenes import person_roi, walking_sequence
+    from storage_schemas.skeleton import load_skeleton
+
+    skeleton = load_skeleton("coco17")
+    rng = np.random.default_rng(seed)
+    mean = walking_sequence(num_frames, 30.0, skeleton, seed=seed)
+    pixels = np.moveaxis(rig.project(mean), 0, 1)  # (F, C, J, 2)
+    rois = np.stack([[person_roi(pixels[f, c], heatmap_size) for c in range(len(rig))] for f in range(num_frames)])
+    peaks = np.concatenate([pixels + rng.normal(0, 2.0, pixels.shape), rng.uniform(0.2, 1.0, pixels.shape[:3] + (1,))], -1)
+    selected = rng.random((num_frames, skeleton.num_joints)) < 0.7
+    r = round_group(group, 0)
+    r.create_array("mean", data=mean.astype(np.float32))
+    r.create_array("selected", data=selected)
+    r.create_array("rois", data=rois)
+    r.create_array("peaks", data=peaks.astype(np.float32))
+    for stage in ("ps", "selection"):
+        r.create_array(f"done/{stage}", data=np.ones(1, bool))
+    return r, mean, selected, rois, peaks
+
+
+# A personalisation round small enough for a test: one epoch over two frames.
+FAST_PERSONALIZE = {"epochs": 1, "block_frames": 6, "min_annotations": 10, "batch_size": 4, "max_train_frames": 2}
+
+
+def _mp4_atoms(data, start, end):
+    """(kind, offset, size, header size) of each MP4 box in data[start:end]."""
+    import struct
+
+    i = start
+    while i < end:
+        size, kind = struct.unpack(">I4s", data[i:i + 8])
+        header = 8
+        if size == 1:
+            size, header = struct.unpack(">Q", data[i + 8:i + 16])[0], 16
+        elif size == 0:
+            size = end - i
+        yield kind, i, size, header
+        i += size
+
+
+def faststart(data: bytes) -> bytes:
+    """The same MP4 with its index (moov) moved before the media data, as `ffmpeg -movflags
+    +faststart` writes it: a recording cut short then keeps its header."""
+    import struct
+
+    top = list(_mp4_atoms(data, 0, len(data)))
+    moov = next(a for a in top if a[0] == b"moov")
+    mdat = next(a for a in top if a[0] == b"mdat")
+    assert moov[1] > mdat[1], "already faststart"
+    index = bytearray(data[moov[1]:moov[1] + moov[2]])
+    shift = len(index)
+
+    def fix(start, end):
+        for kind, i, size, header in _mp4_atoms(index, start, end):
+            if kind in (b"trak", b"mdia", b"minf", b"stbl"):
+                fix(i + header, i + size)
+            elif kind in (b"stco", b"co64"):
+                width, fmt = (4, ">I") if kind == b"stco" else (8, ">Q")
+                count = struct.unpack(">I", index[i + 12:i + 16])[0]
+                for k in range(count):
+                    o = i + 16 + width * k
+                    index[o:o + width] = struct.pack(fmt, struct.unpack(fmt, index[o:o + width])[0] + shift)
+
+    fix(8, len(index))
+    out = bytearray()
+    for kind, i, size, _ in top:
+        if kind == b"moov":
+            continue
+        if kind == b"mdat":
+            out += index
+        out += data[i:i + size]
+    return bytes(out)

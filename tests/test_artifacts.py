@@ -43,7 +43,9 @@ def report(tmp_path_factory):
 @pytest.mark.parametrize("session_id", ["walk", "Walk_01", "S1/Walking 1.54138969", "ÄÖ", "---", "x" * 300])
 def test_keys_follow_prefects_rule(session_id):
     key = artifact_key(session_id, 2, "Summary")
-    assert KEY.match(key) and len(key) < 100 and key.endswith("-round-2-summary")
+    assert KEY.match(key)
+    assert len(key) < 100
+    assert key.endswith("-round-2-summary")
 
 
 def test_slugs_keep_clean_ids_and_separate_the_rest():
@@ -86,20 +88,25 @@ def test_a_flow_run_publishes_progress_summary_table_and_link(prefect_harness, r
     base = f"harvest-{slug}-round-0"
     assert set(by_key) == {f"{base}-progress", f"{base}-summary", f"{base}-joints", f"{base}-report"}
     assert progress_key == f"{base}-progress"
-    assert by_key[f"{base}-progress"].type == "progress" and float(by_key[f"{base}-progress"].data) == 100.0
+    assert by_key[f"{base}-progress"].type == "progress"
+    assert float(by_key[f"{base}-progress"].data) == 100.0
 
     summary = by_key[f"{base}-summary"]
-    assert summary.type == "markdown" and summary.data == summary_markdown(report.figures, {
+    assert summary.type == "markdown"
+    assert summary.data == summary_markdown(report.figures, {
         "HTML report": report.html, **report.pictures, "figures.json": report.figures_json})
-    assert "MPJPE" in summary.data and "report.html" in summary.data
+    assert "MPJPE" in summary.data
+    assert "report.html" in summary.data
 
     table = by_key[f"{base}-joints"]
     rows = json.loads(table.data) if isinstance(table.data, str) else table.data
-    assert table.type == "table" and rows == joint_table(report.figures)
+    assert table.type == "table"
+    assert rows == joint_table(report.figures)
     assert [r["joint"] for r in rows] == [j.joint for j in report.figures.joints]
     assert {"selected_pct", "reprojection_px", "mean_log_det_cov", "mpjpe_all", "mpjpe_selected"} <= set(rows[0])
     assert rows[0]["selected_pct"] == 100 * report.figures.joints[0].selected_fraction
 
     link = by_key[f"{base}-report"]
     assert link.type == "markdown"  # Prefect stores link artifacts as markdown "[text](link)"
-    assert "file://" in str(link.data) and "report.html" in str(link.data)
+    assert "file://" in str(link.data)
+    assert "report.html" in str(link.data)

@@ -50,10 +50,14 @@ def test_toml_round_trip_is_exact(tmp_path, rig):
 def test_toml_layout_is_pose2sim_like(rig):
     text = format_toml_calibration(rig.subset(["cam01"]))
     lines = text.splitlines()
-    assert lines[0] == "[cam01]" and lines[1] == 'name = "cam01"'
+    assert lines[0] == "[cam01]"
+    assert lines[1] == 'name = "cam01"'
     assert lines[2] == "size = [ 1920, 1080]"
-    assert lines[4].startswith("distortions = [ ") and lines[4].count(",") == 3  # k1 k2 p1 p2
-    assert "fisheye = false" in lines and "[metadata]" in lines and "adjusted = false" in lines
+    assert lines[4].startswith("distortions = [ ")
+    assert lines[4].count(",") == 3  # k1 k2 p1 p2
+    assert "fisheye = false" in lines
+    assert "[metadata]" in lines
+    assert "adjusted = false" in lines
 
 
 def test_toml_uses_name_not_table_key():
@@ -103,7 +107,9 @@ def test_toml_errors_name_file_camera_and_field(tmp_path, edit, message):
     with pytest.raises(CalibrationError) as caught:
         load_calibration(path)
     text = str(caught.value)
-    assert message in text and str(path) in text and "\n" not in text
+    assert message in text
+    assert str(path) in text
+    assert "\n" not in text
     assert isinstance(caught.value, ValueError)
 
 
@@ -154,14 +160,16 @@ def test_cameras_json_round_trip_is_exact(tmp_path, rig):
     assert_same_group(again, rig)
     assert save_calibration(again, tmp_path / "again.json").read_bytes() == first
     document = json.loads(first)
-    assert isinstance(document, list) and set(document[0]) == {"name", "size", "matrix", "distortions", "rotation", "translation"}
+    assert isinstance(document, list)
+    assert set(document[0]) == {"name", "size", "matrix", "distortions", "rotation", "translation"}
 
 
 def test_cameras_json_object_form_and_errors(tmp_path, rig):
     entries = json.loads((save_calibration(rig, tmp_path / "c.json")).read_text())
     (tmp_path / "o.json").write_text(json.dumps({"cameras": entries, "metadata": {"units": "m"}}))
     group = load_calibration(tmp_path / "o.json")
-    assert group.metadata == {"units": "m"} and group.names == rig.names
+    assert group.metadata == {"units": "m"}
+    assert group.names == rig.names
     del entries[1]["matrix"]
     (tmp_path / "bad.json").write_text(json.dumps(entries))
     with pytest.raises(CalibrationError, match=r"bad.json: camera 'cam02': field 'matrix': missing"):

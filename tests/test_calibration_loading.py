@@ -71,4 +71,5 @@ def test_qca_is_sniffed_without_its_extension(tmp_path):
 def test_check_video_sizes_over_a_group(rig):
     sizes = {"cam01": (1920, 1080), "cam02": (1280, 720), "unknown": (1, 1)}
     warnings = check_video_sizes(rig, sizes)
-    assert len(warnings) == 1 and "cam02" in warnings[0]
+    assert len(warnings) == 1
+    assert "cam02" in warnings[0]

@@ -49,7 +49,8 @@ def test_demo_extrinsics_agree_with_independent_scene_calibration(demo):
         assert np.degrees(np.arccos(min(cos_angle, 1.0))) < 3.0
         # Both put the person (near the origin, 0 to 1.8 m up) in front, upright in the image.
         head, feet = a.project(np.array([[0, 0, 1.7], [0, 0, 0]]))
-        assert head[1] < feet[1] and (a.depth(np.zeros((1, 3))) > 0).all()
+        assert head[1] < feet[1]
+        assert (a.depth(np.zeros((1, 3))) > 0).all()
 
 
 def radial_shift_px(camera, radius):
@@ -75,7 +76,10 @@ def test_raw_distortions_match_checkerboard_calibration_better_than_pose2sim(dem
 def test_demo_videos_are_narrower_than_calibrated(demo):
     # The demo videos are 1080x1920: a warning, not an error, and the calibration is kept.
     warning = check_video_size(demo["cam01"], (1080, 1920))
-    assert warning and "1080x1920" in warning and "1088x1920" in warning and "cropping" in warning
+    assert warning
+    assert "1080x1920" in warning
+    assert "1088x1920" in warning
+    assert "cropping" in warning
     assert check_video_size(demo["cam01"], (1088, 1920)) is None
     assert "resized" in check_video_size(demo["cam01"], (544, 960))
     assert "cropped" in check_video_size(demo["cam01"], (1000, 1000))
@@ -144,4 +148,6 @@ def test_qca_errors(tmp_path, edit, message):
     path.write_text(edit(QCA))
     with pytest.raises(CalibrationError) as caught:
         load_calibration(path)
-    assert message in str(caught.value) and str(path) in str(caught.value) and "\n" not in str(caught.value)
+    assert message in str(caught.value)
+    assert str(path) in str(caught.value)
+    assert "\n" not in str(caught.value)

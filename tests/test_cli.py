@@ -46,9 +46,11 @@ def test_run_and_export_npz(session_dir, tmp_path, capfd, prefect_harness):
     code, out, err = run_cli(capfd, "export", session_dir, "--store", store, "--format", "npz", "--out", out_file)
     assert code == 0, err
     with np.load(out_file) as data:
-        assert data["joints3d"].shape == (8, 17, 3) and data["joints3d"].dtype == np.float32
+        assert data["joints3d"].shape == (8, 17, 3)
+        assert data["joints3d"].dtype == np.float32
         assert data["cov"].shape == (8, 17, 3, 3)
-        assert data["selected"].dtype == bool and data["selected"].sum() == 17 * 6
+        assert data["selected"].dtype == bool
+        assert data["selected"].sum() == 17 * 6
         assert list(data["joint_names"])[:2] == ["nose", "left_eye"]
         assert data["frames"].tolist() == list(range(8))
         truth = np.load(session_dir / "groundtruth.npz")["joints3d"]

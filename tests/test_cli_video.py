@@ -4,7 +4,7 @@ an unreadable video is a one-line error."""
 
 import numpy as np
 import zarr
-from test_video import faststart
+from conftest import faststart
 
 from flows.cli import main
 from harvest_tasks.session.demo import build_demo_session
@@ -23,7 +23,8 @@ def test_short_camera_limits_the_session_and_frames_run(tmp_path, capfd, prefect
     out, err = capfd.readouterr()
     assert code == 0, err
     rounds = zarr.open_group(str(tmp_path / "store" / "demo-single-person.zarr" / "round-0"), mode="r")
-    assert rounds["mean"].shape[0] == 6 and np.isfinite(rounds["mean"][:]).all()
+    assert rounds["mean"].shape[0] == 6
+    assert np.isfinite(rounds["mean"][:]).all()
 
     warning = [line for line in err.splitlines() if line.startswith("harvest: warning:")]
     assert any("cam02" in line and "shorter" in line for line in warning), err
@@ -39,5 +40,6 @@ def test_unreadable_video_is_a_one_line_error(tmp_path, capfd):
     _, err = capfd.readouterr()
     assert code == 2
     line = [l for l in err.splitlines() if l.startswith("harvest: error:")]
-    assert len(line) == 1 and "cam03.mp4" in line[0]
+    assert len(line) == 1
+    assert "cam03.mp4" in line[0]
     assert not (tmp_path / "store").exists()

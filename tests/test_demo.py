@@ -29,7 +29,8 @@ def test_single_person_session(tmp_path):
     assert (root / "videos" / "cam02.mp4").stat().st_size == DEMOS["Demo_SinglePerson"].members["cam02"].size
 
     session = load_session(root)
-    assert session.session_id == "demo-single-person" and session.manifest.fps == 60
+    assert session.session_id == "demo-single-person"
+    assert session.manifest.fps == 60
     assert session.camera_names == ["cam01", "cam02", "cam03", "cam04"]
     assert (session.frames.start, session.frames.stop) == (0, 100)
 
@@ -37,7 +38,8 @@ def test_single_person_session(tmp_path):
 def test_multi_person_session(tmp_path):
     root = _build(tmp_path, "Demo_MultiPerson")
     session = load_session(root)
-    assert session.session_id == "demo-multi-person" and session.frames.stop == 100
+    assert session.session_id == "demo-multi-person"
+    assert session.frames.stop == 100
 
 
 def test_unknown_demo(tmp_path):

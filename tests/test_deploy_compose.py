@@ -103,7 +103,9 @@ def test_every_service_has_a_healthcheck(services):
             assert "healthcheck" not in service or service["healthcheck"].get("disable"), name
             continue
         check = service.get("healthcheck")
-        assert check and check.get("test") and not check.get("disable"), f"{name} has no healthcheck"
+        assert check, f"{name} has no healthcheck"
+        assert check.get("test"), f"{name} has no healthcheck"
+        assert not check.get("disable"), f"{name} has no healthcheck"
 
 
 def test_images_are_pinned(services, dockerfile):
@@ -112,13 +114,19 @@ def test_images_are_pinned(services, dockerfile):
             continue
         image = service["image"]
         repository, _, tag = image.rpartition(":")
-        assert repository and "/" not in tag and tag and tag != "latest" and "@" not in repository, f"{name}: {image}"
+        assert repository, f"{name}: {image}"
+        assert "/" not in tag, f"{name}: {image}"
+        assert tag, f"{name}: {image}"
+        assert tag != "latest", f"{name}: {image}"
+        assert "@" not in repository, f"{name}: {image}"
         assert not tag.isdigit(), f"{name}: {image} pins a major version only"
     minio = [s["image"] for s in services.values() if "minio" in str(s.get("image", ""))]
-    assert minio and all(re.fullmatch(r"quay\.io/minio/minio:RELEASE\.\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ", i) for i in minio), minio
+    assert minio, minio
+    assert all(re.fullmatch(r"quay\.io/minio/minio:RELEASE\.\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ", i) for i in minio), minio
     assert services["postgres"]["image"].startswith("postgres:16.")
     base = next(args for instruction, args in dockerfile if instruction == "FROM").split()[0]
-    assert base.startswith("python:3.11-slim") and not base.endswith(":latest"), base
+    assert base.startswith("python:3.11-slim"), base
+    assert not base.endswith(":latest"), base
 
 
 def test_our_image_is_tagged_with_the_project_version(services):
@@ -132,7 +140,7 @@ def test_prefect_versions_match_the_installed_prefect(services, prefect_yaml, do
     image = services["prefect-server"]["image"]
     assert image == f"prefecthq/prefect:{prefect.__version__}-python3.11", (image, prefect.__version__)
     assert str(prefect_yaml["prefect-version"]) == prefect.__version__
-    pins = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    pins = (REPO / "constraints.txt").read_text().split()
     assert f"prefect=={prefect.__version__}" in pins
     base = next(args for instruction, args in dockerfile if instruction == "FROM").split()[0]
     assert image.rsplit("-python", 1)[1] == base.split(":")[1].split("-")[0]  # same Python in server and worker
@@ -157,7 +165,8 @@ def test_state_lives_in_named_volumes(compose, services):
     declared = set(compose.get("volumes") or {})
     for name in ("postgres", "object-store"):
         mounts = [str(v).split(":")[0] for v in services[name].get("volumes", [])]
-        assert mounts and all(m in declared for m in mounts), (name, mounts)
+        assert mounts, (name, mounts)
+        assert all(m in declared for m in mounts), (name, mounts)
 
 
 def test_depends_on_names_real_services(services):
@@ -177,17 +186,19 @@ def test_worker_polls_the_pool_of_prefect_yaml(services, prefect_yaml, dockerfil
     pool = pools.pop()
     worker = _command(services["worker"])
     assert worker[:3] == ["prefect", "worker", "start"]
-    assert _flag(worker, "--pool") == pool and _flag(worker, "--type") == "process"
+    assert _flag(worker, "--pool") == pool
+    assert _flag(worker, "--type") == "process"
     cmd = next(args for instruction, args in dockerfile if instruction == "CMD")
     image_default = yaml.safe_load(cmd)  # exec form is a JSON (so YAML) list
-    assert _flag(image_default, "--pool") == pool and _flag(image_default, "--type") == "process"
+    assert _flag(image_default, "--pool") == pool
+    assert _flag(image_default, "--type") == "process"
     assert f'pool="${{HARVEST_WORK_POOL:-{pool}}}"' in (REPO / "deploy" / "register.sh").read_text()
 
 
 def test_environment_the_code_reads_is_set(services, prefect_yaml):
     code = "\n".join(p.read_text() for d in CODE_DIRS for p in (REPO / d).rglob("*.py"))
     read_by_code = set(re.findall(r"[\"'](HARVEST_[A-Z0-9_]+)[\"']", code))
-    assert "HARVEST_S3_ENDPOINT" in read_by_code  # the store's endpoint variable (harvest_tasks/store.py)
+    assert "HARVEST_S3_ENDPOINT" in read_by_code  # the store's endpoint variable (harvest_tasks/store/layout.py)
     worker = _env(services["worker"])
     assert read_by_code <= set(worker), f"not set for the worker: {read_by_code - set(worker)}"
 
@@ -221,7 +232,8 @@ def test_buckets_created_for_the_configured_uris(services):
     env = _env(services["worker"])
     buckets = {arg.removeprefix("s3://").split("/")[0] for arg in command[2:]}
     for uri in (env["HARVEST_SESSIONS_ROOT"], env["HARVEST_STORE_URI"]):
-        assert uri.startswith("s3://") and uri.removeprefix("s3://").split("/")[0] in buckets, uri
+        assert uri.startswith("s3://"), uri
+        assert uri.removeprefix("s3://").split("/")[0] in buckets, uri
 
 
 def test_analytics_off_everywhere(services, dockerfile):
@@ -232,7 +244,8 @@ def test_analytics_off_everywhere(services, dockerfile):
     env = _dockerfile_env(dockerfile)
     assert {k: env.get(k) for k in ANALYTICS_OFF} == ANALYTICS_OFF
     register = (REPO / "deploy" / "register.sh").read_text()
-    assert "PREFECT_SERVER_ANALYTICS_ENABLED=false" in register and "DO_NOT_TRACK=1" in register
+    assert "PREFECT_SERVER_ANALYTICS_ENABLED=false" in register
+    assert "DO_NOT_TRACK=1" in register
 
 
 def test_schedule_is_a_valid_cron(services, prefect_yaml):
@@ -250,8 +263,6 @@ def test_schedule_is_a_valid_cron(services, prefect_yaml):
 def test_deployment_entrypoints_are_flows(prefect_yaml, name):
     deployment = next(d for d in prefect_yaml["deployments"] if d["name"] == name)
     path, function = deployment["entrypoint"].split(":")
-    if not (REPO / path).exists():
-        pytest.skip(f"{path} is not written yet")
     module_name = "_entrypoint_" + path.replace("/", "_").removesuffix(".py")
     spec = importlib.util.spec_from_file_location(module_name, REPO / path)
     module = importlib.util.module_from_spec(spec)
@@ -270,18 +281,20 @@ def test_deployment_entrypoints_are_flows(prefect_yaml, name):
 
 def test_dockerfile_installs_the_project(dockerfile):
     runs = " && ".join(args for instruction, args in dockerfile if instruction == "RUN")
-    torch_pin = next(d for d in tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
-                     if d.startswith("torch=="))
+    torch_pin = next(pin for pin in (REPO / "constraints.txt").read_text().split() if pin.startswith("torch=="))
     assert f"pip install {torch_pin} --index-url https://download.pytorch.org/whl/cpu" in runs
-    assert runs.index("download.pytorch.org") < runs.index("pip install .")
+    assert runs.index("download.pytorch.org") < runs.index("pip install -c constraints.txt .")
     users = [args for instruction, args in dockerfile if instruction == "USER"]
-    assert users and users[-1] not in ("root", "0")
+    assert users
+    assert users[-1] not in ("root", "0")
     copied = " ".join(args for instruction, args in dockerfile if instruction == "COPY")
     packages = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
-    for needed in [p.rstrip("*") for p in packages] + ["pyproject.toml", "prefect.yaml", "deploy"]:
+    for needed in [p.rstrip("*") for p in packages] + ["pyproject.toml", "constraints.txt", "prefect.yaml", "deploy"]:
         assert needed in copied, f"the image lacks {needed}"
     ignored = [line.strip() for line in (REPO / ".dockerignore").read_text().splitlines()
                if line.strip() and not line.startswith("#")]
-    for needed in [p.rstrip("*") for p in packages] + ["pyproject.toml", "README.md", "prefect.yaml", "deploy"]:
+    for needed in [p.rstrip("*") for p in packages] + ["pyproject.toml", "README.md", "constraints.txt", "prefect.yaml",
+                                                       "deploy"]:
         assert needed not in ignored, f".dockerignore drops {needed}"
-    assert ".venv" in ignored and ".git" in ignored
+    assert ".venv" in ignored
+    assert ".git" in ignored

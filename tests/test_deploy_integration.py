@@ -244,7 +244,9 @@ def _run(deployment, name: str, parameters: dict, timeout: float = 240):
         flow_run = run_deployment(name, parameters=parameters, timeout=timeout, poll_interval=1, as_subflow=False)
     seconds = time.perf_counter() - started
     deployment["worker"].check_alive()
-    assert flow_run.state is not None and flow_run.state.is_completed(), (
+    assert flow_run.state is not None, (
+        f"{name}: {flow_run.state!r}\nworker log:\n{deployment['worker'].tail(80)}")
+    assert flow_run.state.is_completed(), (
         f"{name}: {flow_run.state!r}\nworker log:\n{deployment['worker'].tail(80)}")
     assert flow_run.work_pool_name == POOL
     return flow_run, seconds
@@ -272,12 +274,12 @@ def test_run_deployment_harvests_into_s3(deployment):
     arrays, attrs = _read_round(deployment, deployment["store_uri"], "walk")
     assert arrays["mean"].shape == synthetic.joints3d.shape
     error = np.linalg.norm(arrays["mean"] - synthetic.joints3d, axis=-1)
-    assert np.isfinite(error).all() and error.mean() < 0.06
+    assert np.isfinite(error).all()
+    assert error.mean() < 0.06
     assert arrays["selected"].any()
     assert set(attrs["stages"]) >= {"heatmaps", "cubes", "limbs", "ps", "selection"}
 
 
-@pytest.mark.skipif(not (REPO / "flows" / "scan_sessions.py").exists(), reason="flows/scan_sessions.py is not written yet")
 def test_scan_sessions_deployment_harvests_new_sessions(deployment):
     from harvest_tasks.synthetic.scenes import make_synthetic_session
 

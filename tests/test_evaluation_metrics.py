@@ -37,7 +37,9 @@ def test_mpjpe_ignores_missing_and_masked_joints():
     mask = np.array([[False, True, True], [False, True, True]])
     assert metrics.mpjpe(pred, gt, mask) == 0.0
     per_joint = metrics.mpjpe_per_joint(pred, gt, mask)
-    assert np.isnan(per_joint[0]) and per_joint[1] == 0 and per_joint[2] == 0
+    assert np.isnan(per_joint[0])
+    assert per_joint[1] == 0
+    assert per_joint[2] == 0
 
 
 def test_pa_mpjpe_of_a_rotated_scaled_shifted_copy_is_zero():
@@ -55,7 +57,9 @@ def test_similarity_transform_recovers_the_transform():
     source = rng.normal(size=(10, 3))
     rotation, scale, shift = random_rotation(rng), 0.6, np.array([1.0, 2.0, -3.0])
     s, r, t = metrics.similarity_transform(source, scale * source @ rotation.T + shift)
-    assert s == pytest.approx(scale) and np.allclose(r, rotation) and np.allclose(t, shift)
+    assert s == pytest.approx(scale)
+    assert np.allclose(r, rotation)
+    assert np.allclose(t, shift)
 
 
 def test_pa_mpjpe_removes_scale_but_not_a_reflection():

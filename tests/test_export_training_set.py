@@ -61,13 +61,18 @@ def test_training_set_round_trip(video_session, tmp_path):
     out = export_training_set(video_session["store"], session, tmp_path / "walk-train.zarr")
     group = open_training_set(out)
     cameras = session.camera_names
-    assert group.attrs["joint_names"] == list(data.joint_names) and group.attrs["camera_names"] == cameras
-    assert group.attrs["input_size"] == 256 and group.attrs["heatmap_size"] == 64
+    assert group.attrs["joint_names"] == list(data.joint_names)
+    assert group.attrs["camera_names"] == cameras
+    assert group.attrs["input_size"] == 256
+    assert group.attrs["heatmap_size"] == 64
     assert group.attrs["heatmap_offset"] == 0.5  # the user's own heatmaps: cell centres
     crops, targets, mask = group["crops"][:], group["targets"][:], group["mask"][:]
-    assert crops.shape == (NUM_FRAMES, len(cameras), 256, 256, 3) and crops.dtype == np.uint8
-    assert targets.shape == (NUM_FRAMES, len(cameras), 17, 2) and targets.dtype == np.float32
-    assert mask.shape == (NUM_FRAMES, len(cameras), 17) and mask.dtype == bool
+    assert crops.shape == (NUM_FRAMES, len(cameras), 256, 256, 3)
+    assert crops.dtype == np.uint8
+    assert targets.shape == (NUM_FRAMES, len(cameras), 17, 2)
+    assert targets.dtype == np.float32
+    assert mask.shape == (NUM_FRAMES, len(cameras), 17)
+    assert mask.dtype == bool
     assert group["frames"][:].tolist() == list(range(NUM_FRAMES))
     assert np.array_equal(group["rois"][:], data.rois)
 
@@ -101,7 +106,8 @@ def test_training_set_round_trip(video_session, tmp_path):
 
 
 def test_heatmap_offset_of_a_model_spec_without_loading_it():
-    assert model_heatmap_offset("blazepose-full") == 0.0 and model_heatmap_offset("hourglass@x.pt") == 0.5
+    assert model_heatmap_offset("blazepose-full") == 0.0
+    assert model_heatmap_offset("hourglass@x.pt") == 0.5
     assert model_heatmap_offset(None) == 0.5
 
 

@@ -42,8 +42,10 @@ def test_second_run_is_all_cache_hits_and_a_ps_change_recomputes_from_ps(session
     assert all(r.cached for r in second), [(r.stage, r.cached) for r in second]
     changed = CONFIG.model_copy(update={"ps": CONFIG.ps.model_copy(update={"eps_voxels": 1.5})})
     third = {r.stage: r for r in harvest_session(str(session_dir), store, changed, report=False)}
-    assert third["heatmaps"].cached and third["cubes"].cached
-    assert not third["ps"].cached and third["ps"].chunks_computed == 2
+    assert third["heatmaps"].cached
+    assert third["cubes"].cached
+    assert not third["ps"].cached
+    assert third["ps"].chunks_computed == 2
 
 
 def test_dask_runner_gives_the_same_harvest(session_dir, tmp_path, prefect_harness):
@@ -72,7 +74,8 @@ def test_scan_harvests_new_sessions_reports_bad_ones_and_skips_unchanged(session
     store = str(tmp_path / "store")
     outcome = scan_sessions(str(root), store)
     assert outcome["walk"] == "harvested"
-    assert outcome["broken"].startswith("failed:") and "calibration" in outcome["broken"]
+    assert outcome["broken"].startswith("failed:")
+    assert "calibration" in outcome["broken"]
     again = scan_sessions(str(root), store)
     assert again["walk"] == "unchanged"
     (root / "walk" / "session.toml").write_text((root / "walk" / "session.toml").read_text() + "\n")

@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from harvest_tasks.fusion.grid import grid_origin, voxel_centres, world_to_voxel
+from harvest_tasks.fusion.grid import grid_origin, voxel_centres
 from harvest_tasks.fusion.peaks import apply_affine, heatmap_peaks, invert_affine
 
 
@@ -11,7 +11,6 @@ def test_voxel_centres_closed_form():
     assert torch.allclose(centres[0, 0, 0], torch.tensor([0.25, -2.75, -0.25], dtype=torch.float64))
     assert torch.allclose(centres[3, 2, 1], torch.tensor([1.75, -1.75, 0.25], dtype=torch.float64))
     assert torch.allclose(centres.mean(dim=(0, 1, 2)), cube[:3])
-    assert torch.allclose(world_to_voxel(centres[3, 2, 1], cube, 4), torch.tensor([3.0, 2.0, 1.0], dtype=torch.float64))
     assert torch.allclose(grid_origin(cube, 4), centres[0, 0, 0])
 
 

@@ -26,7 +26,8 @@ def scene_points(count=100, seed=0):
 
 
 def test_four_distortions_are_padded_and_arrays_frozen(camera):
-    assert camera.distortions.shape == (5,) and camera.distortions[4] == 0
+    assert camera.distortions.shape == (5,)
+    assert camera.distortions[4] == 0
     with pytest.raises(ValueError):
         camera.matrix[0, 0] = 1.0
 
@@ -38,23 +39,18 @@ def test_project_matches_opencv(camera):
     assert camera.project(points.reshape(10, 10, 3)).shape == (10, 10, 2)
 
 
-def test_center_depth_and_projection_matrices(camera):
+def test_center_depth_and_pinhole_projection(camera):
     center = camera.center
     np.testing.assert_allclose(camera.rotation_matrix @ center + camera.translation, 0, atol=1e-12)
     points = scene_points()
     homogeneous = np.column_stack([points, np.ones(len(points))])
-    in_camera = homogeneous @ camera.projection_matrix().T
+    extrinsics = np.hstack([camera.rotation_matrix, camera.translation[:, None]])  # [R | t]
+    in_camera = homogeneous @ extrinsics.T
     np.testing.assert_allclose(camera.depth(points), in_camera[:, 2], atol=1e-12)
     np.testing.assert_allclose(camera.to_camera(points), in_camera, atol=1e-12)
-    pinhole = homogeneous @ camera.pixel_projection_matrix().T
+    pinhole = homogeneous @ (camera.matrix @ extrinsics).T
     undistorted = Camera(camera.name, camera.size, camera.matrix, np.zeros(5), camera.rotation, camera.translation)
     np.testing.assert_allclose(undistorted.project(points), pinhole[:, :2] / pinhole[:, 2:], atol=1e-9)
-
-
-def test_undistort_round_trip(camera):
-    points = scene_points()
-    in_camera = camera.to_camera(points)
-    np.testing.assert_allclose(camera.undistort(camera.project(points)), in_camera[:, :2] / in_camera[:, 2:], atol=1e-10)
 
 
 def test_rotation_matrix_input_is_converted(camera):
@@ -77,7 +73,8 @@ def test_invalid_cameras_raise(camera, bad):
 
 def test_spec_round_trip_is_exact(camera):
     spec = camera.to_spec()
-    assert isinstance(spec, CameraSpec) and len(spec.distortions) == 4  # k3 = 0 stays Pose2Sim-shaped
+    assert isinstance(spec, CameraSpec)
+    assert len(spec.distortions) == 4  # k3 = 0 stays Pose2Sim-shaped
     again = Camera.from_spec(spec)
     for field in ("matrix", "distortions", "rotation", "translation"):
         np.testing.assert_array_equal(getattr(again, field), getattr(camera, field))
@@ -87,16 +84,15 @@ def test_spec_round_trip_is_exact(camera):
 
 def test_as_tensors_device_and_dtype(camera):
     tensors = camera.as_tensors(dtype=torch.float32)
-    assert tensors.matrix.dtype == torch.float32 and tensors.distortions.shape == (5,)
+    assert tensors.matrix.dtype == torch.float32
+    assert tensors.distortions.shape == (5,)
     np.testing.assert_allclose(tensors.rotation_matrix.numpy(), camera.rotation_matrix, atol=1e-7)
 
 
-def test_cropped_and_with_size(camera):
+def test_cropped(camera):
     points = scene_points()
     crop = camera.cropped(offset=(100, 40), size=(1280, 720))
     np.testing.assert_allclose(crop.project(points), camera.project(points) - [100, 40], atol=1e-9)
-    assert camera.with_size((1080, 1080)).size == (1080, 1080)
-    np.testing.assert_array_equal(camera.with_size((1080, 1080)).project(points), camera.project(points))
 
 
 def test_resized_maps_pixel_edges(camera):
@@ -122,14 +118,17 @@ def test_rotated_image_is_exact(camera, turns):
 
 def test_group_access_subset_and_spec():
     group = random_rig(3, seed=2)
-    assert group.names == ["cam01", "cam02", "cam03"] and len(group) == 3
-    assert group["cam02"] is group[1] and group.index("cam03") == 2
+    assert group.names == ["cam01", "cam02", "cam03"]
+    assert len(group) == 3
+    assert group["cam02"] is group[1]
+    assert group.index("cam03") == 2
     with pytest.raises(KeyError, match="cam09"):
         group["cam09"]
     sub = group.subset(["cam03", "cam01"])
     assert sub.names == ["cam03", "cam01"]
     spec = group.to_spec()
-    assert isinstance(spec, RigSpec) and spec.camera_names == group.names
+    assert isinstance(spec, RigSpec)
+    assert spec.camera_names == group.names
     assert CameraGroup.from_spec(spec).to_spec() == spec
     with pytest.raises(ValueError, match="unique"):
         CameraGroup([group[0], group[0]])
@@ -139,14 +138,11 @@ def test_group_projection_shapes_and_values():
     group = random_rig(3, seed=2)
     points = scene_points(24).reshape(4, 6, 3)
     pixels, depth = group.project_with_depth(points)
-    assert pixels.shape == (3, 4, 6, 2) and depth.shape == (3, 4, 6)
+    assert pixels.shape == (3, 4, 6, 2)
+    assert depth.shape == (3, 4, 6)
     for c, camera in enumerate(group):
         np.testing.assert_allclose(pixels[c], camera.project(points), atol=1e-10)
         np.testing.assert_allclose(group.depth(points)[c], camera.depth(points), atol=1e-12)
-    normalized = group.undistort(pixels)
-    for c, camera in enumerate(group):
-        in_camera = camera.to_camera(points)
-        np.testing.assert_allclose(normalized[c], in_camera[..., :2] / in_camera[..., 2:], atol=1e-9)
     with pytest.raises(ValueError, match="camera-first"):
         group.triangulate(pixels[:2])
 
@@ -162,15 +158,18 @@ def test_look_at_rotation_is_upright_in_z_up_world():
 
 def test_random_rig_cameras_look_at_target():
     group = random_rig(5, radius=4.5, height=1.6, size=(1280, 720), focal=900.0, seed=7)
-    assert len(group) == 5 and all(c.size == (1280, 720) for c in group)
+    assert len(group) == 5
+    assert all(c.size == (1280, 720) for c in group)
     for camera in group:
         center = camera.center
         assert np.hypot(center[0], center[1]) == pytest.approx(4.5)
         assert center[2] == pytest.approx(1.6)
         u, v = camera.project(np.zeros((1, 3)))[0]
-        assert abs(u - 639.5) < 0.02 * 1280 and abs(v - 359.5) < 0.02 * 720  # origin near the image centre
+        assert abs(u - 639.5) < 0.02 * 1280
+        assert abs(v - 359.5) < 0.02 * 720  # origin near the image centre
         assert camera.depth(np.zeros((1, 3)))[0] > 0
-        assert camera.distortions[4] == 0 and 0.98 * 900 <= camera.matrix[0, 0] <= 1.02 * 900
+        assert camera.distortions[4] == 0
+        assert 0.98 * 900 <= camera.matrix[0, 0] <= 1.02 * 900
     assert random_rig(5, seed=7).to_spec() == random_rig(5, seed=7).to_spec()
     # A standing person at the origin is in view of every camera.
     body = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.8], [0.5, 0.5, 1.0], [-0.5, -0.5, 1.0]])

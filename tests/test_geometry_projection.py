@@ -81,7 +81,8 @@ def test_rodrigues_gradient_is_finite_at_identity():
 def test_rotations_keep_batch_dims_and_float32():
     vectors = torch.randn(4, 5, 3, generator=torch.Generator().manual_seed(0))
     matrices = rodrigues_to_matrix(vectors)
-    assert matrices.shape == (4, 5, 3, 3) and matrices.dtype == torch.float32
+    assert matrices.shape == (4, 5, 3, 3)
+    assert matrices.dtype == torch.float32
     np.testing.assert_allclose(matrix_to_rodrigues(matrices).numpy(), vectors.numpy(), atol=1e-5)
 
 
@@ -134,7 +135,8 @@ def test_camera_parameters_broadcast_over_camera_axis():
     rotation_matrices = rodrigues_to_matrix(stacked[2])
     pixels, depth = project_points(points, stacked[0][:, None], stacked[1][:, None], rotation_matrices[:, None],
                                    stacked[3][:, None])
-    assert pixels.shape == (3, 7, 2) and depth.shape == (3, 7)
+    assert pixels.shape == (3, 7, 2)
+    assert depth.shape == (3, 7)
     for c, (matrix, distortions, rotation, translation) in enumerate(cameras):
         theirs = cv2.projectPoints(points.numpy(), rotation, translation, matrix, distortions)[0][:, 0]
         np.testing.assert_allclose(pixels[c].numpy(), theirs, atol=1e-8)
@@ -176,7 +178,8 @@ def test_projection_round_trips_through_undistort(device, dtype, tolerance):
     normalized = undistort_pixels(pixels, as_tensor(matrix), as_tensor(distortions))
     in_camera = world_to_camera(as_tensor(points), rotation_matrix, as_tensor(translation))
     expected = in_camera[:, :2] / in_camera[:, 2:]
-    assert normalized.dtype == dtype and normalized.device.type == device
+    assert normalized.dtype == dtype
+    assert normalized.device.type == device
     assert (normalized - expected).abs().max().item() < tolerance
     assert (depth > 0).all()
 

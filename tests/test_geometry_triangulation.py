@@ -93,7 +93,9 @@ def test_ransac_with_scores_and_min_views(rig, points):
     np.testing.assert_allclose(result.points3d, points[:10], atol=1e-6)
     assert not result.inliers[0].any()
     strict = rig.triangulate_ransac(pixels, scores, threshold_px=5.0, min_views=4)
-    assert np.isnan(strict.points3d).all() and not strict.inliers.any() and np.isnan(strict.reprojection_error).all()
+    assert np.isnan(strict.points3d).all()
+    assert not strict.inliers.any()
+    assert np.isnan(strict.reprojection_error).all()
 
 
 def test_ransac_nan_observations_and_too_few_views(rig, points):
@@ -101,7 +103,8 @@ def test_ransac_nan_observations_and_too_few_views(rig, points):
     pixels[:3, 0] = np.nan  # one view only
     pixels[1, 1] = np.nan
     result = rig.triangulate_ransac(pixels, threshold_px=5.0)
-    assert np.isnan(result.points3d[0]).all() and not result.inliers[:, 0].any()
+    assert np.isnan(result.points3d[0]).all()
+    assert not result.inliers[:, 0].any()
     np.testing.assert_allclose(result.points3d[1:], points[1:4], atol=1e-6)
     assert not result.inliers[1, 1]
 
@@ -147,7 +150,8 @@ def test_hypothesis_behind_its_own_cameras_is_rejected():
     mirrored = np.stack([group[c].project(behind_both) for c in range(2)])
     assert (group.depth(behind_both) < 0).all()
     result = group.triangulate_ransac(mirrored, threshold_px=2.0)
-    assert np.isnan(result.points3d).all() and not result.inliers.any()
+    assert np.isnan(result.points3d).all()
+    assert not result.inliers.any()
     sane = group.triangulate_ransac(pixels_in_front, threshold_px=2.0)
     np.testing.assert_allclose(sane.points3d, [[0.0, 0.0, -2.0]], atol=1e-9)
 

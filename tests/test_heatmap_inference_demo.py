@@ -25,11 +25,14 @@ def test_harvested_peaks_reproject_consistently(demo):
     frames = range(40, 60)
     heatmaps, rois, state = infer_heatmaps(sources, session.rig, frames, model, None, HeatmapConfig(batch_size=16),
                                            progress=lambda done, total: calls.append((done, total)), stats=stats)
-    assert heatmaps.shape == (20, 4, 17, 64, 64) and rois.shape == (20, 4, 2, 3)
-    assert calls[-1] == (20, 20) and all(t == 20 for _, t in calls)
+    assert heatmaps.shape == (20, 4, 17, 64, 64)
+    assert rois.shape == (20, 4, 2, 3)
+    assert calls[-1] == (20, 20)
+    assert all(t == 20 for _, t in calls)
     assert len(calls) <= 8  # 4 frames x 4 views per batch, a few batches cut short
     assert {"decode_s", "crop_s", "model_s", "track_s", "bootstraps"} <= set(stats)
-    assert state.tracking and state.frame == 59
+    assert state.tracking
+    assert state.frame == 59
 
     summary = triangulation_summary(session.rig, heatmaps, rois)
     print(f"Demo_SinglePerson frames 40..59: median reprojection error {summary.median_reprojection_px:.1f} px,",

@@ -9,7 +9,8 @@ import cv2
 import pytest
 import torch
 
-from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, Roi, crop_roi, to_input_tensor
+from harvest_tasks.geometry.crops import Roi, crop_roi
+from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, INPUT_SIZE, to_input_tensor
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.models.fetch import pull_demo_video
 from harvest_tasks.heatmaps.registry import (
@@ -67,8 +68,10 @@ def test_blazepose_heatmaps_on_a_person(blazepose):
     assert isinstance(blazepose, HeatmapModel)
     assert blazepose.model_id == "blazepose-full"
     assert (blazepose.input_size, blazepose.heatmap_size) == (256, 64)
-    assert blazepose.joint_names == COCO17_NAMES and blazepose.heatmap_offset == 0.0
-    assert len(blazepose.weights_sha256) == 64 and blazepose.weights_sha256 == state_dict_sha256(blazepose.module)
+    assert blazepose.joint_names == COCO17_NAMES
+    assert blazepose.heatmap_offset == 0.0
+    assert len(blazepose.weights_sha256) == 64
+    assert blazepose.weights_sha256 == state_dict_sha256(blazepose.module)
     try:
         path = pull_demo_video("cam01")
     except FetchError as exc:
@@ -77,10 +80,12 @@ def test_blazepose_heatmaps_on_a_person(blazepose):
     image = cv2.cvtColor(cap.read()[1], cv2.COLOR_BGR2RGB)
     cap.release()
     person = Roi(420.0, 750.0, 1100.0, 0.0)  # the subject of the first frame, as the detector finds him
-    x = torch.cat([to_input_tensor(crop_roi(image, person)), torch.zeros(1, 3, 256, 256)])
+    x = torch.cat([to_input_tensor(crop_roi(image, person, INPUT_SIZE)), torch.zeros(1, 3, 256, 256)])
     heatmaps = blazepose.heatmaps(x)
-    assert heatmaps.shape == (2, 17, 64, 64) and heatmaps.dtype == torch.float32
-    assert float(heatmaps.min()) >= 0.0 and float(heatmaps.max()) <= 1.0
+    assert heatmaps.shape == (2, 17, 64, 64)
+    assert heatmaps.dtype == torch.float32
+    assert float(heatmaps.min()) >= 0.0
+    assert float(heatmaps.max()) <= 1.0
     peaks = heatmaps.flatten(2).amax(-1)
     assert (peaks[0] > 0.5).sum() >= 15  # a person: confident on (almost) every joint
     assert float(peaks[0].median()) > float(peaks[1].median())  # a black crop: less so
@@ -103,7 +108,8 @@ def test_user_model_round_trip(user_module, tmp_path):
     torch.testing.assert_close(model.heatmaps(x), expected)
     # class attributes describe outputs that are scores already, and other joints
     scores = load_heatmap_model(f"torch:tiny_heatmap_net:Scores@{checkpoint}", device="cpu")
-    assert scores.joint_names[0] == "j0" and scores.heatmap_offset == 0.0
+    assert scores.joint_names[0] == "j0"
+    assert scores.heatmap_offset == 0.0
     with torch.no_grad():
         torch.testing.assert_close(scores.heatmaps(x), net(x).clamp_min(0))
 
@@ -114,8 +120,10 @@ def test_user_model_errors_are_one_line(user_module, tmp_path):
     with pytest.raises(ValueError) as err:
         load_heatmap_model(f"torch:tiny_heatmap_net:TinyNet@{foreign}", device="cpu")
     message = str(err.value)
-    assert "\n" not in message and "does not fit tiny_heatmap_net:TinyNet" in message
-    assert "missing keys: conv.weight" in message and "unexpected keys" in message
+    assert "\n" not in message
+    assert "does not fit tiny_heatmap_net:TinyNet" in message
+    assert "missing keys: conv.weight" in message
+    assert "unexpected keys" in message
 
     wrong_shape = user_module.TinyNet().state_dict()
     wrong_shape["head.weight"] = torch.zeros(5, 8, 1, 1)
@@ -154,9 +162,11 @@ def test_model_specs():
 
 def test_hourglass_forward_and_checkpoint(tmp_path):
     model = load_heatmap_model("hourglass", device="cpu")
-    assert model.heatmap_offset == 0.5 and model.joint_names == COCO17_NAMES
+    assert model.heatmap_offset == 0.5
+    assert model.joint_names == COCO17_NAMES
     heatmaps = model.heatmaps(torch.rand(2, 3, 256, 256))
-    assert heatmaps.shape == (2, 17, 64, 64) and float(heatmaps.min()) >= 0
+    assert heatmaps.shape == (2, 17, 64, 64)
+    assert float(heatmaps.min()) >= 0
     assert len(model.module.forward_stacks(torch.rand(1, 3, 256, 256))) == 2
     assert load_heatmap_model("hourglass", device="cpu").weights_sha256 == model.weights_sha256  # seeded
     trained = StackedHourglass()

@@ -8,22 +8,20 @@ crops resized to 256x256.  Models and video come through the harvest cache
 from __future__ import annotations
 
 import io
-import time
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
+from harvest_tasks.geometry.crops import Roi, crop_roi, project_to_image
 from harvest_tasks.heatmaps.models.blazepose import (
     COCO17_FROM_BLAZEPOSE,
+    INPUT_SIZE,
     BlazePoseLandmark,
-    Roi,
     coco17_heatmaps,
     coco17_landmarks,
-    crop_roi,
     heatmap_argmax,
-    project_to_image,
     to_input_tensor,
 )
 from harvest_tasks.heatmaps.models.cache import FetchError
@@ -61,7 +59,7 @@ def crops():
         if i in FRAMES:  # 1080x1920 portrait; the subject stays in the 1080x1080 square from y=200
             rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
             roi = Roi(x_center=540.0, y_center=740.0, side=1080.0)
-            out.append(crop_roi(rgb, roi))
+            out.append(crop_roi(rgb, roi, INPUT_SIZE))
         i += 1
     cap.release()
     return np.stack(out)
@@ -142,12 +140,14 @@ def test_gradients_reach_all_heatmap_weights(model_files, crops):
     m = BlazePoseLandmark.from_files(model_files.spec, model_files.state_dict).train()
     x = to_input_tensor(crops[:1])
     hm = coco17_heatmaps(m(x, outputs=["heatmap_logits"])["heatmap_logits"])
-    assert hm.shape == (1, 17, 64, 64) and hm.requires_grad
+    assert hm.shape == (1, 17, 64, 64)
+    assert hm.requires_grad
     target = torch.zeros_like(hm)
     torch.nn.functional.binary_cross_entropy_with_logits(hm, target).backward()
     params = dict(m.named_parameters())
     first = params[next(iter(params))]  # the stem convolution
-    assert first.grad is not None and first.grad.abs().sum() > 0
+    assert first.grad is not None
+    assert first.grad.abs().sum() > 0
     with_grad = [n for n, p in params.items() if p.grad is not None and p.grad.abs().sum() > 0]
     assert len(with_grad) > 100  # backbone + heatmap head
     # one SGD step changes the output
@@ -210,14 +210,3 @@ def test_coco17_mapping():
     hm = torch.arange(39.0).reshape(1, 39, 1, 1).expand(2, 39, 4, 4)
     out = coco17_heatmaps(hm)
     assert out[0, :, 0, 0].tolist() == [float(i) for i in COCO17_FROM_BLAZEPOSE]
-
-
-def test_cpu_speed_batch4(model, crops):
-    x = to_input_tensor(crops)
-    with torch.inference_mode():
-        model(x, outputs=["heatmap_logits"])
-        t = time.perf_counter()
-        model(x, outputs=["heatmap_logits"])
-        dt = time.perf_counter() - t
-    print(f"\nBlazePose heatmaps, batch 4, CPU: {dt * 1000:.1f} ms")
-    assert dt < 10.0

@@ -59,13 +59,15 @@ def test_warm_cache_needs_no_pip(warm, no_network):
     assert not no_network
     for files in again.values():
         sd = torch.load(files.state_dict, weights_only=True)
-        assert sd and all(isinstance(v, torch.Tensor) for v in sd.values())
+        assert sd
+        assert all(isinstance(v, torch.Tensor) for v in sd.values())
 
 
 def test_conversion_from_tflite_only_offline(warm, tmp_path, no_network):
     d = _seed(tmp_path, warm)
     files = pull_models(tmp_path, names=("pose_detection",))["pose_detection"]
-    assert files.state_dict.parent == d and files.spec.is_file()
+    assert files.state_dict.parent == d
+    assert files.spec.is_file()
     # a corrupted state dict is detected (digest recorded in the spec) and rebuilt offline
     files.state_dict.write_bytes(b"garbage")
     files2 = pull_models(tmp_path, names=("pose_detection",))["pose_detection"]
@@ -115,7 +117,9 @@ def test_pip_failure_is_a_one_line_fetch_error(tmp_path, monkeypatch):
     with pytest.raises(FetchError) as ei:
         pull_models(tmp_path)
     msg = str(ei.value)
-    assert "\n" not in msg and "Could not find a version" in msg and isinstance(ei.value, ModelError)
+    assert "\n" not in msg
+    assert "Could not find a version" in msg
+    assert isinstance(ei.value, ModelError)
 
 
 def test_unknown_model_name(tmp_path):

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks.heatmaps.models.blazepose import BlazePoseLandmark, crop_roi, project_to_image, to_input_tensor
+from harvest_tasks.geometry.crops import crop_roi, project_to_image
+from harvest_tasks.heatmaps.models.blazepose import INPUT_SIZE, BlazePoseLandmark, to_input_tensor
 from harvest_tasks.heatmaps.models.blazepose_detector import (
     NUM_ANCHORS,
     BlazePoseDetector,
@@ -73,7 +74,8 @@ def net_out(detector, frame0):
 
 def test_network_matches_litert_golden(net_out):
     _, out = net_out
-    assert out["raw_boxes"].shape == (NUM_ANCHORS, 12) and out["score_logits"].shape == (NUM_ANCHORS,)
+    assert out["raw_boxes"].shape == (NUM_ANCHORS, 12)
+    assert out["score_logits"].shape == (NUM_ANCHORS,)
     top = np.argsort(-out["score_logits"])[: len(LITERT_TOP)]
     assert top.tolist() == LITERT_TOP
     np.testing.assert_allclose(out["score_logits"][LITERT_TOP], LITERT_LOGITS, atol=2e-3)
@@ -81,9 +83,10 @@ def test_network_matches_litert_golden(net_out):
 
 
 def test_network_matches_litert_live(files, net_out):
-    interp_mod = pytest.importorskip("ai_edge_litert.interpreter", reason="ai-edge-litert not installed")
+    from ai_edge_litert.interpreter import Interpreter
+
     x, out = net_out
-    it = interp_mod.Interpreter(model_path=str(files["pose_detection"].tflite))
+    it = Interpreter(model_path=str(files["pose_detection"].tflite))
     it.allocate_tensors()
     it.set_tensor(it.get_input_details()[0]["index"], x.numpy().transpose(0, 2, 3, 1).copy())
     it.invoke()
@@ -120,7 +123,8 @@ def test_decode_boxes_against_hand_computation():
     torch.testing.assert_close(boxes[0], torch.tensor([0.25, 0.40, 0.45, 0.50]))
     torch.testing.assert_close(kps[0, 0], torch.tensor([0.25, 0.6]))
     dets = decode_detections(raw.numpy(), np.array([0.0]), anchors.numpy(), min_score=0.5)
-    assert len(dets) == 1 and dets[0].score == pytest.approx(0.5)
+    assert len(dets) == 1
+    assert dets[0].score == pytest.approx(0.5)
     assert decode_detections(raw.numpy(), np.array([-0.1]), anchors.numpy(), min_score=0.5) == []
     raw[0, 2] = -1.0  # negative width -> dropped, as MediaPipe does
     assert decode_detections(raw.numpy(), np.array([5.0]), anchors.numpy(), min_score=0.5) == []
@@ -146,14 +150,16 @@ def test_detect_then_landmarks_on_real_frame(detector, files, frame0):
     d = dets[0]
     assert d.score > 0.9
     hip = d.keypoints[0] * (w, h)
-    assert 0 < hip[0] < w and 0 < hip[1] < h
+    assert 0 < hip[0] < w
+    assert 0 < hip[1] < h
     roi = d.to_roi(w, h)
-    assert 0.3 * h < roi.side < 1.0 * h and abs(roi.rotation) < 0.5  # standing person
+    assert 0.3 * h < roi.side < 1.0 * h
+    assert abs(roi.rotation) < 0.5  # standing person
     lm_model = BlazePoseLandmark.from_files(files["pose_landmark_full"].spec, files["pose_landmark_full"].state_dict)
     with torch.inference_mode():
-        out = lm_model.eval()(to_input_tensor(crop_roi(frame0, roi)))
+        out = lm_model.eval()(to_input_tensor(crop_roi(frame0, roi, INPUT_SIZE)))
     assert float(out["pose_presence"][0]) > 0.9
-    xy = project_to_image(out["landmarks"][0, :33, :2], roi)
+    xy = project_to_image(out["landmarks"][0, :33, :2], roi, INPUT_SIZE)
     nose, l_hip, r_hip = xy[0], xy[23], xy[24]
     assert nose[1] < min(l_hip[1], r_hip[1])
     np.testing.assert_allclose((l_hip + r_hip) / 2, hip, atol=0.05 * roi.side)

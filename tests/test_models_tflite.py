@@ -7,12 +7,8 @@ import pytest
 import torch
 
 from harvest_tasks.heatmaps.models.tflite_graph import densify
-from harvest_tasks.heatmaps.models.tflite_torch import (
-    SPEC_FORMAT,
-    TFLiteModule,
-    _resize_bilinear_legacy,
-    _same_pads,
-)
+from harvest_tasks.heatmaps.models.tflite_spec import SPEC_FORMAT
+from harvest_tasks.heatmaps.models.tflite_torch import TFLiteModule, _resize_bilinear_legacy, _same_pads
 
 
 def _csr_encode_2d(dense: np.ndarray):

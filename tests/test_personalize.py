@@ -10,20 +10,17 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import write_noise_video_session
+from conftest import FAST_PERSONALIZE, fake_round, tiny_video_session
 
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
-from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.heatmaps.models.blazepose import Roi
+from harvest_tasks.geometry.crops import Roi, crop_affine, heatmap_affine
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.registry import StackedHourglass, load_heatmap_model, state_dict_sha256
-from harvest_tasks.heatmaps.tracking import crop_matrix, heatmap_affine
 from harvest_tasks.products.personalize import (
     PersonalizeConfig,
     TrainingSet,
     augment_sample,
     augmentation_affine,
-    crop_affine,
     gaussian_heatmaps,
     masked_heatmap_loss,
     next_round_config,
@@ -35,8 +32,8 @@ from harvest_tasks.products.personalize import (
     view_annotations,
 )
 from harvest_tasks.session.loading import SessionError, load_session
-from harvest_tasks.store.layout import open_session, round_group
-from harvest_tasks.synthetic.scenes import make_synthetic_session, person_roi, walking_sequence
+from harvest_tasks.store.layout import open_session
+from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 from storage_schemas.skeleton import load_skeleton
 
@@ -49,7 +46,8 @@ J = SKELETON.num_joints
 def test_gaussian_targets_closed_form():
     points = np.array([[10.3, 20.7], [np.nan, 3.0], [63.0, 0.0]])
     maps = gaussian_heatmaps(points, 64, sigma=1.0)
-    assert maps.shape == (3, 64, 64) and maps.dtype == np.float32
+    assert maps.shape == (3, 64, 64)
+    assert maps.dtype == np.float32
     v, u = np.mgrid[0:64, 0:64]
     expected = np.exp(-((u - 10.3) ** 2 + (v - 20.7) ** 2) / 2.0)
     np.testing.assert_allclose(maps[0], expected, atol=1e-6)
@@ -64,35 +62,12 @@ def test_crop_affine_matches_the_tracker_crops():
     roi = Roi(500.3, 800.7, 733.0, 0.4)
     for offset in (0.0, 0.5):
         image_to_crop = crop_affine(heatmap_affine(roi, 64, offset), 256, 64, offset)
-        np.testing.assert_allclose(image_to_crop, invert_affine(crop_matrix(roi, 256)), atol=1e-9)
-
-
-def _fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
-    """A finished round in a store: walking-body means, 70% selected, ROIs, noisy peaks."""
-    rng = np.random.default_rng(seed)
-    mean = walking_sequence(num_frames, 30.0, SKELETON, seed=seed)
-    pixels = np.moveaxis(rig.project(mean), 0, 1)  # (F, C, J, 2)
-    rois = np.stack([[person_roi(pixels[f, c], heatmap_size) for c in range(len(rig))] for f in range(num_frames)])
-    peaks = np.concatenate([pixels + rng.normal(0, 2.0, pixels.shape), rng.uniform(0.2, 1.0, pixels.shape[:3] + (1,))], -1)
-    selected = rng.random((num_frames, J)) < 0.7
-    r = round_group(group, 0)
-    r.create_array("mean", data=mean.astype(np.float32))
-    r.create_array("selected", data=selected)
-    r.create_array("rois", data=rois)
-    r.create_array("peaks", data=peaks.astype(np.float32))
-    for stage in ("ps", "selection"):
-        r.create_array(f"done/{stage}", data=np.ones(1, bool))
-    return r, mean, selected, rois, peaks
-
-
-@pytest.fixture
-def rig():
-    return random_rig(4, radius=4.5, height=1.6, size=(320, 240), focal=180.0, seed=1, target=(0.0, 0.0, 0.9))
+        np.testing.assert_allclose(image_to_crop, invert_affine(roi.crop_to_image_matrix(256)), atol=1e-9)
 
 
 def test_targets_centred_on_projected_selected_joints(tmp_path, rig):
     group = open_session(tmp_path / "store", "s", joint_names=list(SKELETON.joint_names), camera_names=rig.names)
-    r, mean, selected, rois, peaks = _fake_round(group, rig)
+    r, mean, selected, rois, peaks = fake_round(group, rig)
     frames = np.array([0, 3, 7])
     ann = view_annotations(r, rig, frames, "ps-sel", 64)
     expected = apply_affine(rois[frames][:, :, None], np.moveaxis(rig.project(mean[frames]), 0, 1))
@@ -103,7 +78,8 @@ def test_targets_centred_on_projected_selected_joints(tmp_path, rig):
     maps = gaussian_heatmaps(ann.uv, 64)
     f, c, j = np.argwhere(ann.mask)[0]
     v, u = np.unravel_index(maps[f, c, j].argmax(), (64, 64))
-    assert abs(u - expected[f, c, j, 0]) <= 0.5 and abs(v - expected[f, c, j, 1]) <= 0.5
+    assert abs(u - expected[f, c, j, 0]) <= 0.5
+    assert abs(v - expected[f, c, j, 1]) <= 0.5
 
     everything = view_annotations(r, rig, frames, "ps", 64)
     np.testing.assert_array_equal(everything.mask, np.broadcast_to(inside, everything.mask.shape))
@@ -113,7 +89,8 @@ def test_targets_centred_on_projected_selected_joints(tmp_path, rig):
     hm_sel = view_annotations(r, rig, np.arange(24), "hm-sel", 64, hm_fraction=0.7)
     all_hm = view_annotations(r, rig, np.arange(24), "hm", 64)
     share = hm_sel.mask.sum((0, 1)) / all_hm.mask.sum((0, 1))
-    assert np.all(share > 0.6) and np.all(share < 0.8)
+    assert np.all(share > 0.6)
+    assert np.all(share < 0.8)
     scores = peaks[..., 2]
     for j in range(J):  # the kept maxima are the strongest of their joint type
         kept, dropped = scores[..., j][hm_sel.mask[..., j]], scores[..., j][all_hm.mask[..., j] & ~hm_sel.mask[..., j]]
@@ -127,7 +104,9 @@ def test_projection_behind_the_camera_is_masked(rig):
     points = np.array([[[0.0, 0.0, 0.9], behind.tolist()]])
     rois = np.broadcast_to(np.array([[0.2, 0, 0], [0, 0.2, 0]]), (1, len(rig), 2, 3))
     uv, ok = project_to_heatmaps(rig, points, rois)
-    assert ok[0, :, 0].all() and not ok[0, 0, 1] and np.isnan(uv[0, 0, 1]).all()
+    assert ok[0, :, 0].all()
+    assert not ok[0, 0, 1]
+    assert np.isnan(uv[0, 0, 1]).all()
 
 
 # --------------------------------------------------------------------------- loss and augmentation
@@ -142,8 +121,10 @@ def test_masked_loss_ignores_unselected_joints():
     per = (torch.sigmoid(logits) - targets).pow(2).mean((-1, -2))
     assert float(loss.detach()) == pytest.approx(float(per[mask].mean().detach()), rel=1e-6)
     loss.backward()
-    assert logits.grad[0, 3].abs().max() == 0 and logits.grad[1, 9].abs().max() == 0
-    assert logits.grad[0, 4].abs().max() > 0 and logits.grad[1, 3].abs().max() > 0
+    assert logits.grad[0, 3].abs().max() == 0
+    assert logits.grad[1, 9].abs().max() == 0
+    assert logits.grad[0, 4].abs().max() > 0
+    assert logits.grad[1, 3].abs().max() > 0
     changed = targets.clone()
     changed[0, 3] = 5.0  # an unselected joint's target does not matter at all
     assert float(masked_heatmap_loss(logits, changed, mask)) == pytest.approx(float(loss), rel=1e-6)
@@ -181,7 +162,8 @@ def test_rotation_and_scale_move_image_and_joints_together():
     affine = augmentation_affine(s, rotation_deg=25.0, scale=0.8)
     image, moved, _ = augment_sample(context, s, point, np.ones(1, bool), affine, False, [0])
     ys, xs = np.nonzero(image[..., 0] > 128)
-    assert abs(xs.mean() - moved[0, 0]) < 1.0 and abs(ys.mean() - moved[0, 1]) < 1.0
+    assert abs(xs.mean() - moved[0, 0]) < 1.0
+    assert abs(ys.mean() - moved[0, 1]) < 1.0
 
 
 def _tiny_set(n=4, s=256, h=64, seed=0):
@@ -197,7 +179,9 @@ def test_one_fine_tuning_step_reduces_the_loss():
     module = StackedHourglass(num_joints=J, channels=32, stacks=1, depth=3).train()
     data = _tiny_set()
     x, targets, mask = data.batch(range(4), None, PersonalizeConfig())
-    assert x.shape == (4, 3, 256, 256) and targets.shape == (4, J, 64, 64) and mask.shape == (4, J)
+    assert x.shape == (4, 3, 256, 256)
+    assert targets.shape == (4, J, 64, 64)
+    assert mask.shape == (4, J)
     optimizer = torch.optim.RMSprop(module.parameters(), lr=2.5e-4)
     before = training_step(module, optimizer, x, targets, mask)
     with torch.no_grad():
@@ -210,7 +194,8 @@ def test_one_fine_tuning_step_reduces_the_loss():
 def test_split_alternates_blocks():
     train, held = split_frames(100, PersonalizeConfig(block_frames=20))
     assert list(held) == list(range(20, 40)) + list(range(60, 80))
-    assert len(train) == 60 and not set(train) & set(held)
+    assert len(train) == 60
+    assert not set(train) & set(held)
     train, _ = split_frames(100, PersonalizeConfig(block_frames=20, max_train_frames=10))
     assert len(train) == 10
     with pytest.raises(ValueError, match="no held-out frames"):
@@ -222,7 +207,8 @@ def test_spec_with_checkpoint():
     assert spec_with_checkpoint("blazepose-full@/old.pt", "/new.pt") == "blazepose-full@/new.pt"
     assert spec_with_checkpoint("torch:pkg.mod:Net@/old.pt", "/n.pt") == "torch:pkg.mod:Net@/n.pt"
     config = next_round_config(PipelineConfig(), "hourglass@/x.pt")
-    assert config.heatmaps.model == "hourglass@/x.pt" and config.ps == PipelineConfig().ps
+    assert config.heatmaps.model == "hourglass@/x.pt"
+    assert config.ps == PipelineConfig().ps
     with pytest.raises(ValueError, match="unknown heatmap model"):
         spec_with_checkpoint("nonet", "/x.pt")
     # the paper's rate for networks like its hourglass; the converted BlazePose needs a far smaller one
@@ -269,56 +255,58 @@ def test_checkpoint_of_another_architecture_is_a_clear_error(blazepose, tmp_path
 
 # --------------------------------------------------------------------------- rounds on a tiny video session
 
-def _video_session(tmp_path, rig, num_frames=24):
-    return write_noise_video_session(tmp_path / "tiny", rig, num_frames, np.random.default_rng(0))
-
-
 @pytest.fixture
 def tiny_round(tmp_path, rig):
-    root = _video_session(tmp_path, rig)
+    root = tiny_video_session(tmp_path, rig)
     session = load_session(root)
     store = str(tmp_path / "store")
     group = open_session(store, session.session_id, joint_names=list(SKELETON.joint_names), camera_names=rig.names,
                          skeleton=SKELETON.model_dump(mode="json"))
-    r, *_ = _fake_round(group, session.rig)
+    r, *_ = fake_round(group, session.rig)
     hourglass = load_heatmap_model("hourglass", device="cpu")
     r.attrs.update({"heatmap_model": "hourglass", "heatmap_weights_sha256": hourglass.weights_sha256,
                     "frame_start": 0, "frame_stop": 24})
     return session, store
 
 
-FAST = dict(epochs=1, block_frames=6, min_annotations=10, batch_size=4, max_train_frames=2)
-
-
 def test_round_is_versioned_cached_and_loads_for_the_next_round(tiny_round, tmp_path):
     session, store = tiny_round
     config = PipelineConfig(heatmaps={"model": "hourglass"})
-    pconfig = PersonalizeConfig(**FAST)
+    pconfig = PersonalizeConfig(**FAST_PERSONALIZE)
     result = personalize_round(session, store, config, 0, pconfig, device="cpu")
-    assert not result.reused and result.round_index == 1 and result.arm == "ps-sel"
+    assert not result.reused
+    assert result.round_index == 1
+    assert result.arm == "ps-sel"
     assert result.checkpoint.endswith(f"tiny.models/round-1-{result.weights_sha256[:16]}.pt")
     assert result.model_spec == f"hourglass@{result.checkpoint}"
-    assert len(result.train_frames) == 2 and set(result.heldout_frames) == set(range(6, 12)) | set(range(18, 24))
-    assert result.figures["steps"] == 2 and result.figures["views"] == 8
+    assert len(result.train_frames) == 2
+    assert set(result.heldout_frames) == set(range(6, 12)) | set(range(18, 24))
+    assert result.figures["steps"] == 2
+    assert result.figures["views"] == 8
     models = tmp_path / "store" / "tiny.models"
     record = json.loads((models / f"round-1-{result.key}.json").read_text())
-    assert record["key"] == result.key and record["config"]["epochs"] == 1
+    assert record["key"] == result.key
+    assert record["config"]["epochs"] == 1
     assert json.loads((models / "round-1.json").read_text()) == record
     model = load_heatmap_model(result.model_spec, device="cpu")
     assert model.weights_sha256 == result.weights_sha256
     assert next_round_config(config, result.model_spec).heatmaps.model == result.model_spec
 
     again = personalize_round(session, store, config, 0, pconfig, device="cpu")
-    assert again.reused and again.key == result.key and again.weights_sha256 == result.weights_sha256
-    other = personalize_round(session, store, config, 0, PersonalizeConfig(**{**FAST, "arm": "hm"}), device="cpu")
-    assert not other.reused and other.key != result.key and other.checkpoint != result.checkpoint
+    assert again.reused
+    assert again.key == result.key
+    assert again.weights_sha256 == result.weights_sha256
+    other = personalize_round(session, store, config, 0, PersonalizeConfig(**{**FAST_PERSONALIZE, "arm": "hm"}), device="cpu")
+    assert not other.reused
+    assert other.key != result.key
+    assert other.checkpoint != result.checkpoint
     assert personalize_round(session, store, config, 0, pconfig, device="cpu").reused  # the other arm did not evict it
 
 
 def test_too_few_annotations_refuses_and_writes_nothing(tiny_round, tmp_path):
     session, store = tiny_round
     with pytest.raises(ValueError, match="fewer than min_annotations=100000: not fine-tuning"):
-        personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**{**FAST, "min_annotations": 100000}),
+        personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**{**FAST_PERSONALIZE, "min_annotations": 100000}),
                           device="cpu")
     assert not (tmp_path / "store" / "tiny.models").exists()
 
@@ -326,7 +314,7 @@ def test_too_few_annotations_refuses_and_writes_nothing(tiny_round, tmp_path):
 def test_unfinished_round_and_heatmap_only_sessions_are_refused(tiny_round, tmp_path):
     session, store = tiny_round
     with pytest.raises(ValueError, match="has no round-3"):
-        personalize_round(session, store, PipelineConfig(), 3, PersonalizeConfig(**FAST), device="cpu")
+        personalize_round(session, store, PipelineConfig(), 3, PersonalizeConfig(**FAST_PERSONALIZE), device="cpu")
     synthetic = make_synthetic_session(tmp_path / "synthetic", num_frames=4)
     with pytest.raises(SessionError, match="brings its own heatmaps .* needs videos"):
         personalize_round(load_session(synthetic.path), store, PipelineConfig(), 0, PersonalizeConfig(), device="cpu")
@@ -336,18 +324,18 @@ def test_remote_store_keeps_the_checkpoint_there_and_a_local_copy_for_the_regist
     import fsspec
 
     monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
-    session = load_session(_video_session(tmp_path, rig))
+    session = load_session(tiny_video_session(tmp_path, rig))
     store = "memory://personalize-test-store"
     group = open_session(store, session.session_id, joint_names=list(SKELETON.joint_names), camera_names=rig.names)
-    r, *_ = _fake_round(group, session.rig)
+    r, *_ = fake_round(group, session.rig)
     r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0})
     try:
-        result = personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**FAST), device="cpu")
+        result = personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**FAST_PERSONALIZE), device="cpu")
         assert result.checkpoint == f"{store}/tiny.models/round-1-{result.weights_sha256[:16]}.pt"
         assert fsspec.filesystem("memory").exists(f"/personalize-test-store/tiny.models/round-1-{result.key}.json")
         local = result.model_spec.partition("@")[2]
         assert local.startswith(str(tmp_path / "cache"))
         assert load_heatmap_model(result.model_spec, device="cpu").weights_sha256 == result.weights_sha256
-        assert personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**FAST), device="cpu").reused
+        assert personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**FAST_PERSONALIZE), device="cpu").reused
     finally:
         fsspec.filesystem("memory").rm("/personalize-test-store", recursive=True)

@@ -6,24 +6,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_personalize import FAST, SKELETON, _fake_round, _video_session, rig  # noqa: F401 - fixtures
+from conftest import FAST_PERSONALIZE, fake_round, tiny_video_session
 
 from harvest_tasks.heatmaps.registry import StackedHourglass
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.store.layout import open_session, round_group
 from harvest_tasks.synthetic.scenes import make_synthetic_session
+from storage_schemas.skeleton import load_skeleton
+
+SKELETON = load_skeleton("coco17")
 
 
 @pytest.fixture
-def tiny(tmp_path, rig):  # noqa: F811
+def tiny(tmp_path, rig):
     from harvest_tasks.heatmaps.registry import load_heatmap_model
 
-    root = _video_session(tmp_path, rig)
+    root = tiny_video_session(tmp_path, rig)
     session = load_session(root)
     store = str(tmp_path / "store")
     group = open_session(store, session.session_id, joint_names=list(SKELETON.joint_names), camera_names=rig.names,
                          skeleton=SKELETON.model_dump(mode="json"))
-    r, *_ = _fake_round(group, session.rig)
+    r, *_ = fake_round(group, session.rig)
     r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0, "frame_stop": 24,
                     "heatmap_weights_sha256": load_heatmap_model("hourglass", device="cpu").weights_sha256})
     return root, store, group
@@ -51,11 +54,13 @@ def test_flow_harvests_each_round_with_the_previous_rounds_model(tiny, monkeypat
     monkeypatch.setattr(module, "harvest_session", fake_harvest(calls, group))
     summaries = module.personalize([str(root)], store, rounds=2, arm="ps-sel",
                                    config=PipelineConfig(heatmaps={"model": "hourglass"}),
-                                   pconfig=PersonalizeConfig(**FAST), evaluate=False)
+                                   pconfig=PersonalizeConfig(**FAST_PERSONALIZE), evaluate=False)
     (summary,) = summaries
     first, second = summary["models"]
     assert [c[0] for c in calls] == [0, 1, 2]
-    assert calls[0][1] == "hourglass" and calls[1][1] == first["model_spec"] and calls[2][1] == second["model_spec"]
+    assert calls[0][1] == "hourglass"
+    assert calls[1][1] == first["model_spec"]
+    assert calls[2][1] == second["model_spec"]
     assert f"round-1-{first['weights_sha256'][:16]}.pt" in first["model_spec"]
     assert f"round-2-{second['weights_sha256'][:16]}.pt" in second["model_spec"]
     assert second["base_model"] == first["model_spec"]
@@ -81,13 +86,18 @@ def test_cli_reports_a_checkpoint_of_another_architecture_in_one_line(tiny, tmp_
     monkeypatch.setattr(module, "harvest_session", fake_harvest([], group))
     code, _, err = run_cli(capfd, "personalize", root, "--store", store, "--no-loco")
     lines = [line for line in err.splitlines() if line.startswith("harvest: error")]
-    assert code == 2 and len(lines) == 1 and "does not fit hourglass" in lines[0], err
+    assert code == 2, err
+    assert len(lines) == 1, err
+    assert "does not fit hourglass" in lines[0], err
 
 
 def test_cli_refuses_a_session_without_video(tmp_path, capfd):
     synthetic = make_synthetic_session(tmp_path / "synthetic", num_frames=4)
     code, _, err = run_cli(capfd, "personalize", synthetic.path, "--store", tmp_path / "store")
-    assert code == 2 and "brings its own heatmaps" in err and "needs videos" in err
+    assert code == 2
+    assert "brings its own heatmaps" in err
+    assert "needs videos" in err
     assert not (tmp_path / "store").exists()
     code, _, err = run_cli(capfd, "train3d", synthetic.path, "--store", tmp_path / "store")
-    assert code == 2 and "harvest: error:" in err
+    assert code == 2
+    assert "harvest: error:" in err

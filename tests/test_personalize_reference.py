@@ -57,16 +57,21 @@ def test_heldout_figures_skip_leave_one_camera_out_below_three_cameras(harvests)
 
     synthetic, full, subset, root, _ = harvests
     three = heldout_figures(subset, str(root / "store-subset"), 0, np.arange(4, 8))
-    assert three["frames"] == 4 and three["loco_count"] > 0 and set(three["loco_median_px_per_camera"]) == set(subset.camera_names)
-    assert "loco_skipped" not in three and three["reprojection_count"] > 0
+    assert three["frames"] == 4
+    assert three["loco_count"] > 0
+    assert set(three["loco_median_px_per_camera"]) == set(subset.camera_names)
+    assert "loco_skipped" not in three
+    assert three["reprojection_count"] > 0
 
     shutil.copytree(synthetic.path, root / "walk2")
     _with_cameras(root / "walk2", full.camera_names[:2])
     two = load_session(root / "walk2")
     _harvest(two, root / "store-two")
     figures = heldout_figures(two, str(root / "store-two"), 0, np.arange(4, 8))
-    assert figures["loco_skipped"].startswith("2 cameras") and "loco_median_px" not in figures
-    assert figures["reprojection_median_px"] > 0 and 0 < figures["selected_fraction"] <= 1
+    assert figures["loco_skipped"].startswith("2 cameras")
+    assert "loco_median_px" not in figures
+    assert figures["reprojection_median_px"] > 0
+    assert 0 < figures["selected_fraction"] <= 1
 
 
 def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those(harvests):
@@ -77,7 +82,8 @@ def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those
     assert subset.input_digest() != full.input_digest()
     assert subset.external_camera_map == [2, 0, 1]
     group = finished_round_group(str(root / "store-subset"), subset.session_id, 0)
-    assert group["peaks"].shape[1] == 3 and list(ctx.group.attrs["camera_names"]) == subset.camera_names
+    assert group["peaks"].shape[1] == 3
+    assert list(ctx.group.attrs["camera_names"]) == subset.camera_names
     error = np.linalg.norm(group["mean"][:] - synthetic.joints3d, axis=-1)
     assert np.nanmedian(error) < 0.06  # three cameras still harvest the walk to a few centimetres
 
@@ -92,10 +98,13 @@ def test_evaluate_round_against_a_reference_harvest(harvests, tmp_path):
     full_group = finished_round_group(str(root / "store-full"), full.session_id, 0)
     errors = reference_joint_errors(subset_group, full_group, np.arange(8))
     assert result.reference.mpjpe_all == pytest.approx(np.nanmean(errors), rel=1e-5)
-    assert result.groundtruth is not None and result.reference_source.endswith("round 0")
-    assert any("against" in line for line in result.summary_lines()) and "against the reference" in result.markdown()
+    assert result.groundtruth is not None
+    assert result.reference_source.endswith("round 0")
+    assert any("against" in line for line in result.summary_lines())
+    assert "against the reference" in result.markdown()
     itself = evaluate_round(root / "store-full", full, loco=False, write=False, reference_store=root / "store-full")
-    assert itself.reference.mpjpe_all == 0.0 and itself.reference.pcp == 1.0
+    assert itself.reference.mpjpe_all == 0.0
+    assert itself.reference.pcp == 1.0
 
     short = root / "walk-short"
     shutil.copytree(synthetic.path, short)
@@ -149,7 +158,8 @@ def test_reference_joint_errors_and_figures_in_closed_form(tmp_path):
     assert figures["reference_3d_mean"] == pytest.approx(e.mean(), abs=1e-5)
     assert figures["reference_3d_selected_mean"] == pytest.approx(e[selected[frames]].mean(), abs=1e-5)
     assert figures["reference_3d_within_0.05"] == pytest.approx((e <= 0.05).mean(), abs=1e-4)
-    assert figures["reference_3d_count"] == e.size and "unseen_camera_median_px" not in figures
+    assert figures["reference_3d_count"] == e.size
+    assert "unseen_camera_median_px" not in figures
 
     other = _round(open_session(str(tmp_path / "other"), "s", joint_names=list(SKELETON.joint_names), camera_names=names,
                                 skeleton=SKELETON.model_dump(mode="json")), mean, selected, frame_stop=99)
@@ -203,10 +213,14 @@ def test_cli_evaluate_against_a_reference_store(harvests, tmp_path, capfd):
                  "--reference-store", str(root / "store-full"), "--reference-session", str(full.root)])
     out, err = capfd.readouterr()
     assert code == 0, err
-    assert "against " in out and "leave-one-camera-out error" in out
+    assert "against " in out
+    assert "leave-one-camera-out error" in out
     result = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
-    assert result["reference"]["mpjpe_all"] > 0 and result["num_cameras"] == 3
+    assert result["reference"]["mpjpe_all"] > 0
+    assert result["num_cameras"] == 3
 
     code = main(["evaluate", str(subset.root), "--store", str(root / "store-subset"), "--reference-session", str(full.root)])
     out, err = capfd.readouterr()
-    assert code == 2 and len(err.strip().splitlines()) == 1 and "--reference-store" in err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert "--reference-store" in err

@@ -81,8 +81,11 @@ def test_changed_ps_config_recomputes_ps_not_heatmaps(tmp_path):
     changed = CONFIG.model_copy(update={"ps": CONFIG.ps.model_copy(update={"eps_voxels": 1.5})})
     _, second = run_all(synthetic.path, tmp_path / "store", changed)
     computed = {r.stage: r.chunks_computed for r in second}
-    assert computed["heatmaps"] == 0 and computed["cubes"] == 0
-    assert computed["limbs"] == 1 and computed["ps"] == 1 and computed["selection"] == 1
+    assert computed["heatmaps"] == 0
+    assert computed["cubes"] == 0
+    assert computed["limbs"] == 1
+    assert computed["ps"] == 1
+    assert computed["selection"] == 1
     assert {r.stage: r.key for r in first}["heatmaps"] == {r.stage: r.key for r in second}["heatmaps"]
 
 

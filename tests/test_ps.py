@@ -132,7 +132,8 @@ def coco_problem(grid, seed, voxel_size_mm, **unary_options):
 def test_fft_matches_direct_on_16_grid_with_coco_tree():
     grid = 16
     unaries, limb_lengths = coco_problem(grid, seed=0, voxel_size_mm=130.0, sigma=1.0, noise_floor=1e-3)
-    assert float(limb_lengths[1:].min()) < 2.5 and float(limb_lengths.max()) > 3.5  # short and long shells
+    assert float(limb_lengths[1:].min()) < 2.5
+    assert float(limb_lengths.max()) > 3.5  # short and long shells
     # Random limb lengths 2-6 voxels, as in the brief (the pose's own lengths are checked above).
     generator = torch.Generator().manual_seed(1)
     random_lengths = 2.0 + 4.0 * torch.rand(17, generator=generator, dtype=torch.float64)
@@ -273,14 +274,16 @@ def test_shell_kernel_voxel_counts(length, eps, count):
     assert kernel.shape == (2 * radius + 1,) * 3
     assert int(kernel.sum()) == count
     assert bool((kernel == kernel.flip(0, 1, 2)).all())
-    assert bool((kernel == kernel.permute(1, 2, 0)).all()) and bool((kernel == kernel.permute(1, 0, 2)).all())
+    assert bool((kernel == kernel.permute(1, 2, 0)).all())
+    assert bool((kernel == kernel.permute(1, 0, 2)).all())
 
 
 def test_shell_offsets_are_within_bounds():
     for length, eps in [(4.3, 1.0), (2.0, 0.5), (7.0, 1.0)]:
         offsets = shell_offsets(length, eps).to(torch.float64)
         norms = torch.linalg.vector_norm(offsets, dim=1)
-        assert bool((norms >= length - eps - 1e-9).all()) and bool((norms <= length + eps + 1e-9).all())
+        assert bool((norms >= length - eps - 1e-9).all())
+        assert bool((norms <= length + eps + 1e-9).all())
         assert len(offsets) == int(shell_kernel(length, eps).sum())
 
 
@@ -390,7 +393,8 @@ def test_tree_schedules():
     upward = leaves_to_root_order(parents)
     downward = root_to_leaves_order(parents)
     assert sorted(upward) == sorted(downward) == list(range(17))
-    assert downward[0] == 11 and upward[-1] == 11
+    assert downward[0] == 11
+    assert upward[-1] == 11
     for joint, parent in enumerate(parents):
         if parent != -1:
             assert upward.index(joint) < upward.index(parent)

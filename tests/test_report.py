@@ -75,7 +75,8 @@ def test_figures_on_the_synthetic_store(harvested, data):
     assert all(0 < v < 3 * image_px_per_heatmap_px for v in figures.reprojection_px_per_camera.values())
     # Rigid synthetic limbs: the body's limb lengths hardly move over time.
     body = {k: v for k, v in figures.limb_stability_pct.items() if "eye" not in k and "ear" not in k}
-    assert max(body.values()) < 5 and figures.limb_stability_pct_median < 5
+    assert max(body.values()) < 5
+    assert figures.limb_stability_pct_median < 5
     assert abs(figures.limb_lengths["left_hip-left_knee"] - 0.45) < 0.03
     assert figures.mpjpe_selected < figures.mpjpe_all < 0.06
     assert set(figures.stage_seconds) == set(stages.STAGES)
@@ -90,8 +91,10 @@ def test_figures_on_the_synthetic_store(harvested, data):
 def test_figures_without_groundtruth_or_timings(harvested, data):
     session, _, _ = harvested
     figures = round_figures(data, session.rig)
-    assert figures.mpjpe_all is None and figures.joints[0].mpjpe_selected is None
-    assert figures.stage_seconds == {} and figures.total_seconds is None
+    assert figures.mpjpe_all is None
+    assert figures.joints[0].mpjpe_selected is None
+    assert figures.stage_seconds == {}
+    assert figures.total_seconds is None
     gt = load_groundtruth(session.root / "groundtruth.npz", data.joint_names)
     assert gt.shape == (NUM_FRAMES, data.num_joints, 3)
 
@@ -183,14 +186,19 @@ def test_html_report_is_self_contained(harvested, tmp_path):
     parser.close()
     assert parser.canvases == 1
     payload = json.loads(parser.data)
-    assert len(payload["joints"]) == NUM_FRAMES and payload["frames"] == list(range(NUM_FRAMES))
-    assert all(len(pose) == 17 and all(len(p) == 3 for p in pose) for pose in payload["joints"])
-    assert len(payload["joint_names"]) == 17 and len(payload["edges"]) == 16
+    assert len(payload["joints"]) == NUM_FRAMES
+    assert payload["frames"] == list(range(NUM_FRAMES))
+    assert all(len(pose) == 17 for pose in payload["joints"])
+    assert all(len(p) == 3 for pose in payload["joints"] for p in pose)
+    assert len(payload["joint_names"]) == 17
+    assert len(payload["edges"]) == 16
     assert np.array(payload["selected"]).shape == (NUM_FRAMES, 17)
     assert len(payload["cameras"]) == len(session.rig)
-    assert "http://" not in text and "https://" not in text
+    assert "http://" not in text
+    assert "https://" not in text
     assert all(not ref.startswith(("http:", "https:", "//")) for _, ref in parser.refs)
-    assert len(parser.images) == len(report.pictures) and all(s.startswith("data:image/png;base64,") for s in parser.images)
+    assert len(parser.images) == len(report.pictures)
+    assert all(s.startswith("data:image/png;base64,") for s in parser.images)
     assert set(Path(p).name for p in report.pictures.values()) <= {p.name for p in (tmp_path / "report").iterdir()}
     assert json.loads(Path(report.figures_json).read_text())["num_frames"] == NUM_FRAMES
     assert not list((tmp_path / "report").glob(".*"))
@@ -199,5 +207,6 @@ def test_html_report_is_self_contained(harvested, tmp_path):
 def test_viewer_data_subsamples_long_rounds(harvested, data):
     session, _, _ = harvested
     payload = viewer_data(data, session.rig, fps=30, max_frames=3)
-    assert payload["frames"] == [0, 3, 6] and payload["fps"] == 10
+    assert payload["frames"] == [0, 3, 6]
+    assert payload["fps"] == 10
     assert len(payload["joints"]) == len(payload["selected"]) == 3

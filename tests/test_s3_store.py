@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from moto.server import ThreadedMotoServer
 
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
@@ -14,13 +15,6 @@ from harvest_tasks.store.layout import mark_done, open_session, pending_chunks, 
 from harvest_tasks.store.rounds import finished_round_group
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
-
-try:
-    from moto.server import ThreadedMotoServer
-except ImportError:  # pragma: no cover - the test extra brings moto[server]
-    if os.environ.get("CI"):
-        raise
-    pytest.skip("moto[server] is not installed (pip install -e '.[test]')", allow_module_level=True)
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(300)
@@ -63,7 +57,9 @@ def test_create_buckets_is_idempotent(s3_endpoint, capsys):
     assert create.main(["s3://harvest-a", "harvest-b"]) == 0
     assert create.main(["harvest-a"]) == 0
     out = capsys.readouterr().out
-    assert "bucket harvest-a created" in out and "bucket harvest-b created" in out and "bucket harvest-a exists" in out
+    assert "bucket harvest-a created" in out
+    assert "bucket harvest-b created" in out
+    assert "bucket harvest-a exists" in out
 
 
 def test_round_trip_and_done_markers_over_s3(bucket):
@@ -104,7 +100,8 @@ def test_stages_on_synthetic_session_with_s3_store(bucket, tmp_path):
     mean = finished_round_group(store_uri, session_id)["mean"][:]
     assert mean.shape == synthetic.joints3d.shape
     error = np.linalg.norm(mean - synthetic.joints3d, axis=-1)
-    assert np.isfinite(error).all() and error.mean() < 0.06
+    assert np.isfinite(error).all()
+    assert error.mean() < 0.06
 
     again = stages.HarvestContext(load_session(synthetic.path), store_uri, config)
     assert [getattr(stages, f"{s}_stage")(again).chunks_computed for s in stages.STAGES] == [0] * len(stages.STAGES)

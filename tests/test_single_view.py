@@ -10,9 +10,7 @@ import torch
 from conftest import write_noise_video_session
 
 from harvest_tasks.fusion.peaks import apply_affine
-from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.heatmaps.models.blazepose import Roi
-from harvest_tasks.products.personalize import crop_affine
+from harvest_tasks.geometry.crops import Roi, crop_affine
 from harvest_tasks.products.single_view import (
     SingleView3D,
     SingleViewConfig,
@@ -84,20 +82,17 @@ def test_predict_shapes_and_checkpoint_round_trip(tmp_path):
     path = save_single_view(model, tmp_path / "sv.pt", SKELETON.joint_names, {"note": "test"})
     loaded = load_single_view(path, device="cpu")
     np.testing.assert_allclose(loaded.predict(crop), one, atol=1e-6)
-    assert loaded.joint_names == SKELETON.joint_names and loaded.meta["note"] == "test"
+    assert loaded.joint_names == SKELETON.joint_names
+    assert loaded.meta["note"] == "test"
     image = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
     in_image = loaded.predict_image(image, Roi(320.0, 240.0, 300.0, 0.0))
-    assert in_image.shape == (J, 3) and np.all(np.abs(in_image[:, 0] - 320) < 400)
+    assert in_image.shape == (J, 3)
+    assert np.all(np.abs(in_image[:, 0] - 320) < 400)
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a single-view model checkpoint"):
         load_single_view(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="does not exist"):
         load_single_view(tmp_path / "missing.pt")
-
-
-@pytest.fixture
-def rig():
-    return random_rig(4, radius=4.5, height=1.6, size=(320, 240), focal=180.0, seed=1, target=(0.0, 0.0, 0.9))
 
 
 def test_targets_are_crop_pixels_and_root_relative_camera_depth(rig):
@@ -108,7 +103,8 @@ def test_targets_are_crop_pixels_and_root_relative_camera_depth(rig):
     rois = np.stack([[person_roi(pixels[f, c], 64) for c in range(4)] for f in range(3)])
     session = SimpleNamespace(camera_names=rig.names, rig=rig)
     xyz, ok = camera_targets(session, mean, rois, 256, 64, 0.5, root_indices(SKELETON.joint_names))
-    assert xyz.shape == (3, 4, J, 3) and ok.all()
+    assert xyz.shape == (3, 4, J, 3)
+    assert ok.all()
     lh, rh = SKELETON.index("left_hip"), SKELETON.index("right_hip")
     np.testing.assert_allclose(xyz[..., lh, 2] + xyz[..., rh, 2], 0.0, atol=1e-9)
     cam = rig[2]
@@ -159,16 +155,21 @@ def _tiny_harvested_session(tmp_path, rig, num_frames=12):
 def test_train3d_from_a_harvested_round(rig, tmp_path):
     session, store = _tiny_harvested_session(tmp_path, rig)
     data = single_view_samples(session, store)
-    assert len(data) == 48 and data.contexts.shape[1:] == (384, 384, 3) and data.mask.mean() > 0.5
+    assert len(data) == 48
+    assert data.contexts.shape[1:] == (384, 384, 3)
+    assert data.mask.mean() > 0.5
     config = SingleViewConfig(epochs=1, batch_size=8, block_frames=3, **SMALL)
     figures = train3d([session.root], store, tmp_path / "model.pt", config, device="cpu")
-    assert figures["rounds"] == [0] and figures["heldout"]["views"] == 24 and figures["train"]["steps"] == 3
+    assert figures["rounds"] == [0]
+    assert figures["heldout"]["views"] == 24
+    assert figures["train"]["steps"] == 3
     assert figures["heldout_mean_pose"]["joints"] == figures["heldout"]["joints"] > 0
     predictor = load_single_view(tmp_path / "model.pt")
     assert predictor.input_size == config.input_size == 128  # the round's 256-pixel crops, resampled
     crop = cv2.resize(data.contexts[0, 64:320, 64:320], (128, 128), interpolation=cv2.INTER_AREA)
     assert predictor.predict(crop).shape == (J, 3)
-    assert predictor.meta["sessions"] == ["tiny"] and predictor.meta["heldout_views"] == 24
+    assert predictor.meta["sessions"] == ["tiny"]
+    assert predictor.meta["heldout_views"] == 24
     with pytest.raises(ValueError, match="no session 'tiny' in store"):
         train3d([session.root], str(tmp_path / "empty-store"), tmp_path / "m.pt", config)
 
@@ -191,14 +192,19 @@ def test_cli_train3d_and_predict3d(rig, tmp_path, capfd):
     assert main(["train3d", str(session.root), "--store", store, "--epochs", "1", "--input-size", "64",
                  "--out", str(out)]) == 0
     figures = json.loads(capfd.readouterr().out)
-    assert figures["model"] == str(out) and out.is_file() and load_single_view(out).input_size == 64
+    assert figures["model"] == str(out)
+    assert out.is_file()
+    assert load_single_view(out).input_size == 64
     assert "heldout_mean_pose" in figures
     assert main(["train3d", str(session.root), "--store", store, "--input-size", "100", "--out", str(tmp_path / "x.pt")]) == 2
-    assert "multiple of 32" in capfd.readouterr().err and not (tmp_path / "x.pt").exists()
+    assert "multiple of 32" in capfd.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
     image = tmp_path / "person.png"
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8))
     assert main(["predict3d", str(image), "--model", str(out), "--roi", "160,120,200"]) == 0
     result = json.loads(capfd.readouterr().out)
-    assert len(result["joints"]) == J and len(result["joints"][0]) == 3 and result["roi"][:3] == [160.0, 120.0, 200.0]
+    assert len(result["joints"]) == J
+    assert len(result["joints"][0]) == 3
+    assert result["roi"][:3] == [160.0, 120.0, 200.0]
     assert main(["predict3d", str(image), "--model", str(out), "--roi", "1,2"]) == 2
     assert "expected X,Y,SIDE" in capfd.readouterr().err

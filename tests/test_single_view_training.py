@@ -92,7 +92,8 @@ def test_resampled_batches_keep_targets_on_the_image_content():
         data.mask[i, 0] = True
     config = SingleViewConfig(rotation_deg=20, scale=0.2, flip=False)
     x, xyz, mask = make_batch(data, range(len(data)), rng, config, range(J), output_size=128)
-    assert x.shape == (4, 3, 128, 128) and xyz.shape == (4, J, 3)
+    assert x.shape == (4, 3, 128, 128)
+    assert xyz.shape == (4, J, 3)
     for i in range(len(data)):
         if not mask[i, 0]:
             continue
@@ -127,7 +128,8 @@ def test_training_on_a_learnable_signal_beats_the_mean_pose_on_held_out_views():
     config = SingleViewConfig(epochs=12, batch_size=8, input_size=64, learning_rate=1e-3, rotation_deg=0, scale=0,
                               flip=False, **TINY)
     model, figures = train_single_view(train, config, device="cpu")
-    assert figures["steps"] == 12 * 8 and figures["epoch_losses"][-1] < figures["epoch_losses"][0]
+    assert figures["steps"] == 12 * 8
+    assert figures["epoch_losses"][-1] < figures["epoch_losses"][0]
     trained, baseline = evaluate_single_view(model, test), mean_pose_errors(train, test)
     assert trained["xy_px_mean"] < 0.6 * baseline["xy_px_mean"]
     assert trained["z_abs_mean"] < 0.8 * baseline["z_abs_mean"]

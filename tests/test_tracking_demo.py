@@ -35,24 +35,32 @@ def tracked(tmp_path_factory):
 
 def test_outputs_follow_the_convention(tracked):
     heatmaps, rois = tracked["heatmaps"], tracked["rois"]
-    assert heatmaps.shape == (len(FRAMES), 4, 17, 64, 64) and heatmaps.dtype == np.float16
-    assert rois.shape == (len(FRAMES), 4, 2, 3) and rois.dtype == np.float64
-    assert np.isfinite(heatmaps).all() and heatmaps.min() >= 0 and heatmaps.max() <= 1
+    assert heatmaps.shape == (len(FRAMES), 4, 17, 64, 64)
+    assert heatmaps.dtype == np.float16
+    assert rois.shape == (len(FRAMES), 4, 2, 3)
+    assert rois.dtype == np.float64
+    assert np.isfinite(heatmaps).all()
+    assert heatmaps.min() >= 0
+    assert heatmaps.max() <= 1
 
 
 def test_subject_stays_tracked_over_the_whole_sequence(tracked):
     stats1, stats2 = tracked["stats"]
-    assert stats1["bootstraps"] == 1 and stats2["bootstraps"] == 0  # resumed, not re-detected
+    assert stats1["bootstraps"] == 1
+    assert stats2["bootstraps"] == 0  # resumed, not re-detected
     assert stats1["rejected_jumps"] == stats2["rejected_jumps"] == 0
-    assert tracked["final"].tracking and tracked["final"].frame == FRAMES[-1]
+    assert tracked["final"].tracking
+    assert tracked["final"].frame == FRAMES[-1]
     summary = triangulation_summary(tracked["rig"], tracked["heatmaps"], tracked["rois"])
     print("Demo_SinglePerson tracking:", summary.figures())
     assert summary.joints_per_frame.min() >= 14
     # every view's crop holds the subject: the projected 3D estimate lies inside the heatmap
-    assert summary.in_crop.min() >= 0.85 and summary.in_crop.mean() > 0.98
+    assert summary.in_crop.min() >= 0.85
+    assert summary.in_crop.mean() > 0.98
     # a plausible body box that moves smoothly (world units: metres)
     extent = np.nanmax(summary.points3d, axis=1) - np.nanmin(summary.points3d, axis=1)
-    assert (extent[:, 2] > 0.9).all() and (extent[:, 2] < 2.0).all()
+    assert (extent[:, 2] > 0.9).all()
+    assert (extent[:, 2] < 2.0).all()
     assert (extent[:, :2] < 2.0).all()
     assert summary.centre_steps.max() < 0.5  # 4 frames apart at 60 fps
     assert summary.median_reprojection_px < 20

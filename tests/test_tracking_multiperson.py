@@ -22,7 +22,7 @@ def demo(tmp_path_factory):
 def test_subject_does_not_jump_to_the_other_person(demo):
     session, sources, model = demo
     detector = load_detector("cpu")
-    first = [s.read_one(0) for s in sources]
+    first = [s.read([0])[0] for s in sources]
     people = [len(detector.detect(image)) for image in first]
     assert sum(n >= 2 for n in people) >= 2  # the bystander is really there (the detector separates them in 2 views)
 
@@ -30,9 +30,12 @@ def test_subject_does_not_jump_to_the_other_person(demo):
     heatmaps, rois, state = infer_heatmaps(sources, session.rig, FRAMES, model, None, HeatmapConfig(), stats=stats)
     summary = triangulation_summary(session.rig, heatmaps, rois)
     print("Demo_MultiPerson tracking:", summary.figures(), {k: stats[k] for k in ("bootstraps", "redetections")})
-    assert stats["bootstraps"] == 1 and stats["rejected_jumps"] == 0 and state.tracking
+    assert stats["bootstraps"] == 1
+    assert stats["rejected_jumps"] == 0
+    assert state.tracking
     assert summary.joints_per_frame.min() >= 12
     assert summary.centre_steps.max() < 0.3  # 4 frames apart; the two people stand ~1 m apart
     assert summary.in_crop.mean() > 0.95
     extent = np.nanmax(summary.points3d, axis=1) - np.nanmin(summary.points3d, axis=1)
-    assert (extent[:, 2] > 0.9).all() and (extent[:, 2] < 2.0).all()  # one body, not two mixed
+    assert (extent[:, 2] > 0.9).all()
+    assert (extent[:, 2] < 2.0).all()  # one body, not two mixed

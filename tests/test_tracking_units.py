@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, Roi
+from harvest_tasks.geometry.crops import Roi, heatmap_affine
+from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES
 from harvest_tasks.heatmaps.models.blazepose_detector import PoseDetection
 from harvest_tasks.heatmaps.tracking import (
     Tracker,
     TrackerState,
     TrackingParams,
     crop_images,
-    heatmap_affine,
     roi_from_points,
     tracker_state_from_heatmaps,
     triangulate_heatmaps,
@@ -93,7 +93,8 @@ def test_roi_from_points_contains_the_points_upright():
     roi = roi_from_points(points, 0.25, up=(hip, shoulder))
     assert roi.rotation == pytest.approx(angle, abs=1e-9)
     uv = points @ heatmap_affine(roi, 64, 0.5)[:, :2].T + heatmap_affine(roi, 64, 0.5)[:, 2]
-    assert uv.min() > 64 * 0.25 / 1.5 - 1 and uv.max() < 64 - 64 * 0.25 / 1.5
+    assert uv.min() > 64 * 0.25 / 1.5 - 1
+    assert uv.max() < 64 - 64 * 0.25 / 1.5
     assert roi.side == pytest.approx(400 * 1.5, rel=0.05)
     assert roi_from_points(np.full((3, 2), np.nan), 0.25) is None
 
@@ -105,7 +106,8 @@ def test_state_round_trips_through_strict_json():
     back = TrackerState.from_dict(json.loads(text))
     np.testing.assert_array_equal(back.joints3d, state.joints3d)
     np.testing.assert_array_equal(back.view_ok, state.view_ok)
-    assert back.frame == 41 and back.tracking
+    assert back.frame == 41
+    assert back.tracking
     with pytest.raises(ValueError, match="the rig has 3"):
         TrackerState.coerce(state.to_dict(), 3)
 
@@ -113,10 +115,12 @@ def test_state_round_trips_through_strict_json():
 def test_state_from_synthetic_heatmaps_recovers_the_pose(rig, pose):
     heatmaps, rois = _render(rig, pose)
     state = tracker_state_from_heatmaps(rig, heatmaps, rois, frame=9)
-    assert state.tracking and state.frame == 9
+    assert state.tracking
+    assert state.frame == 9
     np.testing.assert_allclose(state.joints3d, pose, atol=0.01)
     bad = tracker_state_from_heatmaps(rig, np.zeros_like(heatmaps), rois, frame=9)
-    assert not bad.tracking and not bad.has_pose
+    assert not bad.tracking
+    assert not bad.has_pose
 
 
 def _detections(rig, people, scores):
@@ -164,11 +168,15 @@ def test_update_accepts_motion_and_rejects_a_jump(rig, pose):
     state = tracker_state_from_heatmaps(rig, heatmaps, rois, frame=10)
     moved = pose + [0.02, 0.0, 0.0]
     state, replan = tracker.update(state, 11, *_render(rig, moved))
-    assert not replan and state.tracking and state.frame == 11
+    assert not replan
+    assert state.tracking
+    assert state.frame == 11
     np.testing.assert_allclose(state.joints3d, moved, atol=0.01)
     assert state.velocity[0] == pytest.approx(0.01, abs=0.005)  # half-smoothed from zero
     jumped, _ = tracker.update(state, 12, *_render(rig, pose + [1.5, 0.0, 0.0]))
-    assert not jumped.tracking and jumped.lost == 1 and tracker.stats["rejected_jumps"] == 1
+    assert not jumped.tracking
+    assert jumped.lost == 1
+    assert tracker.stats["rejected_jumps"] == 1
     np.testing.assert_allclose(jumped.joints3d, state.joints3d)  # the old pose stays the prior
 
 
@@ -176,4 +184,5 @@ def test_triangulation_ignores_weak_peaks(rig, pose):
     heatmaps, rois = _render(rig, pose)
     heatmaps[:, 3] *= 0.1  # left ear below the peak threshold in every view
     estimate = triangulate_heatmaps(rig, heatmaps, rois, TrackingParams(peak_threshold=0.3))
-    assert np.isnan(estimate.points3d[3]).all() and estimate.num_joints == 16
+    assert np.isnan(estimate.points3d[3]).all()
+    assert estimate.num_joints == 16

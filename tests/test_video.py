@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import logging
 import shutil
-import struct
 
+import av
 import cv2
 import numpy as np
 import pytest
+from av.video.frame import PictureType
+from conftest import faststart
 
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.models.fetch import pull_demo_video
 from harvest_tasks.heatmaps.video import (
+    MAX_FORWARD_GRAB,
     ImageFolderSource,
     VideoError,
     VideoSource,
@@ -20,6 +23,7 @@ from harvest_tasks.heatmaps.video import (
     count_frames,
     open_frames,
 )
+from harvest_tasks.session.demo import demo_files
 
 
 @pytest.fixture(scope="module")
@@ -44,59 +48,16 @@ def reference_frames(demo_video):
     return frames
 
 
-def _atoms(data, start, end):
-    i = start
-    while i < end:
-        size, kind = struct.unpack(">I4s", data[i:i + 8])
-        header = 8
-        if size == 1:
-            size, header = struct.unpack(">Q", data[i + 8:i + 16])[0], 16
-        elif size == 0:
-            size = end - i
-        yield kind, i, size, header
-        i += size
-
-
-def faststart(data: bytes) -> bytes:
-    """The same MP4 with its index (moov) moved before the media data, as `ffmpeg -movflags
-    +faststart` writes it: a recording cut short then keeps its header."""
-    top = list(_atoms(data, 0, len(data)))
-    moov = next(a for a in top if a[0] == b"moov")
-    mdat = next(a for a in top if a[0] == b"mdat")
-    assert moov[1] > mdat[1], "already faststart"
-    index = bytearray(data[moov[1]:moov[1] + moov[2]])
-    shift = len(index)
-
-    def fix(start, end):
-        for kind, i, size, header in _atoms(index, start, end):
-            if kind in (b"trak", b"mdia", b"minf", b"stbl"):
-                fix(i + header, i + size)
-            elif kind in (b"stco", b"co64"):
-                width, fmt = (4, ">I") if kind == b"stco" else (8, ">Q")
-                count = struct.unpack(">I", index[i + 12:i + 16])[0]
-                for k in range(count):
-                    o = i + 16 + width * k
-                    index[o:o + width] = struct.pack(fmt, struct.unpack(fmt, index[o:o + width])[0] + shift)
-
-    fix(8, len(index))
-    out = bytearray()
-    for kind, i, size, _ in top:
-        if kind == b"moov":
-            continue
-        if kind == b"mdat":
-            out += index
-        out += data[i:i + size]
-    return bytes(out)
-
-
 def test_demo_video_count_size_and_frames(demo_video, reference_frames):
     assert count_frames(demo_video) == 100 == len(reference_frames)
     with open_frames(demo_video) as source:
         assert isinstance(source, VideoSource)
-        assert source.size == (1080, 1920) and source.num_frames == 100
+        assert source.size == (1080, 1920)
+        assert source.num_frames == 100
         frames = source.read([0, 1, 2, 50, 51, 99, 3])  # forward, a jump, and back
         for index, frame in zip([0, 1, 2, 50, 51, 99, 3], frames):
-            assert frame.dtype == np.uint8 and frame.shape == (1920, 1080, 3)
+            assert frame.dtype == np.uint8
+            assert frame.shape == (1920, 1080, 3)
             np.testing.assert_array_equal(frame, cv2.cvtColor(reference_frames[index], cv2.COLOR_BGR2RGB))
         with pytest.raises(VideoError, match=r"frame 100 cannot be decoded.*last decodable frame is 99"):
             source.read([100])
@@ -123,7 +84,9 @@ def test_truncated_video_keeps_its_first_frames(demo_video, reference_frames, tm
     with pytest.raises(VideoError) as err:
         source.read([n - 2, n + 5])
     message = str(err.value)
-    assert "\n" not in message and str(cut) in message and f"last decodable frame is {n - 1}" in message
+    assert "\n" not in message
+    assert str(cut) in message
+    assert f"last decodable frame is {n - 1}" in message
     np.testing.assert_array_equal(source.read([5])[0], cv2.cvtColor(reference_frames[5], cv2.COLOR_BGR2RGB))
 
     # a session over this camera and complete ones is limited by it, with a warning naming it
@@ -166,7 +129,8 @@ def test_image_folder_source(reference_frames, tmp_path):
     (folder / "notes.txt").write_text("not a frame")
     assert count_frames(folder) == 12
     source = open_frames(folder)
-    assert isinstance(source, ImageFolderSource) and source.size == (108, 192)
+    assert isinstance(source, ImageFolderSource)
+    assert source.size == (108, 192)
     frames = source.read([10, 2, 11])
     for index, frame in zip([10, 2, 11], frames):
         np.testing.assert_array_equal(frame, cv2.cvtColor(small[index], cv2.COLOR_BGR2RGB))
@@ -181,3 +145,99 @@ def test_image_folder_source(reference_frames, tmp_path):
         source.read([13])
     with pytest.raises(VideoError, match="no images"):
         open_frames(tmp_path / "images")
+
+
+# Seeking: frame k read after a jump is frame k of a decode from the start. Each step of these orders
+# jumps back or further ahead than MAX_FORWARD_GRAB, so every read but the first seeks.
+DEMO_SEEKS = [99, 50, 3, 61, 26, 88, 41]
+CLIP_SEEKS = [110, 57, 5, 62, 13, 91, 37]
+
+# x264 settings: B-frames in a pyramid, and either one GOP for the whole clip or short open GOPs
+# (key frames that B-frames of the GOP before depend on), in the containers that seek differently.
+B_FRAME_CLIPS = {
+    "long-gop.mp4": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-pyramid=normal",
+    "long-gop.ts": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-pyramid=normal",
+    "open-gop.mkv": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-pyramid=normal:open-gop=1",
+    "open-gop.ts": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-pyramid=normal:open-gop=1",
+}
+
+
+def _all_seek(order: list[int]) -> bool:
+    return all(b < a or b > a + MAX_FORWARD_GRAB for a, b in zip(order, order[1:]))
+
+
+def _sequential_frames(path, wanted: set[int], block: int = 10) -> dict[int, np.ndarray]:
+    """The wanted frames of one decode from the start (read block by block: no seek)."""
+    with open_frames(path) as source:
+        n = source.num_frames
+        found = {}
+        for start in range(0, n, block):
+            for k, frame in zip(range(start, n), source.read(range(start, min(start + block, n)))):
+                if k in wanted:
+                    found[k] = frame
+    return found
+
+
+def _assert_seeks_give_sequential_frames(path, order: list[int]) -> None:
+    sequential = _sequential_frames(path, set(order))
+    with open_frames(path) as source:
+        for k in order:
+            np.testing.assert_array_equal(source.read([k])[0], sequential[k], err_msg=f"{path.name} frame {k}")
+
+
+def _encode_clip(path, num_frames: int, x264_params: str) -> None:
+    """A 160x96 H.264 clip whose frames all differ (a sliding noise texture, a growing bar)."""
+    texture = np.random.default_rng(0).integers(0, 255, (192, 320, 3), dtype=np.uint8)
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("libx264", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 160, 96, "yuv420p"
+        stream.options = {"x264-params": x264_params}
+        for i in range(num_frames):
+            y, x = (3 * i) % 96, (5 * i) % 160
+            image = texture[y:y + 96, x:x + 160].copy()
+            image[:6, :i + 1] = 255
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+
+
+def _frame_types(path) -> tuple[list[PictureType], list[int]]:
+    """Each frame's picture type in presentation order, and the indices of the key frames."""
+    with av.open(str(path)) as container:
+        frames = list(container.decode(video=0))
+    return [f.pict_type for f in frames], [k for k, f in enumerate(frames) if f.key_frame]
+
+
+def test_seek_orders_seek_at_every_step():
+    assert _all_seek(DEMO_SEEKS)
+    assert _all_seek(CLIP_SEEKS)
+
+
+@pytest.mark.parametrize("which", ["Demo_SinglePerson", "Demo_MultiPerson"])
+def test_seek_on_the_demo_videos_gives_the_sequential_frames(which):
+    try:
+        videos = {c: p for c, p in demo_files(which).items() if c != "calibration"}
+    except FetchError as exc:
+        pytest.skip(f"cannot download the pose2sim wheel: {exc}")
+    with_b_frames = []
+    for camera, path in sorted(videos.items()):
+        types, keys = _frame_types(path)
+        if PictureType.B in types:
+            with_b_frames.append(camera)
+        assert [k for k in DEMO_SEEKS if k not in keys], camera  # frames in the middle of a GOP
+        _assert_seeks_give_sequential_frames(path, DEMO_SEEKS)
+    assert with_b_frames
+
+
+@pytest.mark.parametrize("name", sorted(B_FRAME_CLIPS))
+def test_seek_on_b_frame_clips_gives_the_sequential_frames(tmp_path, name):
+    clip = tmp_path / name
+    _encode_clip(clip, 120, B_FRAME_CLIPS[name])
+    types, keys = _frame_types(clip)
+    assert len(types) == 120
+    assert count_frames(clip) == 120
+    assert types.count(PictureType.B) > 40
+    assert [k for k in CLIP_SEEKS if k not in keys and k > keys[-1]], keys  # mid-GOP, after the last key frame
+    assert [k for k in CLIP_SEEKS if k not in keys and k < keys[-1]], keys  # mid-GOP, before it
+    _assert_seeks_give_sequential_frames(clip, CLIP_SEEKS)

@@ -1,10 +1,12 @@
 """Where to put the voxel cube, from the data alone: robust triangulation of heatmap peaks, the
-bounding box of the robust body, a session-wide side and temporally consistent centres."""
+bounding box of the robust body, a session-wide side and temporally consistent centres
+(docs/method.md, The voxel cube)."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from harvest_tasks.errors import HarvestError
 from storage_schemas.configs import CubeConfig
 
 
@@ -63,7 +65,7 @@ def place_cubes(points: np.ndarray, inlier_count: np.ndarray, config: CubeConfig
     """
     boxes, valid = _body_boxes(points, inlier_count, config.min_joints)
     if not valid.any():
-        raise ValueError(
+        raise HarvestError(
             f"no frame has {config.min_joints} joints seen consistently by two views: cannot place the cube "
             "(check the calibration against the videos or heatmaps)"
         )

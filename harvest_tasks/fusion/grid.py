@@ -20,8 +20,3 @@ def voxel_centres(cube: torch.Tensor, grid_size: int) -> torch.Tensor:
     steps = torch.arange(grid_size, dtype=cube.dtype, device=cube.device) * voxel_size(cube, grid_size)
     axes = torch.meshgrid(steps, steps, steps, indexing="ij")
     return grid_origin(cube, grid_size) + torch.stack(axes, dim=-1)
-
-
-def world_to_voxel(points: torch.Tensor, cube: torch.Tensor, grid_size: int) -> torch.Tensor:
-    """points (..., 3) world -> (..., 3) continuous voxel coordinates (voxel centres at integers)."""
-    return (points - grid_origin(cube, grid_size)) / voxel_size(cube, grid_size)[..., None]

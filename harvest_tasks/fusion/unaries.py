@@ -1,6 +1,6 @@
 """Unaries of the pictorial-structures model: every voxel centre projected into every view
 (through the lens distortion and the ROI affine), heatmaps sampled bilinearly, views combined as a
-sum of floored logs.
+sum of floored logs (docs/method.md, Unaries).
 """
 
 from __future__ import annotations

@@ -114,14 +114,6 @@ class Camera:
         """(3,) the camera's position in world coordinates, -R^T t."""
         return camera_center(_tensor(self.rotation_matrix), _tensor(self.translation)).numpy()
 
-    def projection_matrix(self) -> np.ndarray:
-        """(3, 4) [R | t]: world points to undistorted normalized coordinates (homogeneous)."""
-        return np.hstack([self.rotation_matrix, self.translation[:, None]])
-
-    def pixel_projection_matrix(self) -> np.ndarray:
-        """(3, 4) K [R | t]: world points to pixels, ignoring the lens distortion."""
-        return self.matrix @ self.projection_matrix()
-
     def as_tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float64) -> CameraTensors:
         """The parameters as tensors for the functions of `harvest_tasks.geometry.projection`."""
         return CameraTensors(
@@ -149,11 +141,6 @@ class Camera:
         """World points (..., 3) -> z in the camera frame (...); <= 0 is at or behind the camera."""
         return self.to_camera(points)[..., 2]
 
-    def undistort(self, pixels, iterations: int = DEFAULT_UNDISTORT_ITERATIONS) -> np.ndarray:
-        """Distorted pixels (..., 2) -> ideal normalized coordinates (x/z, y/z) (..., 2)."""
-        t = self.as_tensors()
-        return undistort_pixels(_tensor(pixels), t.matrix, t.distortions, iterations).numpy()
-
     # --- derived cameras ----------------------------------------------------------------------
 
     def _replace(self, **changes) -> "Camera":
@@ -164,11 +151,6 @@ class Camera:
 
     def with_name(self, name: str) -> "Camera":
         return self._replace(name=name)
-
-    def with_size(self, size: tuple[int, int]) -> "Camera":
-        """Same intrinsics, another image size: what a crop at the right and bottom edges does (for
-        example a codec storing 1088 rows but showing 1080), since pixel coordinates are unchanged."""
-        return self._replace(size=tuple(size))
 
     def cropped(self, offset: tuple[float, float], size: tuple[int, int]) -> "Camera":
         """The camera of a crop whose top-left pixel is `offset` (x, y) in this camera's image."""
@@ -316,12 +298,6 @@ class CameraGroup:
     def depth(self, points) -> np.ndarray:
         """World points (..., 3) -> camera-frame depth in every camera (C, ...)."""
         return self.project_with_depth(points)[1]
-
-    def undistort(self, points2d, iterations: int = DEFAULT_UNDISTORT_ITERATIONS) -> np.ndarray:
-        """Pixels (C, ..., 2) -> ideal normalized coordinates (C, ..., 2), NaN stays NaN."""
-        pixels = self._per_camera(points2d)
-        t = self._broadcast(self.as_tensors(), pixels.dim() - 2)
-        return undistort_pixels(pixels, t.matrix, t.distortions, iterations).numpy()
 
     def reprojection_error(self, points3d, points2d) -> np.ndarray:
         """Pixel distance between projected points3d (..., 3) and observed points2d (C, ..., 2):

@@ -2,7 +2,7 @@
 
 `infer_heatmaps` reads the frames of every camera, crops the subject (see `harvest_tasks.heatmaps.tracking`)
 and runs the heatmap model on all views of several frames at once (a batch is C views x up to
-`batch_size // C` frames). Its outputs follow DESIGN.md's heatmap convention:
+`batch_size // C` frames). Its outputs follow docs/formats.md, Heatmap convention:
 
 * heatmaps (F, C, J, H, W) float16, scores >= 0 (sigmoid of the logits);
 * rois (F, C, 2, 3) float64, the image -> heatmap pixel affine of each crop.
@@ -25,13 +25,13 @@ import numpy as np
 import torch
 
 from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.geometry.crops import heatmap_affine
 from harvest_tasks.heatmaps.registry import HeatmapModel
 from harvest_tasks.heatmaps.tracking import (
     Tracker,
     TrackerState,
     TrackingParams,
     crop_images,
-    heatmap_affine,
     tracker_state_from_heatmaps,
 )
 from harvest_tasks.heatmaps.video import FrameSource, VideoError

@@ -36,7 +36,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from harvest_tasks.device import default_device
 from harvest_tasks.heatmaps.models.blazepose import COCO17_FROM_BLAZEPOSE, COCO17_NAMES, BlazePoseLandmark
+from harvest_tasks.heatmaps.models.cache import ModelError
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -46,16 +48,10 @@ __all__ = [
     "BlazePoseHeatmaps",
     "parse_model_spec",
     "load_heatmap_model",
-    "register_heatmap_model",
     "state_dict_sha256",
-    "default_device",
 ]
 
 DEFAULT_MODEL = "blazepose-full"
-
-
-def default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def state_dict_sha256(module_or_state: nn.Module | Mapping[str, torch.Tensor]) -> str:
@@ -83,7 +79,7 @@ class HeatmapModel:
                  heatmap_size: int = 64, heatmap_offset: float = 0.5, outputs_logits: bool = True,
                  device: torch.device | str | None = None, weights_sha256: str | None = None):
         self.model_id = model_id
-        self.device = torch.device(device) if device is not None else default_device()
+        self.device = default_device(device)
         self.module = module.to(self.device).eval()
         self.joint_names = tuple(joint_names)
         self.input_size = int(input_size)
@@ -115,7 +111,7 @@ class HeatmapModel:
         expected = (batch, self.num_joints, self.heatmap_size, self.heatmap_size)
         if not isinstance(out, torch.Tensor) or tuple(out.shape) != expected:
             got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-            raise ValueError(f"{self.model_id}: the model returned {got}, expected heatmaps {expected}")
+            raise ModelError(f"{self.model_id}: the model returned {got}, expected heatmaps {expected}")
         out = out.float()
         return torch.sigmoid(out) if self.outputs_logits else out.clamp_min(0.0)
 
@@ -221,31 +217,31 @@ def parse_model_spec(spec: str) -> ModelSpec:
     text = spec.strip()
     head, at, tail = text.partition("@")
     if at and not tail:
-        raise ValueError(f"model {spec!r}: nothing after '@' (expected a checkpoint path)")
+        raise ModelError(f"model {spec!r}: nothing after '@' (expected a checkpoint path)")
     checkpoint = Path(tail).expanduser() if at else None
     if head.startswith("torch:"):
         target = head[len("torch:"):]
         module_name, colon, class_name = target.partition(":")
         if not colon or not module_name or not class_name.isidentifier() or not all(
                 part.isidentifier() for part in module_name.split(".")):
-            raise ValueError(f"model {spec!r}: expected torch:<module.path>:<ClassName>@<checkpoint.pt>")
+            raise ModelError(f"model {spec!r}: expected torch:<module.path>:<ClassName>@<checkpoint.pt>")
         if checkpoint is None:
-            raise ValueError(f"model {spec!r}: a user model needs its weights: torch:{target}@<checkpoint.pt>")
+            raise ModelError(f"model {spec!r}: a user model needs its weights: torch:{target}@<checkpoint.pt>")
         return ModelSpec("torch", target, checkpoint)
     if head not in _REGISTRY:
-        raise ValueError(f"unknown heatmap model {head!r}; known: {sorted(_REGISTRY)} or "
+        raise ModelError(f"unknown heatmap model {head!r}; known: {sorted(_REGISTRY)} or "
                          "torch:<module.path>:<ClassName>@<checkpoint.pt>")
     return ModelSpec(head, None, checkpoint)
 
 
 def _read_checkpoint(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
-        raise ValueError(f"checkpoint {path} does not exist")
+        raise ModelError(f"checkpoint {path} does not exist")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - unpickling errors come in many types
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ValueError(f"checkpoint {path} is not a plain torch state dict (read with weights_only=True): "
+        raise ModelError(f"checkpoint {path} is not a plain torch state dict (read with weights_only=True): "
                          f"{first[:200]}") from None
     if isinstance(data, Mapping):
         for key in ("state_dict", "model", "model_state_dict"):
@@ -253,7 +249,7 @@ def _read_checkpoint(path: Path) -> dict[str, torch.Tensor]:
                 data = data[key]
                 break
     if not isinstance(data, Mapping) or not all(isinstance(v, torch.Tensor) for v in data.values()):
-        raise ValueError(f"checkpoint {path} holds {type(data).__name__}, not a state dict of tensors")
+        raise ModelError(f"checkpoint {path} holds {type(data).__name__}, not a state dict of tensors")
     state = dict(data)
     if state and all(k.startswith("module.") for k in state):
         state = {k[len("module."):]: v for k, v in state.items()}
@@ -281,7 +277,7 @@ def load_checkpoint_into(module: nn.Module, path: Path, what: str) -> dict[str, 
     if wrong:
         problems.append(f"shape of {_abbreviated(wrong, 2)}")
     if problems:
-        raise ValueError(f"checkpoint {path} does not fit {what}: " + "; ".join(problems))
+        raise ModelError(f"checkpoint {path} does not fit {what}: " + "; ".join(problems))
     module.load_state_dict(state, strict=True)
     return state
 
@@ -310,15 +306,15 @@ def _load_user_class(spec: ModelSpec, device) -> HeatmapModel:
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
     except ImportError as err:
-        raise ValueError(f"model torch:{spec.target}: cannot import {module_name}: {err}") from None
+        raise ModelError(f"model torch:{spec.target}: cannot import {module_name}: {err}") from None
     except AttributeError:
-        raise ValueError(f"model torch:{spec.target}: module {module_name} has no {class_name}") from None
+        raise ModelError(f"model torch:{spec.target}: module {module_name} has no {class_name}") from None
     if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
-        raise ValueError(f"model torch:{spec.target}: {class_name} is not a torch.nn.Module class")
+        raise ModelError(f"model torch:{spec.target}: {class_name} is not a torch.nn.Module class")
     try:
         module = cls()
     except TypeError as err:
-        raise ValueError(f"model torch:{spec.target}: {class_name}() must build without arguments: {err}") from None
+        raise ModelError(f"model torch:{spec.target}: {class_name}() must build without arguments: {err}") from None
     load_checkpoint_into(module, spec.checkpoint, f"{spec.target}")
     model = HeatmapModel(
         _spec_text(spec), module,
@@ -345,21 +341,10 @@ _REGISTRY: dict[str, Callable[[ModelSpec, torch.device | None], HeatmapModel]] =
 }
 
 
-def register_heatmap_model(name: str, factory: Callable[[ModelSpec, torch.device | None], HeatmapModel]) -> None:
-    """Add a model id: `factory(spec, device) -> HeatmapModel` (`spec.checkpoint` may be None)."""
-    if not name or "@" in name or name.startswith("torch:"):
-        raise ValueError(f"invalid model id {name!r}")
-    _REGISTRY[name] = factory
-
-
 def load_heatmap_model(model_id: str = DEFAULT_MODEL, device: torch.device | str | None = None) -> HeatmapModel:
     """A ready heatmap model for a spec (see the module doc); CUDA when available unless `device`."""
     spec = parse_model_spec(model_id)
-    device = torch.device(device) if device is not None else default_device()
+    device = default_device(device)
     if spec.name == "torch":
         return _load_user_class(spec, device)
     return _REGISTRY[spec.name](spec, device)
-
-
-def available_models() -> list[str]:
-    return sorted(_REGISTRY)

@@ -17,10 +17,10 @@
   more than `max_jump` world units per frame (median over joints), the next frame bootstraps again,
   preferring the previous pose.
 
-ROIs follow DESIGN.md: a 2x3 affine A with [u, v] = A @ [x, y, 1] from image pixels (OpenCV, pixel
-centres at integers) to heatmap pixels. `TrackerState` is small and JSON-serialisable, so a later
-chunk resumes where the previous one stopped (`to_dict` / `from_dict`), or rebuilds it from stored
-heatmaps (`tracker_state_from_heatmaps`).
+ROIs follow docs/formats.md, Heatmap convention: a 2x3 affine A with [u, v] = A @ [x, y, 1] from
+image pixels (OpenCV, pixel centres at integers) to heatmap pixels. `TrackerState` is small and
+JSON-serialisable, so a later chunk resumes where the previous one stopped (`to_dict` /
+`from_dict`), or rebuilds it from stored heatmaps (`tracker_state_from_heatmaps`).
 """
 
 from __future__ import annotations
@@ -35,9 +35,11 @@ import cv2
 import numpy as np
 import torch
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, Roi
+from harvest_tasks.geometry.crops import Roi, crop_roi, heatmap_affine
+from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES
 
 if TYPE_CHECKING:
     from harvest_tasks.heatmaps.models.blazepose_detector import BlazePoseDetector, PoseDetection
@@ -47,8 +49,6 @@ __all__ = [
     "TrackingParams",
     "TrackerState",
     "Tracker",
-    "heatmap_affine",
-    "crop_matrix",
     "crop_images",
     "roi_from_points",
     "triangulate_heatmaps",
@@ -78,33 +78,13 @@ class TrackingParams:
 
 # --------------------------------------------------------------------------- ROI geometry
 
-def heatmap_affine(roi: Roi, heatmap_size: int, heatmap_offset: float) -> np.ndarray:
-    """(2, 3) image pixel -> heatmap pixel affine of a rotated square crop.
-
-    A crop point at normalised crop coordinate n (0..1) is image point centre + side R (n - 0.5)
-    in continuous image coordinates (pixel index + 0.5); heatmap cell u covers n = (u + offset) / H.
-    """
-    c, s = math.cos(roi.rotation), math.sin(roi.rotation)
-    rt = np.array([[c, s], [-s, c]])  # R^T
-    k = heatmap_size / roi.side
-    linear = k * rt
-    offset = linear @ (np.array([0.5, 0.5]) - np.array([roi.x_center, roi.y_center])) + heatmap_size * 0.5 - heatmap_offset
-    return np.hstack([linear, offset[:, None]])
-
-
-def crop_matrix(roi: Roi, input_size: int) -> np.ndarray:
-    """(2, 3) crop pixel -> image pixel affine (for cv2.warpAffine with WARP_INVERSE_MAP)."""
-    return roi.crop_to_image_matrix(input_size)
-
-
 def crop_images(images: Sequence[np.ndarray], rois: Sequence[Roi], input_size: int,
                 swap_red_blue: bool = False) -> np.ndarray:
     """Bilinear crops (B, S, S, 3) uint8 of `rois` out of `images` (border replicated);
     `swap_red_blue` turns BGR images into RGB crops (cheaper than converting whole frames)."""
     out = np.empty((len(rois), input_size, input_size, 3), np.uint8)
     for i, (image, roi) in enumerate(zip(images, rois)):
-        cv2.warpAffine(image, crop_matrix(roi, input_size), (input_size, input_size), dst=out[i],
-                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        crop_roi(image, roi, input_size, dst=out[i])
         if swap_red_blue:
             cv2.cvtColor(out[i], cv2.COLOR_BGR2RGB, dst=out[i])
     return out
@@ -216,7 +196,7 @@ class TrackerState:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "TrackerState":
         if data.get("version", STATE_VERSION) != STATE_VERSION:
-            raise ValueError(f"tracker state version {data.get('version')} is not {STATE_VERSION}")
+            raise HarvestError(f"tracker state version {data.get('version')} is not {STATE_VERSION}")
         joints = data.get("joints3d")
         if joints is not None:
             joints = np.array([[np.nan if v is None else v for v in row] for row in joints], np.float64)
@@ -231,7 +211,7 @@ class TrackerState:
         if isinstance(state, Mapping):
             state = cls.from_dict(state)
         if state.num_cameras != num_cameras:
-            raise ValueError(f"tracker state is for {state.num_cameras} cameras, the rig has {num_cameras}")
+            raise HarvestError(f"tracker state is for {state.num_cameras} cameras, the rig has {num_cameras}")
         return replace(state, joints3d=None if state.joints3d is None else state.joints3d.copy(),
                        view_ok=state.view_ok.copy(), detected=state.detected.copy())
 

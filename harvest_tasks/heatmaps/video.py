@@ -1,39 +1,47 @@
-"""Frames of one camera: a video file (decoded with OpenCV) or an image folder (`images/<camera>/`).
+"""Frames of one camera: a video file (decoded with PyAV, FFmpeg's libraries) or an image folder
+(`images/<camera>/`).
 
-* `count_frames(path)`: frames that actually decode. The container's frame count is checked by
-  decoding its last frame and is replaced by a full decode count when it lies (a file cut short
-  while recording keeps its header, and OpenCV happily "seeks" past the cut).
+* `count_frames(path)`: frames that actually decode. They are counted from the container's packets,
+  checked by decoding the last one, and by a full decode when that fails (a file cut short while
+  recording keeps its header, which still claims every frame).
 * `open_frames(path)` -> `FrameSource`: `read(frame_indices)` gives RGB uint8 arrays, decoding
-  sequentially and seeking only for a jump back or far ahead; `size` is (width, height).
+  sequentially and seeking only for a jump back or far ahead; frame k after a seek is frame k of a
+  decode from the start (seeks go by timestamp and are checked); `size` is (width, height).
 * `common_frame_count(videos)`: the frames every camera has (the shortest decides), with a
   warning naming the cameras that are shorter than the others.
 
 Every failure is a `VideoError` (a `ValueError`) with a one-line message naming the file, and for a
 truncated video the last frame that decodes; the frames before it stay readable.
 """
-
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
+
+from harvest_tasks.errors import HarvestError
 
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 # Decoding forward is cheaper than seeking (which decodes from the previous key frame) up to about this far.
 MAX_FORWARD_GRAB = 48
+# Key frames tried, nearest first, before a seek falls back to decoding from the start.
+SEEK_TRIES = 3
 
 __all__ = ["IMAGE_SUFFIXES", "VideoError", "FrameSource", "VideoSource", "ImageFolderSource",
            "open_frames", "count_frames", "common_frame_count", "list_images"]
 
 
-class VideoError(ValueError):
+class VideoError(HarvestError):
     """A video or image folder that cannot be read (as far as needed); the message names the file."""
 
 
@@ -49,7 +57,7 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
 
 
 def _why_unopenable(path: Path) -> str:
-    """A hint for a file OpenCV cannot open at all."""
+    """A hint for a file FFmpeg cannot open at all."""
     try:
         with open(path, "rb") as f:
             head = f.read(64)
@@ -64,8 +72,8 @@ def _why_unopenable(path: Path) -> str:
             data = f.read()
         if b"moov" not in data:
             return "an MP4 without its index (moov atom): the file was cut short before its index was written"
-        return "an MP4 that OpenCV cannot decode (unsupported codec or corrupt file)"
-    return "not a video file OpenCV can decode"
+        return "an MP4 that FFmpeg cannot decode (unsupported codec or corrupt file)"
+    return "not a video file FFmpeg can decode"
 
 
 class FrameSource:
@@ -87,9 +95,6 @@ class FrameSource:
         """uint8 (H, W, 3) arrays in the order asked; RGB, or OpenCV's BGR with channels="bgr"
         (saves a full-frame conversion when only crops are needed)."""
         raise NotImplementedError
-
-    def read_one(self, frame_index: int, channels: str = "rgb") -> np.ndarray:
-        return self.read([frame_index], channels)[0]
 
     def close(self) -> None:
         pass
@@ -113,45 +118,93 @@ class FrameSource:
         return indices
 
 
-# process-wide memo of decoded frame counts: (path, size, mtime) -> (count, header count)
-_COUNTS: dict[tuple[str, int, int], tuple[int, int]] = {}
+@dataclass(frozen=True)
+class _FrameIndex:
+    """Where the frames of a video are, in the stream's time base.
+
+    pts: (N,) int64, increasing: pts[k] is the timestamp of frame k of a decode from the start, or
+    None for a stream without usable timestamps (frame k is then reached by decoding from the start).
+    keyframes: (K,) int64, increasing: the timestamps a decode can start at.
+    from_packets: read from the container's packets without decoding (cheap, checked at its first and
+    last frame); else from a full decode, which is what frame k means.
+    """
+
+    count: int
+    pts: np.ndarray | None
+    keyframes: np.ndarray
+    from_packets: bool
+
+
+class _IndexMismatch(Exception):
+    """A decoded frame's timestamp is not the one the packet index promised."""
+
+
+# process-wide memo of frame indexes: (path, size, mtime) -> _FrameIndex
+_INDEXES: dict[tuple[str, int, int], _FrameIndex] = {}
+
+
+def _decode(container: av.container.InputContainer, stream: av.VideoStream) -> Iterator[av.VideoFrame]:
+    """The frames in presentation order from the container's position; ends at the first packet that
+    cannot be read or decoded, after the frames the decoder still holds."""
+    try:
+        for packet in container.demux(stream):
+            if packet.is_corrupt:  # cut short with the file: its frame would be garbage
+                continue
+            yield from packet.decode()
+    except av.FFmpegError:
+        try:
+            yield from stream.codec_context.decode(None)
+        except av.FFmpegError:
+            pass
 
 
 class VideoSource(FrameSource):
-    """A video file read with cv2.VideoCapture (sequential decoding; seeks only when needed)."""
+    """A video file decoded with PyAV (FFmpeg's libraries).
+
+    Frame k is the k-th frame of a decode from the start. Reading decodes forward; a jump back or far
+    ahead seeks by timestamp to the key frame before frame k and decodes forward to the frame that has
+    frame k's timestamp, so a read after a seek gives the pixels a sequential decode gives. (OpenCV's
+    CAP_PROP_POS_FRAMES turns a frame number into a time and lands elsewhere for MPEG-TS and open GOPs.)
+    """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         if not self.path.is_file():
             raise VideoError(f"{self.path}: no such video file")
-        self._cap: cv2.VideoCapture | None = None
-        self._next = 0  # index of the frame the next cap.read() returns
-        cap = self._open()
-        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self._container: av.container.InputContainer | None = None
+        self._frames: Iterator[av.VideoFrame] | None = None
+        self._next = 0  # index of the frame next(self._frames) returns
+        container, stream = self._open()
+        width, height = stream.codec_context.width, stream.codec_context.height
         if width <= 0 or height <= 0:
-            ok, frame = cap.read()
-            if not ok:
-                self.close()
+            frame = next(self._frames, None)
+            self.close()
+            if frame is None:
                 raise VideoError(f"{self.path}: no frame decodes ({_why_unopenable(self.path)})")
-            height, width = frame.shape[:2]
-            self._next = 1
+            width, height = frame.width, frame.height
         self._size = (width, height)
-        self.header_frames = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
-        self.fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+        self.header_frames = max(int(stream.frames or 0), 0)
+        self.fps = float(stream.average_rate) if stream.average_rate else None
         self._num_frames: int | None = None
 
-    def _open(self) -> cv2.VideoCapture:
-        if self._cap is None:
-            cap = cv2.VideoCapture(str(self.path))
-            if not cap.isOpened():
-                raise VideoError(f"{self.path}: cannot open video: {_why_unopenable(self.path)}")
-            self._cap, self._next = cap, 0
-        return self._cap
+    def _open(self) -> tuple[av.container.InputContainer, av.VideoStream]:
+        if self._container is None:
+            try:
+                container = av.open(str(self.path))
+            except (av.FFmpegError, OSError):
+                raise VideoError(f"{self.path}: cannot open video: {_why_unopenable(self.path)}") from None
+            if not container.streams.video:
+                container.close()
+                raise VideoError(f"{self.path}: cannot open video: the file has no video stream")
+            self._container = container
+            self._frames, self._next = _decode(container, container.streams.video[0]), 0
+        return self._container, self._container.streams.video[0]
 
     def close(self) -> None:
-        if self._cap is not None:
-            self._cap.release()
-            self._cap = None
+        if self._container is not None:
+            self._frames = None
+            self._container.close()
+            self._container = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -164,56 +217,97 @@ class VideoSource(FrameSource):
     @property
     def num_frames(self) -> int:
         if self._num_frames is None:
-            key = self._memo_key()
-            if key not in _COUNTS:
-                count = self._count()
-                _COUNTS[key] = (count, self.header_frames)
-                if 0 < count < self.header_frames:
-                    logger.warning("%s: the header says %d frames but only %d decode (file truncated?); "
-                                   "using frames 0..%d", self.path, self.header_frames, count, count - 1)
-            self._num_frames = _COUNTS[key][0]
+            self._num_frames = self._index().count
             if self._num_frames == 0:
                 raise VideoError(f"{self.path}: no frame decodes ({_why_unopenable(self.path)})")
         return self._num_frames
 
-    def _header_is_right(self) -> bool:
-        """Decode the header's last frame: a truncated file lands elsewhere, or not at all."""
-        n = self.header_frames
-        if n <= 0:
-            return False
-        cap = cv2.VideoCapture(str(self.path))
-        try:
-            cap.set(cv2.CAP_PROP_POS_FRAMES, n - 1)
-            ok, _ = cap.read()
-            landed = int(round(cap.get(cv2.CAP_PROP_POS_FRAMES)))
-            return ok and landed == n and not cap.grab()
-        finally:
-            cap.release()
+    def _index(self) -> _FrameIndex:
+        key = self._memo_key()
+        if key not in _INDEXES:
+            index = self._index_from_packets()
+            if index is not None:
+                _INDEXES[key] = index
+                if not self._decodes_last_frame(index):
+                    index = None
+            _INDEXES[key] = index or self._index_from_decoding()
+            count = _INDEXES[key].count
+            if 0 < count < self.header_frames:
+                logger.warning("%s: the header says %d frames but only %d decode (file truncated?); "
+                               "using frames 0..%d", self.path, self.header_frames, count, count - 1)
+        return _INDEXES[key]
 
-    def _count(self) -> int:
-        if self._header_is_right():
-            return self.header_frames
-        cap = cv2.VideoCapture(str(self.path))
-        count = 0
+    def _rebuild_index(self) -> _FrameIndex:
+        self.close()
+        index = _INDEXES[self._memo_key()] = self._index_from_decoding()
+        self._num_frames = index.count
+        return index
+
+    def _index_from_packets(self) -> _FrameIndex | None:
+        """The frames' timestamps from the packets alone, the ones before the first frame that decodes
+        left out; None when a packet has no timestamp or two share one (decode them all instead)."""
+        pts, keyframes = [], []
+        with av.open(str(self.path)) as container:
+            try:
+                for packet in container.demux(container.streams.video[0]):
+                    if packet.size == 0 or packet.is_corrupt or packet.is_discard:
+                        continue
+                    if packet.pts is None:
+                        return None
+                    pts.append(packet.pts)
+                    if packet.is_keyframe:
+                        keyframes.append(packet.pts)
+            except av.FFmpegError:
+                pass  # the packets before the unreadable one
+        with av.open(str(self.path)) as container:
+            first = next(_decode(container, container.streams.video[0]), None)
+        pts, keyframes = np.sort(np.asarray(pts, np.int64)), np.sort(np.asarray(keyframes, np.int64))
+        if first is None or first.pts is None or np.any(np.diff(pts) == 0) or first.pts not in pts:
+            return None
+        pts, keyframes = pts[pts >= first.pts], keyframes[keyframes >= first.pts]
+        return _FrameIndex(len(pts), pts, keyframes, from_packets=True)
+
+    def _index_from_decoding(self) -> _FrameIndex:
+        """Every frame decoded from the start: the definition of frame k (slow, the last resort)."""
+        pts, keyframes = [], []
+        with av.open(str(self.path)) as container:
+            for frame in _decode(container, container.streams.video[0]):
+                pts.append(frame.pts)
+                if frame.key_frame:
+                    keyframes.append(frame.pts)
+        count = len(pts)
+        if None in pts or np.any(np.diff(np.asarray(pts, np.int64)) <= 0):
+            return _FrameIndex(count, None, np.zeros(0, np.int64), from_packets=False)
+        return _FrameIndex(count, np.asarray(pts, np.int64), np.asarray(keyframes, np.int64), from_packets=False)
+
+    def _decodes_last_frame(self, index: _FrameIndex) -> bool:
+        if index.count == 0:
+            return False
         try:
-            while cap.grab():
-                count += 1
+            self._read_at(index.count - 1, index)
+            return True
+        except (VideoError, _IndexMismatch):
+            return False
         finally:
-            cap.release()
-        return count
+            self.close()
 
     def read(self, frame_indices: Iterable[int], channels: str = "rgb") -> list[np.ndarray]:
         indices = self._check_indices(frame_indices, channels)
         if not indices:
             return []
-        limit = self.num_frames
-        beyond = [i for i in indices if i >= limit]
-        if beyond:
-            raise VideoError(self._truncated_message(beyond[0], limit))
         frames: dict[int, np.ndarray] = {}
         for i in sorted(set(indices)):
-            frame = self._read_at(i, limit)
-            frames[i] = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) if channels == "rgb" else frame
+            limit = self.num_frames
+            if i >= limit:
+                raise VideoError(self._truncated_message(i, limit))
+            try:
+                frame = self._read_at(i, self._index())
+            except _IndexMismatch:
+                index = self._rebuild_index()
+                if i >= index.count:
+                    raise VideoError(self._truncated_message(i, index.count)) from None
+                frame = self._read_at(i, index)
+            frames[i] = frame.to_ndarray(format="rgb24" if channels == "rgb" else "bgr24")
         return [frames[i] for i in indices]
 
     def _truncated_message(self, index: int, limit: int) -> str:
@@ -221,23 +315,51 @@ class VideoSource(FrameSource):
         return (f"{self.path}: frame {index} cannot be decoded: the video has {limit} decodable frames{cut}, "
                 f"the last decodable frame is {limit - 1}")
 
-    def _read_at(self, index: int, limit: int) -> np.ndarray:
-        cap = self._open()
+    def _read_at(self, index: int, frame_index: _FrameIndex) -> av.VideoFrame:
+        self._open()
         if index < self._next or index > self._next + MAX_FORWARD_GRAB:
-            cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-            self._next = index
-        while self._next < index:
-            if not cap.grab():
+            self._seek(index, frame_index)
+        while True:
+            frame = next(self._frames, None)
+            if frame is None:
+                self.close()  # the next read reopens: frames before this one stay readable
+                raise VideoError(f"{self.path}: frame {self._next} cannot be decoded (the last frame that "
+                                 f"decodes is {frame_index.count - 1}; the file may be corrupt)")
+            expected = None if frame_index.pts is None else frame_index.pts[self._next]
+            if expected is not None and frame.pts != expected:
                 self.close()
-                raise VideoError(self._truncated_message(self._next, self._next))
+                if frame_index.from_packets:
+                    raise _IndexMismatch()
+                raise VideoError(f"{self.path}: frame {self._next} decodes with timestamp {frame.pts}, not "
+                                 f"{expected} as in a decode from the start (the file may be corrupt)")
             self._next += 1
-        ok, frame = cap.read()
-        if not ok:
-            self.close()  # the next read reopens: frames before this one stay readable
-            raise VideoError(f"{self.path}: frame {index} cannot be decoded (the last frame that decodes is "
-                             f"{limit - 1}; the file may be corrupt)")
-        self._next += 1
-        return frame
+            if self._next > index:
+                return frame
+
+    def _seek(self, index: int, frame_index: _FrameIndex) -> None:
+        """Position the decoder so that its next frame is frame `index`: from one of the nearest key
+        frames before it whose decode starts with that key frame, else from the start."""
+        container, stream = self._open()
+        if frame_index.pts is not None:
+            target = frame_index.pts[index]
+            starts = frame_index.keyframes[frame_index.keyframes <= target][::-1][:SEEK_TRIES]
+            for start in starts:
+                self._frames = None
+                try:
+                    container.seek(int(start), stream=stream)  # to the key frame at or before `start`
+                except av.FFmpegError:
+                    continue
+                frames = _decode(container, stream)
+                first = next(frames, None)
+                # an open GOP's key frame comes after frames that need the GOP before it: start earlier
+                if first is None or not first.key_frame or first.pts is None or first.pts > target:
+                    continue
+                k = int(np.searchsorted(frame_index.pts, first.pts))
+                if k < frame_index.count and frame_index.pts[k] == first.pts:
+                    self._frames, self._next = itertools.chain([first], frames), k
+                    return
+        self.close()
+        self._open()
 
 
 class ImageFolderSource(FrameSource):

@@ -14,9 +14,10 @@ Entry points:
 from harvest_tasks.ps.boxes import Box, Window, windows_to_dense
 from harvest_tasks.ps.brute_force import brute_force_marginals
 from harvest_tasks.ps.kernels import shell_kernel, shell_offsets, shell_voxel_count
+from harvest_tasks.ps.marginals import tree_marginals
 from harvest_tasks.ps.moments import marginal_covariance, marginal_mean, marginal_moments, window_moments
 from harvest_tasks.ps.sparse import tree_marginal_windows, tree_marginals_sparse
-from harvest_tasks.ps.sum_product import ZeroPosteriorError, tree_marginals
+from harvest_tasks.ps.sum_product import ZeroPosteriorError
 
 __all__ = [
     "Box",

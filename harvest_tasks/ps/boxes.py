@@ -91,11 +91,6 @@ def support_box_and_peak(values: torch.Tensor, relative_threshold: float) -> tup
     return Box(tuple(b[0] for b in bounds), tuple(b[1] for b in bounds)), peak  # type: ignore[arg-type]
 
 
-def support_box(values: torch.Tensor, relative_threshold: float) -> Box:
-    """support_box_and_peak without the peak."""
-    return support_box_and_peak(values, relative_threshold)[0]
-
-
 def windows_to_dense(windows: Iterable[Window], grid_shape: Triple) -> torch.Tensor:
     """Stack windows (one per joint) into dense (J, X, Y, Z), zeros outside each window."""
     windows = list(windows)

@@ -19,12 +19,8 @@ from harvest_tasks.fusion.unaries import (
     unaries_from_log,
     unaries_in_cells,
 )
-from harvest_tasks.ps import Window, tree_marginal_windows, tree_marginals, window_moments
+from harvest_tasks.ps import Window, ZeroPosteriorError, tree_marginal_windows, tree_marginals, window_moments
 from storage_schemas.configs import FusionConfig, PSConfig
-
-
-def default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 @dataclass
@@ -34,6 +30,32 @@ class FrameMarginals:
     window: np.ndarray  # (J, W, W, W) marginal probabilities in a window of the grid
     window_origin: np.ndarray  # (J, 3) grid index of the window's first voxel
     window_mass: np.ndarray  # (J,) share of each marginal's mass inside its window
+
+    @property
+    def empty(self) -> np.ndarray:
+        """(J,) bool: joints without a pose (no evidence, or no possible pose in the frame)."""
+        return ~np.isfinite(self.mean).all(axis=-1)
+
+    @classmethod
+    def empty_frame(cls, num_joints: int, window: int) -> "FrameMarginals":
+        """Every joint empty: NaN mean and covariance, a zero window (mass 0) at the grid origin."""
+        return cls(mean=np.full((num_joints, 3), np.nan), covariance=np.full((num_joints, 3, 3), np.nan),
+                   window=np.zeros((num_joints, window, window, window), np.float32),
+                   window_origin=np.zeros((num_joints, 3), int), window_mass=np.zeros(num_joints, np.float32))
+
+    def without(self, joints: np.ndarray) -> "FrameMarginals":
+        """A copy with the joints of the (J,) bool mask `joints` empty."""
+        out = FrameMarginals(self.mean.copy(), self.covariance.copy(), self.window.copy(), self.window_origin.copy(),
+                             self.window_mass.copy())
+        out.mean[joints], out.covariance[joints] = np.nan, np.nan
+        out.window[joints], out.window_origin[joints], out.window_mass[joints] = 0, 0, 0
+        return out
+
+
+def joint_evidence(heatmaps: torch.Tensor) -> np.ndarray:
+    """heatmaps (C, J, H, W) -> (J,) bool: some view has a positive value for the joint. A view
+    whose heatmap is all zero (nobody in view, a missing input chunk) says nothing about it."""
+    return (heatmaps.flatten(2).amax(dim=2) > 0).any(dim=0).cpu().numpy()
 
 
 def fixed_windows(marginals: list[Window], centre_index: np.ndarray, grid_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -94,15 +116,27 @@ def harvest_frame(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
     parents: tuple[int, ...], limb_lengths: np.ndarray, fusion: FusionConfig, ps: PSConfig,
 ) -> FrameMarginals:
-    """heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,), limb_lengths (J,) world units (root ignored)."""
+    """heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,), limb_lengths (J,) world units (root ignored).
+
+    A joint without evidence in any view is returned empty (FrameMarginals.empty); it still
+    carries the limb constraints between its neighbours. A frame whose evidence admits no pose
+    with these limb lengths (zero posterior) is returned all empty.
+    """
     grid_size = fusion.grid_size
+    evidence = joint_evidence(heatmaps)
+    if not evidence.any():
+        return FrameMarginals.empty_frame(len(parents), min(ps.window, grid_size))
     size = float(voxel_size(cube, grid_size))
     lengths_voxels = torch.as_tensor(np.nan_to_num(limb_lengths, nan=0.0) / size, dtype=torch.float64)
-    unaries = frame_unaries(heatmaps, rois, cameras, cube, parents, lengths_voxels, fusion, ps)
-    marginals = frame_marginals(unaries, parents, lengths_voxels, ps)
+    try:
+        unaries = frame_unaries(heatmaps, rois, cameras, cube, parents, lengths_voxels, fusion, ps)
+        marginals = frame_marginals(unaries, parents, lengths_voxels, ps)
+    except ZeroPosteriorError:
+        return FrameMarginals.empty_frame(len(parents), min(ps.window, grid_size))
     origin = grid_origin(cube, grid_size).to(torch.float64).cpu()
     mean, covariance = window_moments(marginals, origin, size)
     mean, covariance = mean.numpy(), covariance.numpy()
     windows, window_origin = fixed_windows(marginals, (mean - origin.numpy()) / size, grid_size, ps.window)
-    return FrameMarginals(mean=mean, covariance=covariance, window=windows, window_origin=window_origin,
-                          window_mass=windows.reshape(len(windows), -1).sum(axis=1))
+    frame = FrameMarginals(mean=mean, covariance=covariance, window=windows, window_origin=window_origin,
+                           window_mass=windows.reshape(len(windows), -1).sum(axis=1))
+    return frame if evidence.all() else frame.without(~evidence)

@@ -1,4 +1,5 @@
-"""The subject's limb lengths, estimated from the session itself (no ground truth)."""
+"""The subject's limb lengths, estimated from the session itself (no ground truth; docs/method.md,
+Limb lengths)."""
 
 from __future__ import annotations
 

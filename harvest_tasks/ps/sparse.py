@@ -210,7 +210,7 @@ def tree_marginal_windows(
     """Marginals of the PS posterior as one window per joint (the fast path).
 
     unaries: (J, X, Y, Z) non-negative, [x, y, z] index order. parents, limb_lengths (voxels), eps:
-    as in sum_product.tree_marginals. Returns J Windows: window.origin is the grid index of
+    as in marginals.tree_marginals. Returns J Windows: window.origin is the grid index of
     window.values[0, 0, 0]; window.values (A_j, B_j, C_j) sums to 1; the marginal is 0 outside.
     unary_threshold: relative cut-off of the unary boxes. message_tolerance: sup-norm error allowed
     on every message relative to its max (see module docstring). Both 0: exact dense inference.

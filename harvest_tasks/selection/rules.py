@@ -1,4 +1,5 @@
-"""Annotation selection: per joint type, keep the most confident fraction of the session."""
+"""Annotation selection: per joint type, keep the most confident fraction of the session
+(docs/method.md, Selection)."""
 
 from __future__ import annotations
 

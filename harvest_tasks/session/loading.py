@@ -16,6 +16,7 @@ import numpy as np
 import zarr
 from pydantic import ValidationError
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.session.calibration import CalibrationError, find_calibration, load_calibration
 from storage_schemas.manifest import FrameRange, SessionManifest
@@ -24,7 +25,7 @@ from storage_schemas.skeleton import Skeleton, load_skeleton
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
 
 
-class SessionError(ValueError):
+class SessionError(HarvestError):
     """A session that cannot be processed as it is; the message names the file and the problem."""
 
 
@@ -148,13 +149,14 @@ class Session:
                 file_digest(self.root / self.manifest.videos[camera], digest)
         return digest.hexdigest()[:16]
 
-    def groundtruth(self) -> dict[str, np.ndarray] | None:
-        if self.manifest.groundtruth is None:
-            return None
-        with np.load(self.root / self.manifest.groundtruth) as data:
-            names = [str(n) for n in data["joint_names"]]
-            index = [names.index(j) for j in self.skeleton.joint_names if j in names]
-            return {"joints3d": data["joints3d"][:, index], "joint_names": np.array([names[i] for i in index])}
+
+def check_real_dtype(array: zarr.Array, name: str, where: str) -> None:
+    """Refuse an input array that does not hold real numbers (complex, text, records): scores and
+    affines are compared and thresholded, which has no meaning for them."""
+    dtype = np.dtype(array.dtype)
+    if not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)):
+        raise SessionError(f"{where}: array {name} has dtype {dtype}, expected real numbers (float16, float32, "
+                           "float64 or integers)")
 
 
 def _check_external_heatmaps(session: Session) -> None:
@@ -177,6 +179,8 @@ def _check_external_heatmaps(session: Session) -> None:
             + (f" (not calibrated: {extra})" if extra else "")
         )
     heatmaps, rois = group["heatmaps"], group["rois"]
+    check_real_dtype(heatmaps, "heatmaps", where)
+    check_real_dtype(rois, "rois", where)
     if heatmaps.ndim != 5 or heatmaps.shape[1] != len(cameras) or heatmaps.shape[2] != len(group.attrs["joint_names"]):
         raise SessionError(f"{where}: heatmaps shape {heatmaps.shape} does not match (frames, {len(cameras)} cameras, "
                            f"{len(group.attrs['joint_names'])} joints, height, width)")

@@ -10,9 +10,10 @@ from pathlib import Path
 import fsspec
 from pydantic import BaseModel
 
-from harvest_tasks.store.layout import storage_options
+from harvest_tasks.errors import HarvestError
+from harvest_tasks.store.layout import local_path, storage_options
 
-# A directory is a session when it holds one of these (DESIGN.md's session layout).
+# A directory is a session when it holds one of these (docs/formats.md, Session directory).
 SESSION_MARKERS = ("session.toml", "calibration.toml", "cameras.json", "intri.yml", "calibration")
 
 
@@ -36,7 +37,7 @@ def list_sessions(root: str) -> list[SessionEntry]:
     """Every session directory directly under `root`, sorted by name."""
     fs, path = _filesystem(root)
     if not fs.exists(path):
-        raise FileNotFoundError(f"sessions root {root} does not exist")
+        raise HarvestError(f"sessions root {root} does not exist")
     entries = []
     for child in sorted(fs.ls(path, detail=True), key=lambda info: info["name"]):
         if child["type"] != "directory":
@@ -57,7 +58,7 @@ def materialize_session(entry: SessionEntry, cache_dir: str | os.PathLike | None
     """A local directory with the session's files: the directory itself when local, else a copy
     under the cache (HARVEST_CACHE/sessions/<id>/<digest>), downloaded once per digest."""
     fs, path = _filesystem(entry.uri)
-    if "://" not in entry.uri or entry.uri.startswith("file://"):
+    if local_path(entry.uri) is not None:
         return Path(path)
     cache = Path(cache_dir or os.environ.get("HARVEST_CACHE", Path.home() / ".cache" / "harvest"))
     target = cache / "sessions" / entry.session_id / entry.digest

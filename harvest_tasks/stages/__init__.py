@@ -2,7 +2,7 @@
 store, writes its outputs chunk by chunk, marks a chunk done only after its outputs are written,
 and returns a small StageResult. A stage whose key (inputs' content hash, config, code version)
 is unchanged and whose chunks are all done returns at once. The Prefect layer in flows/ only wires
-these together.
+these together. The stages, their keys and their chunks: docs/architecture.md, Stages.
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ from harvest_tasks.stages.context import (
     STAGE_VERSIONS,
     STAGES,
     HarvestContext,
-    HeatmapError,
     Progress,
     StageResult,
 )
 from harvest_tasks.stages.cubes import cubes_stage
 from harvest_tasks.stages.heatmaps import heatmaps_stage
+from harvest_tasks.stages.inputs import HeatmapError
 from harvest_tasks.stages.limbs import limbs_stage
 from harvest_tasks.stages.ps import ps_stage
 from harvest_tasks.stages.selection import selection_stage

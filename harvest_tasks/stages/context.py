@@ -9,13 +9,29 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
+import numpy as np
+import zarr
 from pydantic import BaseModel
 
 from harvest_tasks import __version__
-from harvest_tasks.ps.frame import default_device
+from harvest_tasks.device import default_device
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.store.layout import ChunkPlan, open_session, pending_chunks, reset_stage, round_group, session_uri
+from harvest_tasks.stages.inputs import check_external_heatmaps
+from harvest_tasks.store.layout import (
+    ChunkPlan,
+    done_flags,
+    mark_done,
+    open_session,
+    pending_chunks,
+    pending_chunks_read_only,
+    require_array,
+    reset_stage,
+    round_group,
+    session_uri,
+    unreadable_blocks,
+)
 from storage_schemas.configs import PipelineConfig
 
 STAGE_VERSIONS = {"heatmaps": 1, "cubes": 1, "limbs": 1, "ps": 1, "selection": 1}
@@ -36,8 +52,15 @@ class StageResult(BaseModel):
     cached: bool = False  # answered from the orchestrator's cache, without running
 
 
-class HeatmapError(ValueError):
-    """Heatmaps that cannot be fused (NaN, negative, wrong shape); names frame, camera and joint."""
+@dataclass(frozen=True)
+class ArraySpec:
+    """One output array of a stage, chunked along frames (axis 0) by the round's chunk plan
+    unless `chunk_length` is given."""
+
+    shape: tuple[int, ...]
+    dtype: Any
+    fill_value: Any = 0
+    chunk_length: int | None = None
 
 
 def _key(*parts: object) -> str:
@@ -58,25 +81,33 @@ class HarvestContext:
     def __post_init__(self) -> None:
         frames = self.session.frames
         self.plan = ChunkPlan(frames.start, frames.stop, self.config.chunk_frames)
-        self.group = open_session(
+
+    @cached_property
+    def group(self) -> zarr.Group:
+        """The session's group, opened (and created) on first use: begin_all checks the inputs
+        before anything is written. Its `instance` attribute identifies this store's copy of
+        the session: a wiped and rebuilt store gets a new one, so orchestration caches keyed on it
+        cannot claim outputs that are gone."""
+        group = open_session(
             self.store_uri, self.session.session_id,
             joint_names=list(self.session.skeleton.joint_names),
             camera_names=self.session.camera_names,
             skeleton=self.session.skeleton.model_dump(mode="json"),
         )
-        stored_cameras = self.group.attrs.get("camera_names")
+        stored_cameras = group.attrs.get("camera_names")
         if stored_cameras != self.session.camera_names:
             raise SessionError(
                 f"store {self.uri} holds cameras {stored_cameras}, the session has {self.session.camera_names}: use a new --store"
             )
-        self.round = round_group(self.group, self.round_index)
-        round_attrs = {"code_version": __version__, "frame_start": frames.start, "frame_stop": frames.stop}
-        if any(self.round.attrs.get(k) != v for k, v in round_attrs.items()):
-            self.round.attrs.update(round_attrs)
-        if "instance" not in self.group.attrs:
-            # Identifies this store's copy of the session: a wiped and rebuilt store gets a new
-            # one, so orchestration caches keyed on it cannot claim outputs that are gone.
-            self.group.attrs["instance"] = uuid.uuid4().hex
+        return group
+
+    @cached_property
+    def round(self) -> zarr.Group:
+        group = round_group(self.group, self.round_index)
+        round_attrs = {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop}
+        if any(group.attrs.get(k) != v for k, v in round_attrs.items()):
+            group.update_attributes(round_attrs)  # one write of zarr.json
+        return group
 
     @property
     def uri(self) -> str:
@@ -106,15 +137,93 @@ class HarvestContext:
     def num_chunks(self, stage: str) -> int:
         return self.plan.num_chunks if stage in CHUNKED_STAGES else 1
 
+    def record(self, stage: str) -> dict[str, Any]:
+        """What a stage's finished chunks were computed under (see reset_stage)."""
+        return {"key": self.keys[stage], "version": STAGE_VERSIONS[stage]}
+
     def begin_all(self) -> None:
-        """Record every stage's key before any chunk runs; stages whose key changed start afresh."""
+        """Prepare the round before any chunk runs, in one process: check the session's own
+        heatmaps and ROIs before the first write; record every stage's key (stages whose key
+        changed start afresh); mark chunks whose outputs cannot be read back as not done; create
+        the output arrays, replacing those of another shape where nothing of their stage is done."""
+        self.check_inputs()
         for stage in STAGES:
             self.begin(stage, self.num_chunks(stage))
+        if self.drop_unreadable_chunks():
+            # The repaired chunks must run again: an orchestrator's cache keyed on the old
+            # instance would answer them as done.
+            self.group.update_attributes({"instance": uuid.uuid4().hex})
+        for stage in STAGES:
+            self.outputs(stage, replace=not done_flags(self.round, stage).any())
+
+    def check_inputs(self) -> None:
+        """The session's own heatmaps and ROIs of the heatmap chunks this run will compute (read
+        only: nothing is written before they pass)."""
+        source = self.session.external_heatmaps
+        if source is None:
+            return
+        chunks = pending_chunks_read_only(self.store_uri, self.session.session_id, self.round_index, "heatmaps",
+                                          self.record("heatmaps"), self.plan.num_chunks)
+        check_external_heatmaps(source, str(self.session.manifest.heatmaps), self.plan, chunks,
+                                self.session.external_camera_map, self.session.camera_names,
+                                self.session.external_joint_map, self.session.skeleton.joint_names)
+
+    def drop_unreadable_chunks(self) -> bool:
+        """Mark as not done every done chunk with an output chunk that cannot be read back (or
+        an output array that is gone); True if there was one."""
+        dropped = False
+        for stage in STAGES:
+            done = np.flatnonzero(done_flags(self.round, stage))
+            if not len(done):
+                continue
+            bad: set[int] = set()
+            for name in self.output_specs(stage):
+                if name not in self.round:
+                    bad.update(int(c) for c in done)
+                elif stage in CHUNKED_STAGES:
+                    bad.update(unreadable_blocks(self.round[name], done))
+                elif unreadable_blocks(self.round[name], range(self.round[name].cdata_shape[0])):
+                    bad.add(0)
+            for chunk in sorted(bad):
+                mark_done(self.round, stage, self.num_chunks(stage), chunk, done=False)
+            dropped = dropped or bool(bad)
+        return dropped
+
+    def heatmap_size(self) -> tuple[int, int]:
+        source = self.session.external_heatmaps
+        if source is not None:
+            return tuple(source["heatmaps"].shape[-2:])
+        return (self.heatmap_model.heatmap_size,) * 2
+
+    def output_specs(self, stage: str) -> dict[str, ArraySpec]:
+        """The arrays `stage` writes, by name."""
+        frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
+        window = min(self.config.ps.window, self.config.fusion.grid_size)
+        return {
+            "heatmaps": {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
+                         "rois": ArraySpec((frames, cameras, 2, 3), np.float64)},
+            "cubes": {"peaks": ArraySpec((frames, cameras, joints, 3), np.float32),
+                      "triangulated": ArraySpec((frames, joints, 3), np.float32, np.nan),
+                      "triangulated_inliers": ArraySpec((frames, joints), np.int8),
+                      "cubes": ArraySpec((frames, 4), np.float64)},
+            "limbs": {"limb_lengths": ArraySpec((joints,), np.float64, np.nan, chunk_length=joints)},
+            "ps": {"marginals": ArraySpec((frames, joints, window, window, window), np.float16),
+                   "marginal_origin": ArraySpec((frames, joints, 3), np.int16),
+                   "marginal_mass": ArraySpec((frames, joints), np.float32),
+                   "mean": ArraySpec((frames, joints, 3), np.float32, np.nan),
+                   "cov": ArraySpec((frames, joints, 3, 3), np.float32, np.nan)},
+            "selection": {"selected": ArraySpec((frames, joints), bool)},
+        }[stage]
+
+    def outputs(self, stage: str, replace: bool = False) -> dict[str, zarr.Array]:
+        """The output arrays of `stage`, created where missing (see require_array for `replace`)."""
+        return {name: require_array(self.round, name, spec.shape, spec.dtype,
+                                    spec.chunk_length or self.plan.chunk_frames, spec.fill_value, replace=replace)
+                for name, spec in self.output_specs(stage).items()}
 
     def begin(self, stage: str, num_chunks: int) -> tuple[str, list[int]]:
-        key = self.keys[stage]
-        reset_stage(self.round, stage, {"key": key, "version": STAGE_VERSIONS[stage]}, num_chunks)
-        return key, pending_chunks(self.round, stage, num_chunks)
+        reset_stage(self.round, stage, self.record(stage), num_chunks)
+        return self.keys[stage], pending_chunks(self.round, stage, num_chunks)
 
     def result(self, stage: str, key: str, total: int, computed: int, started: float, **figures: float) -> StageResult:
         return StageResult(stage=stage, uri=self.uri, key=key, chunks_total=total, chunks_computed=computed,

@@ -9,7 +9,7 @@ import numpy as np
 from harvest_tasks.fusion.cube import place_cubes, triangulate_peaks
 from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.stages.context import HarvestContext, StageResult
-from harvest_tasks.store.layout import mark_done, require_array
+from harvest_tasks.store.layout import mark_done, read_array
 
 
 def cubes_stage(ctx: HarvestContext) -> StageResult:
@@ -23,19 +23,19 @@ def cubes_stage(ctx: HarvestContext) -> StageResult:
     num_frames, num_cameras, num_joints = heatmaps.shape[:3]
     pixels = np.empty((num_frames, num_cameras, num_joints, 2))
     scores = np.empty((num_frames, num_cameras, num_joints))
+    all_rois = read_array(rois)
     for chunk in range(ctx.plan.num_chunks):
         local = ctx.plan.chunk(chunk)
-        pixels[local], scores[local] = heatmap_peaks(heatmaps[local], rois[local])
-    roi_scale = np.sqrt(np.abs(np.linalg.det(np.asarray(rois[:])[..., :2])))  # heatmap px per image px
+        pixels[local], scores[local] = heatmap_peaks(read_array(heatmaps, local), all_rois[local])
+    roi_scale = np.sqrt(np.abs(np.linalg.det(all_rois[..., :2])))  # heatmap px per image px
     threshold_px = cfg.ransac_threshold_px / np.median(roi_scale, axis=1)
     points, inlier_count = triangulate_peaks(ctx.session.rig, pixels, scores, cfg.peak_threshold, threshold_px)
     cubes = place_cubes(points, inlier_count, cfg)
-    chunk_frames = ctx.plan.chunk_frames
-    require_array(ctx.round, "peaks", pixels.shape[:3] + (3,), np.float32, chunk_frames)[:] = np.concatenate(
-        [pixels, scores[..., None]], axis=-1)
-    require_array(ctx.round, "triangulated", points.shape, np.float32, chunk_frames, fill_value=np.nan)[:] = points
-    require_array(ctx.round, "triangulated_inliers", inlier_count.shape, np.int8, chunk_frames)[:] = inlier_count
-    require_array(ctx.round, "cubes", cubes.shape, np.float64, chunk_frames)[:] = cubes
+    outputs = ctx.outputs("cubes")
+    outputs["peaks"][:] = np.concatenate([pixels, scores[..., None]], axis=-1)
+    outputs["triangulated"][:] = points
+    outputs["triangulated_inliers"][:] = inlier_count
+    outputs["cubes"][:] = cubes
     mark_done(ctx.round, "cubes", 1, 0)
     ctx.progress("cubes", 1, 1)
     return ctx.result("cubes", key, 1, 1, started, cube_side=float(cubes[0, 3]),

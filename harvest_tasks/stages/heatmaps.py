@@ -9,18 +9,9 @@ import numpy as np
 import zarr
 
 from harvest_tasks.session.loading import SessionError
-from harvest_tasks.stages.context import HarvestContext, HeatmapError, StageResult
-from harvest_tasks.store.layout import done_markers, mark_done, require_array
-
-
-def _check_heatmaps(heatmaps: np.ndarray, first_frame: int, ctx: HarvestContext) -> None:
-    bad = ~np.isfinite(heatmaps) | (heatmaps < 0)
-    if bad.any():
-        f, c, j = np.argwhere(bad)[0][:3]
-        raise HeatmapError(
-            f"heatmaps of frame {first_frame + f}, camera {ctx.session.camera_names[c]}, joint "
-            f"{ctx.session.skeleton.joint_names[j]} have NaN, infinite or negative values"
-        )
+from harvest_tasks.stages.context import HarvestContext, StageResult
+from harvest_tasks.stages.inputs import INPUT_HINT, check_heatmap_values, check_rois
+from harvest_tasks.store.layout import done_flags, mark_done, read_array
 
 
 def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResult:
@@ -29,25 +20,21 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
     started = time.perf_counter()
     key, pending = ctx.begin("heatmaps", ctx.plan.num_chunks)
     todo = sorted(c for c in pending if chunks is None or c in chunks)
-    num_cameras, num_joints = len(ctx.session.camera_names), ctx.session.skeleton.num_joints
     source = ctx.session.external_heatmaps
     if source is not None:
-        size = source["heatmaps"].shape[-2:]
-        write_chunk = _external_heatmap_writer(ctx, source)
+        write_chunk = _external_heatmap_writer(ctx, source)  # checked before the run's first write
     else:
         model = ctx.heatmap_model
-        size = (model.heatmap_size, model.heatmap_size)
         write_chunk = _model_heatmap_writer(ctx, model)
         if (ctx.round.attrs.get("heatmap_model"), ctx.round.attrs.get("heatmap_weights_sha256")) != (
                 model.model_id, model.weights_sha256):
-            ctx.round.attrs.update({"heatmap_model": model.model_id, "heatmap_weights_sha256": model.weights_sha256})
-    heatmaps = require_array(ctx.round, "heatmaps", (ctx.plan.num_frames, num_cameras, num_joints, *size), np.float16,
-                             ctx.plan.chunk_frames)
-    rois = require_array(ctx.round, "rois", (ctx.plan.num_frames, num_cameras, 2, 3), np.float64, ctx.plan.chunk_frames)
+            ctx.round.update_attributes({"heatmap_model": model.model_id,
+                                         "heatmap_weights_sha256": model.weights_sha256})
+    outputs = ctx.outputs("heatmaps")
+    heatmaps, rois = outputs["heatmaps"], outputs["rois"]
     for n, chunk in enumerate(todo):
         local = ctx.plan.chunk(chunk)
         block, block_rois = write_chunk(local, heatmaps, rois)
-        _check_heatmaps(block, ctx.plan.start + local.start, ctx)
         block = np.where(block < ctx.config.heatmaps.noise_floor, 0, block).astype(np.float16)
         heatmaps[local] = block
         rois[local] = block_rois
@@ -61,8 +48,8 @@ def _external_heatmap_writer(ctx: HarvestContext, source: zarr.Group):
 
     def read(local: slice, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
         frames = slice(ctx.plan.start + local.start, ctx.plan.start + local.stop)
-        block = np.asarray(source["heatmaps"][frames])[:, cameras][:, :, joints]
-        return block, np.asarray(source["rois"][frames])[:, cameras]
+        block = read_array(source["heatmaps"], frames, INPUT_HINT)[:, cameras][:, :, joints]
+        return block, read_array(source["rois"], frames, INPUT_HINT)[:, cameras]
 
     return read
 
@@ -78,7 +65,7 @@ def _model_heatmap_writer(ctx: HarvestContext, model):
         raise SessionError(f"heatmap model {model.model_id} has no channels for skeleton joints {missing}")
     joints = [list(model.joint_names).index(j) for j in session.skeleton.joint_names]
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
-    done = done_markers(ctx.round, "heatmaps", ctx.plan.num_chunks)
+    done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
 
     def infer(local: slice, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
         # The tracker continues from the previous chunk's last frame when that chunk is done, so a
@@ -87,13 +74,17 @@ def _model_heatmap_writer(ctx: HarvestContext, model):
         chunk = local.start // ctx.plan.chunk_frames
         if chunk > 0 and done[chunk - 1]:
             last = local.start - 1
-            state = tracker_state_from_heatmaps(session.rig, np.asarray(heatmaps[last], np.float32), rois[last],
-                                                frame=ctx.plan.start + last, joint_names=session.skeleton.joint_names)
+            state = tracker_state_from_heatmaps(session.rig, read_array(heatmaps, last).astype(np.float32),
+                                                read_array(rois, last), frame=ctx.plan.start + last,
+                                                joint_names=session.skeleton.joint_names)
         frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
         block, block_rois, _ = infer_heatmaps(
             sources, session.rig, frames, model, state, ctx.config.heatmaps,
             progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
-        return block[:, :, joints], block_rois
+        block = block[:, :, joints]
+        check_heatmap_values(block, frames.start, session.camera_names, session.skeleton.joint_names)
+        check_rois(block_rois, frames.start, session.camera_names)
+        return block, block_rois
 
     return infer
 

@@ -6,12 +6,12 @@ import time
 
 import numpy as np
 
-from harvest_tasks.ps.frame import default_device
+from harvest_tasks.device import default_device
 from harvest_tasks.ps.limbs import estimate_limb_lengths
 from harvest_tasks.selection.rules import covariance_uncertainty, select_most_confident
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.stages.ps import harvest_frames
-from harvest_tasks.store.layout import mark_done, require_array
+from harvest_tasks.store.layout import mark_done, read_array
 
 
 def limbs_stage(ctx: HarvestContext, max_frames: int = 48) -> StageResult:
@@ -22,8 +22,8 @@ def limbs_stage(ctx: HarvestContext, max_frames: int = 48) -> StageResult:
     if not pending:
         return ctx.result("limbs", key, 1, 0, started)
     skeleton = ctx.session.skeleton
-    points = np.asarray(ctx.round["triangulated"][:], dtype=np.float64)
-    inliers = np.asarray(ctx.round["triangulated_inliers"][:])
+    points = read_array(ctx.round["triangulated"]).astype(np.float64)
+    inliers = read_array(ctx.round["triangulated_inliers"])
     min_views = min(3, len(ctx.session.camera_names))
     lengths, counts = estimate_limb_lengths(points, inliers >= min_views, skeleton.parents, skeleton.joint_names,
                                             ctx.config.limbs.min_confident_frames)
@@ -33,13 +33,13 @@ def limbs_stage(ctx: HarvestContext, max_frames: int = 48) -> StageResult:
         means = np.empty((len(sample), skeleton.num_joints, 3))
         uncertainty = np.empty((len(sample), skeleton.num_joints))
         for i, (_, frame) in enumerate(harvest_frames(ctx, sample, lengths, device)):
-            means[i], uncertainty[i] = frame.mean, covariance_uncertainty(frame.covariance)
+            with np.errstate(invalid="ignore"):  # an empty joint's NaN covariance: NaN, never confident
+                means[i], uncertainty[i] = frame.mean, covariance_uncertainty(frame.covariance)
             ctx.progress(f"limbs (refine {refine + 1})", i + 1, len(sample))
         confident = select_most_confident(uncertainty, ctx.config.selection.fraction)
         lengths, counts = estimate_limb_lengths(means, confident, skeleton.parents, skeleton.joint_names,
                                                 min(ctx.config.limbs.min_confident_frames, len(sample)))
-    require_array(ctx.round, "limb_lengths", (skeleton.num_joints,), np.float64, skeleton.num_joints,
-                  fill_value=np.nan)[:] = lengths
+    ctx.outputs("limbs")["limb_lengths"][:] = lengths
     ctx.round.attrs["limb_lengths"] = {
         f"{skeleton.joint_names[p]}-{skeleton.joint_names[c]}": round(float(lengths[c]), 5)
         for c, p in enumerate(skeleton.parents) if p >= 0

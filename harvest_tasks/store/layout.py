@@ -1,7 +1,7 @@
 """Every zarr helper in one place: opening stores over fsspec, the session/round layout, chunked
 array creation, done markers and version checks.
 
-Layout (see README "Store"):
+Layout (docs/formats.md, Store layout):
     <store>/<session_id>.zarr/            attrs: store version, session, joints, cameras, skeleton
         round-<k>/                        arrays of one harvesting round, attrs: per-stage records
             done/<stage>                  (num_chunks,) bool, written after the chunk's outputs
@@ -9,39 +9,63 @@ Layout (see README "Store"):
 
 from __future__ import annotations
 
+import gzip
+import itertools
+import json
 import os
+import uuid
+import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import fsspec
 import numpy as np
 import zarr
 import zarr.errors
 import zarr.storage
 
+from harvest_tasks.errors import HarvestError
+
 STORE_FORMAT_VERSION = 1
 DEFAULT_STORE = "harvest-store"
 
 
-class StoreError(ValueError):
+class StoreError(HarvestError):
     """A store that cannot be used as asked: another version, another session, missing arrays."""
+
+
+# botocore's default (legacy mode, 5 attempts, on every request of a zarr open) keeps an
+# unreachable endpoint silent for minutes; 3 attempts of a 5 s connect say so within seconds and
+# still ride out a dropped connection.
+S3_CLIENT_CONFIG = {"connect_timeout": 5, "retries": {"max_attempts": 3, "mode": "standard"}}
 
 
 def storage_options(uri: str) -> dict[str, Any]:
     """fsspec options for a URI: the S3 endpoint from HARVEST_S3_ENDPOINT (or AWS_ENDPOINT_URL)."""
     if uri.startswith("s3://"):
         endpoint = os.environ.get("HARVEST_S3_ENDPOINT") or os.environ.get("AWS_ENDPOINT_URL")
-        return {"client_kwargs": {"endpoint_url": endpoint}} if endpoint else {}
+        options: dict[str, Any] = {"config_kwargs": dict(S3_CLIENT_CONFIG)}
+        if endpoint:
+            options["client_kwargs"] = {"endpoint_url": endpoint}
+        return options
     return {}
+
+
+def local_path(uri: str | os.PathLike) -> Path | None:
+    """The local path that a path or a file:// URI names (fsspec's parsing, relative paths kept);
+    None for any other protocol (s3://, memory://, ...)."""
+    protocol, path = fsspec.core.split_protocol(fsspec.utils.stringify_path(uri))
+    return Path(path) if protocol in (None, "file", "local") else None
 
 
 def open_zarr_store(uri: str | Path, read_only: bool = False) -> zarr.storage.StoreLike:
     """A zarr store for a local path, file://, s3:// (endpoint from HARVEST_S3_ENDPOINT) or memory://."""
+    path = local_path(uri)
+    if path is not None:
+        return zarr.storage.LocalStore(path, read_only=read_only)
     uri = str(uri)
-    if uri.startswith("file://"):
-        uri = uri[len("file://"):]
-    if "://" not in uri:
-        return zarr.storage.LocalStore(uri, read_only=read_only)
     return zarr.storage.FsspecStore.from_url(uri, storage_options=storage_options(uri), read_only=read_only)
 
 
@@ -65,13 +89,53 @@ def open_session(store_uri: str | Path, session_id: str, mode: str = "a", **attr
     uri = session_uri(store_uri, session_id)
     store = open_zarr_store(uri, read_only=(mode == "r"))
     try:
-        group = zarr.open_group(store, mode="r" if mode == "r" else "a")
+        # zarr_format=3: only zarr.json is looked for (no concurrent v2 probes whose failures
+        # print "Exception ignored" noise on an unreachable object store).
+        group = zarr.open_group(store, mode="r" if mode == "r" else "a", zarr_format=3)
     except FileNotFoundError:
         raise StoreError(f"no session {session_id!r} in store {store_uri}") from None
-    if "harvest_store_version" not in group.attrs and mode != "r":
-        group.attrs.update({"harvest_store_version": STORE_FORMAT_VERSION, "session_id": session_id, **attrs})
+    if mode != "r":
+        _complete_session_attributes(group, uri, {"harvest_store_version": STORE_FORMAT_VERSION,
+                                                  "session_id": session_id, **attrs})
     check_version(group, uri)
     return group
+
+
+def _as_json(value: Any) -> str:
+    return json.dumps(value, sort_keys=True)
+
+
+def _complete_session_attributes(group: zarr.Group, uri: str, expected: dict[str, Any]) -> None:
+    """Write a session's attributes, all in one write of zarr.json, when some are missing or
+    differ and the store holds no finished chunk: a creation cut short (SIGKILL between two
+    writes) or a first run that failed is completed by the next run instead of blocking it.
+
+    A store with finished chunks keeps its attributes; one that lacks some is refused. A new
+    `instance` goes with every write: caches keyed on the old one cannot claim its outputs.
+    """
+    stale = [k for k, v in expected.items() if k not in group.attrs or _as_json(group.attrs[k]) != _as_json(v)]
+    if not stale:
+        return
+    version = group.attrs.get("harvest_store_version")
+    if version is not None and version != STORE_FORMAT_VERSION:
+        return  # check_version refuses it; nothing of another format is overwritten
+    if finished_chunks_exist(group):
+        missing = [k for k in stale if k not in group.attrs]
+        if missing:
+            raise StoreError(f"{uri} holds finished chunks but lacks the attributes {missing}: use a new --store")
+        return
+    group.update_attributes({**expected, "instance": uuid.uuid4().hex})
+
+
+def finished_chunks_exist(session: zarr.Group) -> bool:
+    """Whether any stage of any round of a session group has a chunk marked done."""
+    for name, member in session.groups():
+        if not name.startswith("round-") or "done" not in member:
+            continue
+        for stage, _ in member["done"].arrays():
+            if done_flags(member, stage).any():
+                return True
+    return False
 
 
 def round_group(session: zarr.Group, round_index: int, create: bool = True) -> zarr.Group:
@@ -104,9 +168,6 @@ class ChunkPlan:
         lo = index * self.chunk_frames
         return slice(lo, min(lo + self.chunk_frames, self.num_frames))
 
-    def chunks_of(self, local_frames: slice) -> range:
-        return range(local_frames.start // self.chunk_frames, -(-local_frames.stop // self.chunk_frames))
-
 
 def require_array(
     group: zarr.Group,
@@ -116,23 +177,91 @@ def require_array(
     chunk_frames: int,
     fill_value: Any = 0,
     compressors: Any = "auto",
+    replace: bool = False,
 ) -> zarr.Array:
-    """Create an array chunked along frames (axis 0) only, or reopen it after checking its shape."""
+    """Create an array chunked along frames (axis 0) only, or reopen it after checking its shape.
+
+    replace: an existing array of another shape, dtype or chunking is deleted and created anew
+    instead of refused; only for a caller that knows none of its chunks is finished (a failed
+    first run must not block the corrected one). Not safe while other tasks write the array.
+    """
+    chunks = (min(chunk_frames, shape[0]), *shape[1:])
     if name in group:
         array = group[name]
-        if tuple(array.shape) != tuple(shape) or np.dtype(array.dtype) != np.dtype(dtype):
+        same = tuple(array.shape) == tuple(shape) and np.dtype(array.dtype) == np.dtype(dtype)
+        if same and (not replace or tuple(array.chunks) == chunks):
+            return array
+        if not replace:
             raise StoreError(
                 f"array {name} in the store has shape {array.shape} {array.dtype}, expected {shape} {np.dtype(dtype)}: "
                 "the session changed under the store; use a new --store"
             )
-        return array
-    chunks = (min(chunk_frames, shape[0]), *shape[1:])
+        del group[name]
     try:
         return group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill_value,
                                   compressors=compressors)
     except zarr.errors.ContainsArrayError:
         # Another chunk's task created it between our check and our create: use theirs.
         return require_array(group, name, shape, dtype, chunk_frames, fill_value, compressors)
+
+
+# What zarr's codecs raise on a chunk they cannot decode (zstd, blosc: RuntimeError; a raw chunk
+# of the wrong size: ValueError; gzip: EOFError, BadGzipFile, zlib.error).
+DECODE_ERRORS = (RuntimeError, ValueError, EOFError, gzip.BadGzipFile, zlib.error)
+REPAIR_HINT = "run `harvest run` on this session and store again: it recomputes unreadable chunks"
+
+
+class ChunkError(StoreError):
+    """A chunk of an array that cannot be read back (truncated, overwritten, undecodable)."""
+
+
+def _axis0_blocks(array: zarr.Array, frames: Any) -> list[int]:
+    """Blocks along axis 0 (sorted) that the axis-0 selection `frames` (slice, int, int array) touches."""
+    length, block = int(array.shape[0]), int(array.chunks[0])
+    if isinstance(frames, slice):
+        index = np.arange(length)[frames]
+    else:
+        index = np.atleast_1d(np.asarray(frames, dtype=int)) % max(length, 1)
+    return sorted({int(i) // block for i in index})
+
+
+def chunk_location(array: zarr.Array, coords: tuple[int, ...]) -> str:
+    """Where a chunk lives: a file path for local stores, else the store URL and key."""
+    where = f"{array.store_path}/{array.metadata.encode_chunk_key(coords)}"
+    path = local_path(where)
+    return str(path) if path is not None else where
+
+
+def _first_unreadable_chunk(array: zarr.Array, block: int) -> tuple[tuple[int, ...], BaseException] | None:
+    """The first chunk of axis-0 block `block` that cannot be decoded, with the decoder's error."""
+    others = itertools.product(*(range(n) for n in array.cdata_shape[1:]))
+    for coords in ((block, *rest) for rest in others):
+        try:
+            array.blocks[coords]
+        except DECODE_ERRORS as err:
+            return coords, err
+    return None
+
+
+def unreadable_blocks(array: zarr.Array, blocks: Iterable[int]) -> list[int]:
+    """The blocks along axis 0 among `blocks` with a chunk that cannot be read back."""
+    return [b for b in blocks if _first_unreadable_chunk(array, b) is not None]
+
+
+def read_array(array: zarr.Array, frames: Any = slice(None), hint: str = REPAIR_HINT) -> np.ndarray:
+    """array[frames] (a selection along axis 0: slice, int or int array), or one line naming
+    the array and its first unreadable chunk (ChunkError) followed by `hint`, what to do."""
+    try:
+        return np.asarray(array.get_orthogonal_selection((frames,)))
+    except DECODE_ERRORS:
+        for block in _axis0_blocks(array, frames):
+            found = _first_unreadable_chunk(array, block)
+            if found is not None:
+                coords, cause = found
+                detail = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+                raise ChunkError(f"array {array.path}: chunk {chunk_location(array, coords)} cannot be read "
+                                 f"({detail}): {hint}") from None
+        raise
 
 
 def done_markers(group: zarr.Group, stage: str, num_chunks: int) -> zarr.Array:
@@ -143,17 +272,48 @@ def done_markers(group: zarr.Group, stage: str, num_chunks: int) -> zarr.Array:
     return group.create_array(name, shape=(num_chunks,), chunks=(1,), dtype=bool, fill_value=False)
 
 
+def done_flags(group: zarr.Group, stage: str, num_chunks: int | None = None) -> np.ndarray:
+    """(num_chunks,) bool: which chunks of `stage` are done. A marker that cannot be read back
+    counts as not done, so its chunk is computed again. All False when the stage has no markers
+    (`num_chunks` of them; 0 when not given)."""
+    name = f"done/{stage}"
+    if name not in group:
+        return np.zeros(num_chunks or 0, dtype=bool)
+    markers = group[name]
+    try:
+        return np.asarray(markers[:], dtype=bool)
+    except DECODE_ERRORS:
+        bad = set(unreadable_blocks(markers, range(markers.shape[0])))
+        return np.array([i not in bad and bool(markers[i]) for i in range(markers.shape[0])], dtype=bool)
+
+
 def pending_chunks(group: zarr.Group, stage: str, num_chunks: int) -> list[int]:
-    done = done_markers(group, stage, num_chunks)[:]
-    return [int(i) for i in np.flatnonzero(~done)]
+    done_markers(group, stage, num_chunks)
+    return [int(i) for i in np.flatnonzero(~done_flags(group, stage))]
 
 
-def mark_done(group: zarr.Group, stage: str, num_chunks: int, chunk: int) -> None:
-    done_markers(group, stage, num_chunks)[chunk] = True
+def mark_done(group: zarr.Group, stage: str, num_chunks: int, chunk: int, done: bool = True) -> None:
+    done_markers(group, stage, num_chunks)[chunk] = done
 
 
 def stage_record(group: zarr.Group, stage: str) -> dict[str, Any] | None:
     return group.attrs.get("stages", {}).get(stage)
+
+
+def pending_chunks_read_only(store_uri: str | Path, session_id: str, round_index: int, stage: str,
+                             record: dict[str, Any], num_chunks: int) -> list[int]:
+    """The chunks of `stage` a run would compute, found without writing anything: all of them
+    unless the store holds the round with this stage record (so the input checks that precede
+    a run's first write can skip what is done)."""
+    everything = list(range(num_chunks))
+    try:
+        group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)
+    except StoreError:
+        return everything
+    done = done_flags(group, stage, num_chunks)
+    if stage_record(group, stage) != record or done.shape != (num_chunks,):
+        return everything
+    return [int(i) for i in np.flatnonzero(~done)]
 
 
 def reset_stage(group: zarr.Group, stage: str, record: dict[str, Any], num_chunks: int) -> bool:
@@ -169,8 +329,10 @@ def reset_stage(group: zarr.Group, stage: str, record: dict[str, Any], num_chunk
         return False
     name = f"done/{stage}"
     changed = name in group
-    if changed:
+    if changed and group[name].shape == (num_chunks,):
         group[name][:] = False
+    elif changed:
+        del group[name]  # another chunk plan (chunk_frames, frames): its markers mean nothing now
     done_markers(group, stage, num_chunks)
     stages[stage] = record
     group.attrs["stages"] = stages
@@ -205,11 +367,7 @@ class SessionLock:
     """
 
     def __init__(self, store_uri: str | Path, session_id: str, stale_after_s: float = 3600.0) -> None:
-        import fsspec
-
         uri = f"{str(store_uri).rstrip('/')}/{session_id}.lock"
-        if uri.startswith("file://"):
-            uri = uri[len("file://"):]
         self.fs, self.path = fsspec.core.url_to_fs(uri, **storage_options(uri))
         self.stale_after_s = stale_after_s
         self.token: str | None = None

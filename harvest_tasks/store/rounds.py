@@ -13,7 +13,7 @@ import numpy as np
 import zarr
 
 from harvest_tasks.selection.rules import covariance_uncertainty
-from harvest_tasks.store.layout import StoreError, open_session, round_group
+from harvest_tasks.store.layout import StoreError, done_flags, open_session, read_array, round_group
 from storage_schemas.skeleton import Skeleton
 
 # det(cov) is clamped here before the log: a marginal on one voxel has a zero determinant.
@@ -61,7 +61,7 @@ class RoundData:
         """(C, J, H, W) float32 heatmaps of store frame `frame`, or None if the round has none."""
         if self.group is None or "heatmaps" not in self.group:
             return None
-        return np.asarray(self.group["heatmaps"][frame], dtype=np.float32)
+        return read_array(self.group["heatmaps"], frame).astype(np.float32)
 
     @classmethod
     def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None) -> "RoundData":
@@ -72,10 +72,10 @@ class RoundData:
             session_attrs = dict(zarr.open_group(store=group.store, path=parent, mode="r").attrs)
         missing = [name for name in ("mean", "cov", "selected") if name not in group]
         if missing:
-            raise ValueError(f"round {group.path} has no {', '.join(missing)}: run the ps and selection stages first")
+            raise StoreError(f"round {group.path} has no {', '.join(missing)}: run the ps and selection stages first")
 
         def read(name: str, dtype=None) -> np.ndarray | None:
-            return np.asarray(group[name][:], dtype=dtype) if name in group else None
+            return np.asarray(read_array(group[name]), dtype=dtype) if name in group else None
 
         name = group.path.rsplit("/", 1)[-1]
         return cls(
@@ -100,14 +100,15 @@ def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_in
     selection has not finished, so nothing is written for it."""
     group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)
     for stage in ("ps", "selection"):
-        name = f"done/{stage}"
-        if name not in group or not np.asarray(group[name][:]).all():
+        done = done_flags(group, stage)
+        if not done.size or not done.all():
             raise StoreError(f"session {session_id} round {round_index}: stage {stage} has not finished; "
                              "run `harvest run` first")
     return group
 
 
 def read_finished_round(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> RoundData:
-    """The small arrays of a finished round (see finished_round_group)."""
+    """The small arrays of a finished round (see finished_round_group). A chunk that cannot be
+    read back is a one-line ChunkError naming it: the next `harvest run` recomputes it."""
     group = finished_round_group(store_uri, session_id, round_index)
     return RoundData.from_group(group, dict(open_session(store_uri, session_id, mode="r").attrs))

@@ -170,7 +170,7 @@ def make_synthetic_session(
 
 def write_heatmap_store(path: Path, heatmaps: np.ndarray, rois: np.ndarray, joint_names: list[str],
                         camera_names: list[str]) -> None:
-    """A heatmaps.zarr in the bring-your-own-heatmaps convention of DESIGN.md."""
+    """A session's own heatmaps.zarr (docs/formats.md, Heatmap convention)."""
     group = zarr.open_group(str(path), mode="w")
     group.create_array("heatmaps", data=heatmaps, chunks=(8, *heatmaps.shape[1:]))
     group.create_array("rois", data=rois)

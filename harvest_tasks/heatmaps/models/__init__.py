@@ -8,23 +8,23 @@ Quick start::
     net = BlazePoseLandmark.from_pretrained().eval()
     d = det.detect(image_rgb)[0]                           # normalised image coords
     roi = d.to_roi(w, h)
-    out = net(to_input_tensor(crop_roi(image_rgb, roi)))   # (B,3,256,256) RGB in [0,1]
+    out = net(to_input_tensor(crop_roi(image_rgb, roi, INPUT_SIZE)))   # (B,3,256,256) RGB in [0,1]
     hm17 = coco17_heatmaps(out["heatmap_logits"])          # (B,17,64,64) logits
 
 Files live in ``$HARVEST_CACHE`` (default ``~/.cache/harvest``); see :mod:`.fetch`.
 """
 
+from harvest_tasks.geometry.crops import Roi, crop_roi, project_to_image
+
 from .blazepose import (
     BLAZEPOSE_LANDMARK_NAMES,
     COCO17_FROM_BLAZEPOSE,
     COCO17_NAMES,
+    INPUT_SIZE,
     BlazePoseLandmark,
-    Roi,
     coco17_heatmaps,
     coco17_landmarks,
-    crop_roi,
     heatmap_argmax,
-    project_to_image,
     to_input_tensor,
 )
 from .blazepose_detector import BlazePoseDetector, PoseDetection, letterbox, ssd_anchors, weighted_nms
@@ -33,7 +33,7 @@ from .fetch import ModelFiles, load_spec, load_state_dict, pull_demo_video, pull
 from .tflite_torch import TFLiteModule
 
 __all__ = [
-    "BLAZEPOSE_LANDMARK_NAMES", "COCO17_FROM_BLAZEPOSE", "COCO17_NAMES",
+    "BLAZEPOSE_LANDMARK_NAMES", "COCO17_FROM_BLAZEPOSE", "COCO17_NAMES", "INPUT_SIZE",
     "BlazePoseLandmark", "BlazePoseDetector", "PoseDetection", "Roi", "TFLiteModule",
     "coco17_heatmaps", "coco17_landmarks", "crop_roi", "heatmap_argmax", "project_to_image",
     "to_input_tensor", "letterbox", "ssd_anchors", "weighted_nms",

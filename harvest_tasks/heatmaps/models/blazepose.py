@@ -6,7 +6,7 @@ to trainable parameters), so outputs match TFLite/OpenCV to float precision.
 
 Input: ``(B, 3, 256, 256)`` RGB float in ``[0, 1]`` -- a person crop (MediaPipe
 feeds a rotated square ROI, 1.25x the detector's body box; see
-:func:`crop_roi` / :mod:`harvest_tasks.heatmaps.models.blazepose_detector`).
+:func:`harvest_tasks.geometry.crops.crop_roi` / :mod:`harvest_tasks.heatmaps.models.blazepose_detector`).
 
 Outputs of :meth:`BlazePoseLandmark.forward` (dict):
 
@@ -21,8 +21,6 @@ Outputs of :meth:`BlazePoseLandmark.forward` (dict):
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -42,9 +40,6 @@ __all__ = [
     "coco17_heatmaps",
     "coco17_landmarks",
     "heatmap_argmax",
-    "Roi",
-    "crop_roi",
-    "project_to_image",
     "to_input_tensor",
 ]
 
@@ -130,52 +125,6 @@ def heatmap_argmax(heatmaps: torch.Tensor, input_size: int = INPUT_SIZE) -> torc
     flat = heatmaps.reshape(b, k, h * w).argmax(-1)
     ys, xs = flat // w, flat % w
     return torch.stack(((xs + 0.5) * (input_size / w), (ys + 0.5) * (input_size / h)), -1)
-
-
-# --------------------------------------------------------------------------- crops
-
-@dataclass(frozen=True)
-class Roi:
-    """Rotated square crop in *image pixels* (centre, side, rotation in radians).
-
-    Same geometry as MediaPipe's ``NormalizedRect`` after ``square_long``:
-    a crop point ``(u, v)`` (continuous crop pixels, ``0..size``) maps to
-    ``centre + side * R(rotation) @ ((u, v) / size - 0.5)`` in the image.
-    """
-
-    x_center: float
-    y_center: float
-    side: float
-    rotation: float = 0.0
-
-    def crop_to_image_matrix(self, size: int = INPUT_SIZE) -> np.ndarray:
-        """2x3 affine from crop *pixel indices* to image pixel indices (centre convention)."""
-        c, s = math.cos(self.rotation), math.sin(self.rotation)
-        k = self.side / size
-        lin = np.array([[c * k, -s * k], [s * k, c * k]])
-        # index i has continuous coordinate i + 0.5 in both spaces
-        off = np.array([self.x_center, self.y_center]) - lin @ np.array([size / 2, size / 2]) + lin @ [0.5, 0.5] - 0.5
-        return np.hstack([lin, off[:, None]])
-
-
-def crop_roi(image: np.ndarray, roi: Roi, size: int = INPUT_SIZE, border: str = "replicate") -> np.ndarray:
-    """Sample ``roi`` out of an ``HxWx3`` image into a ``size x size`` crop (bilinear)."""
-    import cv2
-
-    mode = {"replicate": cv2.BORDER_REPLICATE, "zero": cv2.BORDER_CONSTANT}[border]
-    m = roi.crop_to_image_matrix(size)
-    return cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=mode, borderValue=0)
-
-
-def project_to_image(xy: np.ndarray | torch.Tensor, roi: Roi, size: int = INPUT_SIZE) -> np.ndarray:
-    """Crop-pixel (x, y) (continuous, as output by the network) -> image pixels."""
-    xy = np.asarray(xy.detach().cpu() if isinstance(xy, torch.Tensor) else xy, dtype=np.float64)
-    c, s = math.cos(roi.rotation), math.sin(roi.rotation)
-    rel = xy[..., :2] / size - 0.5
-    x = (c * rel[..., 0] - s * rel[..., 1]) * roi.side + roi.x_center
-    y = (s * rel[..., 0] + c * rel[..., 1]) * roi.side + roi.y_center
-    return np.stack([x, y], -1)
 
 
 def to_input_tensor(crops_rgb: np.ndarray) -> torch.Tensor:

@@ -28,7 +28,8 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .blazepose import Roi, crop_roi
+from harvest_tasks.geometry.crops import Roi, crop_roi
+
 from .tflite_torch import TFLiteModule
 
 __all__ = [

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.store.atomic import atomic_write_bytes
 
 __all__ = [
@@ -43,7 +44,7 @@ ENV_VAR = "HARVEST_CACHE"
 PIP_TIMEOUT_S = 600
 
 
-class ModelError(RuntimeError):
+class ModelError(HarvestError, RuntimeError):
     """Any failure to obtain, verify or convert a model file (one-line message)."""
 
 

@@ -12,6 +12,7 @@ made.  Failures raise :class:`~harvest_tasks.heatmaps.models.cache.ModelError`.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from dataclasses import dataclass
@@ -29,6 +30,8 @@ from .cache import (
     ensure_wheel_members,
     sha256_file,
 )
+from .tflite_graph import parse_tflite
+from .tflite_spec import graph_to_spec
 
 __all__ = [
     "MEDIAPIPE_REQUIREMENT",
@@ -106,11 +109,6 @@ def _converted_ok(files: ModelFiles, source_sha: str) -> bool:
 
 
 def _convert(name: str, files: ModelFiles, member: WheelMember) -> None:
-    import io
-
-    from .tflite_graph import parse_tflite
-    from .tflite_torch import graph_to_spec
-
     try:
         spec, state = graph_to_spec(
             parse_tflite(files.tflite), model=name, source=f"{member.requirement}:{member.member}",

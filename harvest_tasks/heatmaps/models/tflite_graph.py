@@ -79,20 +79,6 @@ class TFLiteGraph:
     inputs: list[int]
     outputs: list[int]
 
-    def tensor_id(self, name: str) -> int:
-        for t in self.tensors.values():
-            if t.name == name:
-                return t.index
-        raise KeyError(f"no tensor named {name!r}")
-
-    @property
-    def input_names(self) -> list[str]:
-        return [self.tensors[i].name for i in self.inputs]
-
-    @property
-    def output_names(self) -> list[str]:
-        return [self.tensors[i].name for i in self.outputs]
-
 
 def _snake(name: str) -> str:
     return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()

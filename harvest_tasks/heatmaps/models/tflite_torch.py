@@ -3,18 +3,16 @@
 :class:`TFLiteModule` is built from a JSON-serialisable *spec* (op list,
 tensor metadata, small integer constants) plus a state dict holding every
 float constant as a trainable ``nn.Parameter``.  The spec is produced by
-:func:`graph_to_spec` from a :class:`~harvest_tasks.heatmaps.models.tflite_graph.TFLiteGraph`,
+:func:`~harvest_tasks.heatmaps.models.tflite_spec.graph_to_spec` from a
+:class:`~harvest_tasks.heatmaps.models.tflite_graph.TFLiteGraph`,
 so once converted, a model needs neither the ``.tflite`` file nor the
 ``tflite`` package to be rebuilt.
 
 Layout convention: every 4-D tensor is held as NCHW inside the module (the
 graph's NHWC tensors transposed); tensors of other ranks keep their TFLite
 layout.  Graph inputs of rank 4 are therefore given as NCHW, and rank-4
-outputs come back as NCHW.
-
-Parameter names are stable for a given ``.tflite`` file:
-``layers.op<index>_<type>.weight`` / ``.bias`` for convolutions (weights in
-torch layout, OIHW) and ``consts.t<tensor id>`` for other float constants.
+outputs come back as NCHW. Parameter names are those of the state dict
+(see :mod:`~harvest_tasks.heatmaps.models.tflite_spec`).
 """
 
 from __future__ import annotations
@@ -28,96 +26,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .tflite_graph import TFLiteGraph
+from .fetch import load_spec, load_state_dict, pull_models
+from .tflite_spec import ELEMENTWISE_BINARY_OPS, SPEC_FORMAT, SUPPORTED_OPS, UNARY_OPS
 
-__all__ = ["TFLiteModule", "graph_to_spec", "SUPPORTED_OPS", "SPEC_FORMAT"]
-
-SPEC_FORMAT = "harvest-tflite-spec/1"
+__all__ = ["TFLiteModule"]
 
 # TFLite enums (schema.fbs)
 _PAD_SAME, _PAD_VALID = 0, 1
 _ACT_NONE, _ACT_RELU, _ACT_RELU_N1_TO_1, _ACT_RELU6, _ACT_TANH = 0, 1, 2, 3, 4
-
-_ELEMENTWISE_BINARY = {"ADD", "SUB", "MUL"}
-_UNARY = {"LOGISTIC", "TANH", "RELU", "RELU6", "RELU_N1_TO_1", "HARD_SWISH"}
-SUPPORTED_OPS = frozenset(
-    {"CONV_2D", "DEPTHWISE_CONV_2D", "PAD", "PADV2", "MAX_POOL_2D", "AVERAGE_POOL_2D",
-     "RESIZE_BILINEAR", "RESHAPE", "CONCATENATION", "DEPTH_TO_SPACE", "PRELU"}
-    | _ELEMENTWISE_BINARY | _UNARY
-)
-# ops whose listed inputs (by position) are integer "attribute" tensors stored in the spec
-_ATTR_INPUTS = {"PAD": (1,), "PADV2": (1, 2), "RESHAPE": (1,), "RESIZE_BILINEAR": (1,)}
-
-
-# --------------------------------------------------------------------------- conversion
-
-def graph_to_spec(graph: TFLiteGraph, **meta: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """Split a parsed graph into a JSON-able spec and a state dict (torch layout)."""
-    unsupported = sorted({op.type for op in graph.ops} - SUPPORTED_OPS)
-    if unsupported:
-        raise NotImplementedError(f"TFLite ops not supported by TFLiteModule: {', '.join(unsupported)}")
-
-    state: dict[str, torch.Tensor] = {}
-    attrs: dict[str, list] = {}
-    ops_spec = []
-    const_keys: dict[int, str] = {}  # const tensor id -> state key of non-conv float constants
-
-    def claim(key: str, arr: np.ndarray) -> str:
-        # A constant consumed by several convs (TFLite dedups identical buffers, e.g. zero
-        # biases) gets one independent copy per op, so fine-tuning doesn't tie them.
-        state[key] = torch.from_numpy(np.array(arr, dtype=np.float32, copy=True))
-        return key
-
-    for op in graph.ops:
-        entry: dict[str, Any] = {
-            "index": op.index, "type": op.type, "inputs": list(op.inputs),
-            "outputs": list(op.outputs), "options": dict(op.options),
-            "name": graph.tensors[op.outputs[0]].name if op.outputs else "",
-        }
-        if op.type in ("CONV_2D", "DEPTHWISE_CONV_2D"):
-            key = f"op{op.index:03d}_{op.type.lower()}"
-            w = graph.constants.get(op.inputs[1])
-            if w is None:
-                raise NotImplementedError(f"op {op.index}: {op.type} with a non-constant filter")
-            if op.type == "CONV_2D":
-                w_t = w.transpose(0, 3, 1, 2)  # OHWI -> OIHW
-            else:
-                w_t = w.reshape(w.shape[1], w.shape[2], w.shape[3]).transpose(2, 0, 1)[:, None]  # [1,H,W,CM] -> [CM,1,H,W]
-            entry["weight"] = claim(f"layers.{key}.weight", w_t)
-            b = op.inputs[2] if len(op.inputs) > 2 else -1
-            if b >= 0:
-                if b not in graph.constants:
-                    raise NotImplementedError(f"op {op.index}: {op.type} with a non-constant bias")
-                entry["bias"] = claim(f"layers.{key}.bias", graph.constants[b])
-            entry["inputs"] = [op.inputs[0]]
-        else:
-            attr_pos = _ATTR_INPUTS.get(op.type, ())
-            for pos, tid in enumerate(op.inputs):
-                if tid < 0 or tid not in graph.constants:
-                    continue
-                arr = graph.constants[tid]
-                if pos in attr_pos or arr.dtype.kind in "iub":
-                    attrs[str(tid)] = arr.tolist()
-                else:
-                    c = arr.astype(np.float32)
-                    if c.ndim == 4:
-                        c = c.transpose(0, 3, 1, 2)
-                    const_keys[tid] = claim(f"consts.t{tid}", c)
-        ops_spec.append(entry)
-
-    spec = {
-        "format": SPEC_FORMAT,
-        "meta": dict(meta),
-        "inputs": list(graph.inputs),
-        "outputs": list(graph.outputs),
-        "tensors": {str(t.index): {"name": t.name, "shape": list(t.shape), "dtype": t.dtype}
-                    for t in graph.tensors.values()},
-        "ops": ops_spec,
-        "attrs": attrs,
-        "consts": {str(t): k for t, k in const_keys.items()},
-        "params": {k: list(v.shape) for k, v in state.items()},
-    }
-    return spec, state
 
 
 # --------------------------------------------------------------------------- helpers
@@ -195,15 +111,11 @@ class TFLiteModule(nn.Module):
 
     @classmethod
     def from_files(cls, spec_path: str | os.PathLike, state_dict_path: str | os.PathLike):
-        from .fetch import load_spec, load_state_dict
-
         return cls(load_spec(spec_path), load_state_dict(state_dict_path))
 
     @classmethod
     def from_pretrained(cls, cache_dir: str | os.PathLike | None = None):
         """Build from the cache, fetching and converting ``mediapipe==0.10.21`` on first use."""
-        from .fetch import pull_models
-
         if cls.cached_name is None:
             raise TypeError(f"{cls.__name__} has no converted model in the cache")
         files = pull_models(cache_dir, names=(cls.cached_name,))[cls.cached_name]
@@ -240,17 +152,6 @@ class TFLiteModule(nn.Module):
             self.load_state_dict(state_dict)
 
     # ----------------------------------------------------------------- construction
-    @classmethod
-    def from_graph(cls, graph: TFLiteGraph, **meta: Any) -> "TFLiteModule":
-        spec, state = graph_to_spec(graph, **meta)
-        return cls(spec, state)
-
-    @classmethod
-    def from_tflite(cls, path, **meta: Any) -> "TFLiteModule":
-        from .tflite_graph import parse_tflite
-
-        return cls.from_graph(parse_tflite(path), **meta)
-
     def save(self, spec_path, state_dict_path) -> None:
         """Write the JSON spec and the (e.g. fine-tuned) state dict; reload with ``cls(spec, sd)``."""
         import json
@@ -348,7 +249,7 @@ class TFLiteModule(nn.Module):
                     x = F.pad(x, (pl, pr, pt, pb))
             y = F.conv2d(x, w, b, (sh, sw), pad, (dh, dw), groups)
             return _act(y, o.get("fused_activation_function", 0))
-        if t in _ELEMENTWISE_BINARY:
+        if t in ELEMENTWISE_BINARY_OPS:
             y_ = self._value(env, op["inputs"][1], like=x)
             # lower-rank operands are in TFLite (channels-last) layout: align them with NCHW
             a, b = _nhwc_to_internal(x, y_.dim()), _nhwc_to_internal(y_, x.dim())
@@ -357,7 +258,7 @@ class TFLiteModule(nn.Module):
         if t == "PRELU":
             alpha = _nhwc_to_internal(self._value(env, op["inputs"][1], like=x), x.dim())
             return torch.where(x >= 0, x, x * alpha)
-        if t in _UNARY:
+        if t in UNARY_OPS:
             if t == "LOGISTIC":
                 return torch.sigmoid(x)
             if t == "TANH":

@@ -12,7 +12,6 @@ from harvest_tasks.products.evaluation.evaluate import (
     GroundTruthMetrics,
     compare_rounds,
     evaluate_round,
-    evaluate_rounds,
     groundtruth_metrics,
     load_evaluation,
 )
@@ -30,7 +29,6 @@ from harvest_tasks.products.evaluation.metrics import (
 from harvest_tasks.products.evaluation.no_groundtruth import (
     CameraLoco,
     LocoResult,
-    consistency_figures,
     leave_one_camera_out,
     loco_errors,
     loco_means,
@@ -38,7 +36,7 @@ from harvest_tasks.products.evaluation.no_groundtruth import (
 
 __all__ = [
     "STANDARD_LIMBS", "CameraLoco", "Comparison", "EvaluationResult", "GroundTruthMetrics", "LocoResult",
-    "compare_rounds", "consistency_figures", "evaluate_round", "evaluate_rounds", "groundtruth_metrics",
+    "compare_rounds", "evaluate_round", "groundtruth_metrics",
     "joint_errors", "leave_one_camera_out", "load_evaluation", "loco_errors", "loco_means", "mpjpe",
     "mpjpe_per_joint", "pa_mpjpe", "pcp", "pcp_per_limb", "procrustes_align", "similarity_transform",
 ]

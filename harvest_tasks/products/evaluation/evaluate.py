@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.evaluation import metrics
 from harvest_tasks.products.evaluation.no_groundtruth import DEFAULT_MAX_FRAMES, LocoResult, leave_one_camera_out
 from harvest_tasks.products.report import default_report_dir
@@ -240,7 +241,7 @@ def reference_poses(reference_store: str | os.PathLike, reference_session, refer
     missing = [j for j in data.joint_names if j not in ref.joint_names]
     first, last = data.frame_start - ref.frame_start, data.frame_start - ref.frame_start + data.num_frames
     if missing or first < 0 or last > ref.num_frames:
-        raise ValueError(f"reference {reference_store} round {reference_round} covers frames {ref.frame_start}-"
+        raise HarvestError(f"reference {reference_store} round {reference_round} covers frames {ref.frame_start}-"
                          f"{ref.frame_start + ref.num_frames - 1} and joints {list(ref.joint_names)}; the round needs frames "
                          f"{data.frame_start}-{data.frame_start + data.num_frames - 1}" + (f" and {missing}" if missing else ""))
     index = [list(ref.joint_names).index(j) for j in data.joint_names]
@@ -263,7 +264,7 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
         session = load_session(Path(session))
     data = read_finished_round(str(store_uri), session.session_id, round_index)
     if list(session.camera_names) != list(data.camera_names):
-        raise ValueError(f"session cameras {session.camera_names} do not match the store's {data.camera_names}")
+        raise HarvestError(f"session cameras {session.camera_names} do not match the store's {data.camera_names}")
     groundtruth = _session_groundtruth(session, data)
     reference = None if reference_store is None else reference_poses(
         reference_store, session if reference_session is None else reference_session, reference_round, data)
@@ -392,19 +393,3 @@ def _comparison_png(labels: list[str], table: dict[str, dict[str, float | None]]
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=90)
     return buffer.getvalue()
-
-
-def evaluate_rounds(store_uri: str | os.PathLike, session, rounds: Sequence[int], labels: Sequence[str] | None = None,
-                    out: str | os.PathLike | None = None, **options) -> tuple[list[EvaluationResult], Comparison]:
-    """Evaluate several rounds of one session (each beside the store, as `evaluate_round`) and
-    compare them; the comparison goes to `out` or `<store>/<session_id>.report/comparison`."""
-    from harvest_tasks.session.loading import Session, load_session
-
-    if not isinstance(session, Session):
-        session = load_session(Path(session))
-    results = [evaluate_round(store_uri, session, k, **options) for k in rounds]
-    labels = list(labels) if labels is not None else [f"round {k}" for k in rounds]
-    if len(labels) != len(results):
-        raise ValueError(f"{len(labels)} labels for {len(results)} rounds")
-    out = out if out is not None else join(store_uri, f"{session.session_id}.report/comparison")
-    return results, compare_rounds(dict(zip(labels, results)), out)

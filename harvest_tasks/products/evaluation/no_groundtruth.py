@@ -8,7 +8,7 @@
   hide. The cube and the limb lengths were estimated with every camera, so they are not held out.
   Needs at least 3 cameras (2 left to fuse).
 * Reprojection error and limb-length stability of the round itself: harvest_tasks.products.report.figures
-  (`consistency_figures`).
+  (`round_figures`).
 """
 
 from __future__ import annotations
@@ -19,9 +19,11 @@ import numpy as np
 import torch
 from pydantic import BaseModel
 
+from harvest_tasks.device import default_device
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.products.report.figures import RoundData, RoundFigures, round_figures
-from harvest_tasks.ps.frame import default_device, harvest_frame
+from harvest_tasks.ps.frame import harvest_frame
 from storage_schemas.configs import PipelineConfig
 
 DEFAULT_MAX_FRAMES = 64
@@ -65,10 +67,10 @@ def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], confi
                device: torch.device | None = None, progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """(len(frames), J, 3) means harvested from every camera but `held_out`."""
     if data.group is None or "heatmaps" not in data.group or data.rois is None:
-        raise ValueError(f"round {data.round_index} of {data.session_id} has no heatmaps or rois to harvest again")
+        raise HarvestError(f"round {data.round_index} of {data.session_id} has no heatmaps or rois to harvest again")
     if "cubes" not in data.group or data.limb_lengths is None:
-        raise ValueError(f"round {data.round_index} of {data.session_id} has no cubes or limb lengths")
-    device = device or default_device()
+        raise HarvestError(f"round {data.round_index} of {data.session_id} has no cubes or limb lengths")
+    device = default_device(device)
     others = [c for c in data.camera_names if c != held_out]
     index = [data.camera_names.index(c) for c in others]
     cameras = fusion_cameras(rig.subset(others), device)
@@ -97,7 +99,7 @@ def loco_errors(data: RoundData, rig, held_out: str, frames: Sequence[int], conf
     into it and its own heatmap peaks; NaN where a mean is missing or behind the camera, or the
     peak's score is below `min_score`."""
     if data.peaks is None:
-        raise ValueError(f"round {data.round_index} of {data.session_id} has no heatmap peaks (run the cubes stage)")
+        raise HarvestError(f"round {data.round_index} of {data.session_id} has no heatmap peaks (run the cubes stage)")
     means = loco_means(data, rig, held_out, frames, config, device, progress)
     finite = np.isfinite(means).all(-1)
     pixels, depth = rig[held_out].project_with_depth(np.where(finite[..., None], means, 0.0))
@@ -115,7 +117,7 @@ def leave_one_camera_out(data: RoundData, rig, config: PipelineConfig | None = N
     `figures` (the round's own figures) give each camera's in-sample error; computed when None.
     progress(stage, done, total)."""
     if len(data.camera_names) < 3:
-        raise ValueError(f"leave-one-camera-out needs at least 3 cameras, session {data.session_id} has "
+        raise HarvestError(f"leave-one-camera-out needs at least 3 cameras, session {data.session_id} has "
                          f"{len(data.camera_names)}")
     config = config or PipelineConfig()
     frames = sample_frames(data.num_frames, max_frames)
@@ -135,16 +137,3 @@ def leave_one_camera_out(data: RoundData, rig, config: PipelineConfig | None = N
     return LocoResult(cameras=results, median_px=_median(np.concatenate(pooled)),
                       median_px_selected=_median(np.concatenate(pooled_selected)),
                       frames=[int(f) for f in frames], min_score=float(min_score))
-
-
-def consistency_figures(data: RoundData, rig, min_score: float = 0.0) -> dict[str, float | dict[str, float] | None]:
-    """Reprojection error (px, all / selected / per camera) and limb-length stability (std / median
-    of each limb's per-frame length, %) of the round, from harvest_tasks.products.report.figures."""
-    f = round_figures(data, rig, min_score=min_score)
-    return {
-        "reprojection_px": _float(f.reprojection_px),
-        "reprojection_px_selected": _float(f.reprojection_px_selected),
-        "reprojection_px_per_camera": {k: _float(v) for k, v in f.reprojection_px_per_camera.items()},
-        "limb_stability_pct_median": _float(f.limb_stability_pct_median),
-        "limb_stability_pct": {k: _float(v) for k, v in f.limb_stability_pct.items()},
-    }

@@ -1,10 +1,12 @@
 """Dataset exports of a finished round. Every export refuses an unfinished round with one line
 before writing anything, and writes its file or folder beside the target, then renames it in.
 
-    npz            export_npz(round_group, joint_names, out)          DESIGN.md's npz
+    npz            export_npz(round_group, joint_names, out)          means, covariances, selection
     coco           export_coco(store_uri, session, out_dir)            one COCO-keypoints JSON per camera
     trc            export_trc(store_uri, session_id, out, fps=...)     OpenSim / Pose2Sim markers, Y up
     training-set   export_training_set(store_uri, session, out)        crops + heatmap targets (zarr)
+
+The layouts are in docs/formats.md, Exports.
 
 `export_round(fmt, store_uri, session_or_id, out, round_index)` dispatches by name (the CLI's
 `harvest export --format`).

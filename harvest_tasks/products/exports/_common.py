@@ -13,22 +13,22 @@ from pathlib import Path
 
 import numpy as np
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.report.figures import RoundData
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.store.atomic import atomic_file  # noqa: F401  (re-exported for the exports)
+from harvest_tasks.store.layout import local_path
 
 
-class ExportError(ValueError):
+class ExportError(HarvestError):
     """An export that cannot be made as asked (a heatmap-only session for images, a URI target, ...)."""
 
 
 def local_target(out: str | os.PathLike, what: str) -> Path:
-    text = str(out)
-    if text.startswith("file://"):
-        text = text[len("file://"):]
-    elif "://" in text:
-        raise ExportError(f"{what} export writes to a local path, got {text!r}")
-    return Path(text)
+    path = local_path(out)
+    if path is None:
+        raise ExportError(f"{what} export writes to a local path, got {str(out)!r}")
+    return path
 
 
 @contextlib.contextmanager

@@ -1,6 +1,6 @@
 """A training-set store of a finished round, for fine-tuning the 2D model on its own harvest
-(PAPER.md step 5): the model's input crop of every frame and view, the selected joints projected
-into its heatmap, and a mask of the joints to train on.
+(docs/method.md, Personalisation): the model's input crop of every frame and view, the selected
+joints projected into its heatmap, and a mask of the joints to train on.
 
     export_training_set(store_uri, session, "walk-train.zarr")
     ts = open_training_set("walk-train.zarr"); ts["crops"][f, c]  # (S, S, 3) uint8 RGB
@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.products.exports._common import ExportError, atomic_dir, check_session, has_video, local_target
-from harvest_tasks.products.personalize.crops import crop_affine, read_context_crops
+from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.targets import project_to_heatmaps
 from harvest_tasks.session.loading import Session
 from harvest_tasks.store.rounds import read_finished_round

@@ -1,5 +1,5 @@
-"""Personalisation (PAPER.md section 5): fine-tune the 2D model on its own harvested annotations,
-then harvest again with it.
+"""Personalisation (docs/method.md, Personalisation): fine-tune the 2D model on its own harvested
+annotations, then harvest again with it.
 
     from harvest_tasks.products.personalize import PersonalizeConfig, personalize_round, next_round_config
 
@@ -14,7 +14,7 @@ Pieces: `targets` (projected annotations -> Gaussian heatmaps, the four ablation
 
 from harvest_tasks.products.personalize.augment import augment_sample, augmentation_affine
 from harvest_tasks.products.personalize.config import ARMS, PersonalizeConfig
-from harvest_tasks.products.personalize.crops import crop_affine, crop_to_heatmap, heatmap_to_crop, read_context_crops
+from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.evaluate import heldout_figures, loco_errors, reprojection_errors
 from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune, masked_heatmap_loss, training_step
 from harvest_tasks.products.personalize.rounds import (
@@ -36,8 +36,8 @@ from harvest_tasks.products.personalize.targets import (
 
 __all__ = [
     "ARMS", "PERSONALIZE_VERSION", "PersonalizeConfig", "PersonalizeResult", "TrainingSet", "ViewAnnotations",
-    "augment_sample", "augmentation_affine", "check_personalizable", "crop_affine", "crop_to_heatmap",
-    "fine_tune", "gaussian_heatmaps", "heatmap_to_crop", "heldout_figures", "loco_errors", "masked_heatmap_loss",
+    "augment_sample", "augmentation_affine", "check_personalizable",
+    "fine_tune", "gaussian_heatmaps", "heldout_figures", "loco_errors", "masked_heatmap_loss",
     "models_dir", "next_round_config", "personalize_round", "project_to_heatmaps", "read_context_crops",
     "reprojection_errors", "spec_with_checkpoint", "split_frames", "training_step", "view_annotations",
 ]

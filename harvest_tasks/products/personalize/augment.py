@@ -1,6 +1,6 @@
-"""Augmentation (PAPER.md section 5): rotation +-30 degrees, scale +-0.25, left-right flip with the
-skeleton's joint swap. Every transform is one affine of crop pixel indices, applied to the image
-(sampled out of the sample's context crop) and to the joint coordinates alike."""
+"""Augmentation (docs/method.md, Personalisation): rotation +-30 degrees, scale +-0.25, left-right
+flip with the skeleton's joint swap. Every transform is one affine of crop pixel indices, applied to
+the image (sampled out of the sample's context crop) and to the joint coordinates alike."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from harvest_tasks.products.personalize.crops import warp
+from harvest_tasks.geometry.crops import warp
 
 __all__ = ["augmentation_affine", "augment_sample"]
 

@@ -1,4 +1,5 @@
-"""Personalisation settings (PAPER.md section 5) as one pydantic model, hashed into the checkpoint key."""
+"""Personalisation settings (docs/method.md, Personalisation) as one pydantic model, hashed into
+the checkpoint key."""
 
 from __future__ import annotations
 

@@ -22,17 +22,19 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.evaluation import no_groundtruth
 from harvest_tasks.products.report.figures import RoundData
 from harvest_tasks.session.loading import Session
 from harvest_tasks.store.rounds import finished_round_group
 from storage_schemas.configs import PipelineConfig
 
-__all__ = ["loco_errors", "reprojection_errors", "heldout_figures", "summarise", "target_agreement", "round_crop_heatmaps",
+__all__ = ["loco_errors", "reprojection_errors", "heldout_figures", "target_agreement", "round_crop_heatmaps",
            "reference_joint_errors", "unseen_camera_errors", "reference_figures"]
 
 
 def _stats(errors: np.ndarray, prefix: str) -> dict[str, float]:
+    """Median, mean, 90th percentile and the share within 10 / 20 px of finite errors."""
     e = np.asarray(errors, np.float64)
     e = e[np.isfinite(e)]
     if len(e) == 0:
@@ -41,11 +43,6 @@ def _stats(errors: np.ndarray, prefix: str) -> dict[str, float]:
             f"{prefix}_p90_px": round(float(np.percentile(e, 90)), 3),
             f"{prefix}_within_10px": round(float((e <= 10).mean()), 4),
             f"{prefix}_within_20px": round(float((e <= 20).mean()), 4), f"{prefix}_count": int(len(e))}
-
-
-def summarise(errors: np.ndarray, prefix: str) -> dict[str, float]:
-    """Median, mean, 90th percentile and the share within 10 / 20 px of finite errors."""
-    return _stats(errors, prefix)
 
 
 def reprojection_errors(session: Session, group, frames: np.ndarray) -> np.ndarray:
@@ -65,7 +62,7 @@ def loco_errors(session: Session, group, frames: np.ndarray, config: PipelineCon
     through harvest_tasks.products.evaluation's LOCO."""
     data = RoundData.from_group(group)
     if len(session.camera_names) < 3:
-        raise ValueError(f"leave-one-camera-out needs at least 3 cameras, session {session.session_id} has "
+        raise HarvestError(f"leave-one-camera-out needs at least 3 cameras, session {session.session_id} has "
                          f"{len(session.camera_names)}")
     device = torch.device(device) if device is not None else None
     per_camera = []
@@ -107,8 +104,9 @@ def round_crop_heatmaps(model, session: Session, group, frames: np.ndarray, came
     """(F, C, J, H, W) heatmap scores of `model` on the crops of a round's stored ROIs (store-local
     `frames`; `cameras` of the session that harvested the round, all by default), joints in the
     session skeleton's order."""
+    from harvest_tasks.geometry.crops import crop_affine
     from harvest_tasks.heatmaps.video import open_frames
-    from harvest_tasks.products.personalize.crops import crop_affine, read_context_crops
+    from harvest_tasks.products.personalize.crops import read_context_crops
 
     frames = np.asarray(frames, np.int64)
     cameras = list(session.camera_names if cameras is None else cameras)
@@ -163,7 +161,7 @@ def reference_joint_errors(group, reference_group, frames: np.ndarray) -> np.nda
 
     for attr in ("frame_start", "frame_stop"):
         if group.attrs.get(attr) != reference_group.attrs.get(attr):
-            raise ValueError(f"the reference round covers frames {reference_group.attrs.get('frame_start')}:"
+            raise HarvestError(f"the reference round covers frames {reference_group.attrs.get('frame_start')}:"
                              f"{reference_group.attrs.get('frame_stop')}, the round {group.attrs.get('frame_start')}:"
                              f"{group.attrs.get('frame_stop')}: harvest both over the same frames")
     sel = (np.asarray(frames, np.int64),)

@@ -11,9 +11,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from harvest_tasks.geometry.crops import crop_to_heatmap, heatmap_to_crop
 from harvest_tasks.products.personalize.augment import augment_sample, augmentation_affine, draw_augmentation
 from harvest_tasks.products.personalize.config import PAPER_LEARNING_RATE, PersonalizeConfig
-from harvest_tasks.products.personalize.crops import crop_to_heatmap, heatmap_to_crop
 from harvest_tasks.products.personalize.targets import gaussian_heatmaps
 
 __all__ = ["TrainingSet", "masked_heatmap_loss", "fine_tune", "training_step"]

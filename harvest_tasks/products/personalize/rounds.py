@@ -27,14 +27,17 @@ import numpy as np
 import torch
 from pydantic import BaseModel
 
+from harvest_tasks.device import default_device
+from harvest_tasks.errors import HarvestError
+from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec, state_dict_sha256
 from harvest_tasks.products.personalize.config import PersonalizeConfig
-from harvest_tasks.products.personalize.crops import crop_affine, read_context_crops
+from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune
 from harvest_tasks.products.personalize.targets import view_annotations
-from harvest_tasks.products.report._io import is_uri, join, local_path, read_bytes, write_bytes
+from harvest_tasks.products.report._io import join, read_bytes, write_bytes
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.store.layout import stage_record
+from harvest_tasks.store.layout import local_path, stage_record
 from harvest_tasks.store.rounds import finished_round_group
 from storage_schemas.configs import PipelineConfig
 
@@ -72,7 +75,7 @@ def split_frames(num_frames: int, config: PersonalizeConfig) -> tuple[np.ndarray
     held = (block % config.holdout_every) == (config.holdout_offset % config.holdout_every)
     train, heldout = np.flatnonzero(~held), np.flatnonzero(held)
     if len(train) == 0 or len(heldout) == 0:
-        raise ValueError(f"{num_frames} frames in blocks of {config.block_frames} leave no "
+        raise HarvestError(f"{num_frames} frames in blocks of {config.block_frames} leave no "
                          f"{'fine-tune' if len(train) == 0 else 'held-out'} frames: lower block_frames")
     if config.max_train_frames is not None and len(train) > config.max_train_frames:
         train = train[np.unique(np.linspace(0, len(train) - 1, config.max_train_frames).round().astype(int))]
@@ -115,7 +118,7 @@ def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, 
 def _local_checkpoint(store_uri: str, session_id: str, name: str, sha: str) -> str:
     """The path the registry reads: the store file itself, or a local cached copy of a remote one."""
     target = join(models_dir(store_uri, session_id), name)
-    if not is_uri(store_uri):
+    if local_path(store_uri) is not None:
         return str(local_path(target).resolve())
     from harvest_tasks.heatmaps.models.cache import cache_root
 
@@ -144,18 +147,17 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
     sid = session.session_id
     group = finished_round_group(store_uri, sid, round_index)
     base_spec = group.attrs.get("heatmap_model") or config.heatmaps.model
-    device = torch.device(device) if device is not None else (torch.device("cuda") if torch.cuda.is_available()
-                                                              else torch.device("cpu"))
+    device = default_device(device)
     model = load_heatmap_model(base_spec, device)
     stored_sha = group.attrs.get("heatmap_weights_sha256")
     if stored_sha is not None and stored_sha != model.weights_sha256:
-        raise ValueError(f"session {sid} round {round_index} was harvested with weights {stored_sha[:12]}, but "
+        raise HarvestError(f"session {sid} round {round_index} was harvested with weights {stored_sha[:12]}, but "
                          f"{base_spec} now loads {model.weights_sha256[:12]}: the checkpoint changed; rerun round {round_index}")
     num_frames = group["mean"].shape[0]
     train, heldout = split_frames(num_frames, pconfig)
     annotations = view_annotations(group, session.rig, train, pconfig.arm, model.heatmap_size, pconfig.hm_fraction)
     if annotations.count < pconfig.min_annotations:
-        raise ValueError(f"session {sid} round {round_index}: {annotations.count} {pconfig.arm} annotations on the "
+        raise HarvestError(f"session {sid} round {round_index}: {annotations.count} {pconfig.arm} annotations on the "
                          f"{len(train)} fine-tune frames, fewer than min_annotations={pconfig.min_annotations}: "
                          "not fine-tuning")
     learning_rate = pconfig.learning_rate_for(base_spec)

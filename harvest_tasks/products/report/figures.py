@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.store.rounds import RoundData
 
 
@@ -38,7 +39,7 @@ def align_groundtruth(groundtruth: np.ndarray, frame_start: int, num_frames: int
         return groundtruth[frame_start:frame_start + num_frames]
     if len(groundtruth) == num_frames:
         return groundtruth
-    raise ValueError(f"ground truth has {len(groundtruth)} frames, the round covers frames "
+    raise HarvestError(f"ground truth has {len(groundtruth)} frames, the round covers frames "
                      f"{frame_start}..{frame_start + num_frames}")
 
 
@@ -65,6 +66,8 @@ class RoundFigures(BaseModel):
     limb_lengths: dict[str, float]  # "parent-child" -> world units
     limb_stability_pct: dict[str, float]  # std / median of the per-frame limb length, %
     limb_stability_pct_median: float
+    empty_frames: int = 0  # frames without any pose (nobody in view, or no pose fits the limb lengths)
+    empty_joints: int = 0  # joints without a pose (no view has evidence), those of empty frames included
     stage_seconds: dict[str, float] = {}
     total_seconds: float | None = None
     mpjpe_all: float | None = None
@@ -129,6 +132,7 @@ def round_figures(
     selected = data.selected
     errors = reprojection_errors(data, rig, min_score)
     log_det = data.log_det_cov()
+    empty = ~np.isfinite(data.mean).all(axis=-1)  # (F, J): the PS stage stores NaN for them
 
     lengths = {}
     stability = {}
@@ -179,6 +183,8 @@ def round_figures(
         limb_lengths=lengths,
         limb_stability_pct=stability,
         limb_stability_pct_median=_median(np.array(list(stability.values()))),
+        empty_frames=int(empty.all(axis=1).sum()) if empty.size else 0,
+        empty_joints=int(empty.sum()),
         stage_seconds=seconds,
         total_seconds=float(sum(seconds.values())) if seconds else None,
         mpjpe_all=None if errors_3d is None else _mean(errors_3d),

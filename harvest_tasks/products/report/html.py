@@ -195,6 +195,7 @@ def report_html(data: RoundData, figures: RoundFigures, pictures: Mapping[str, b
         ["frames", f"{f.num_frames} ({f.frame_start}–{f.frame_start + f.num_frames - 1})"],
         ["cameras × joints", f"{f.num_cameras} × {f.num_joints}"],
         ["selected joints", f"{100 * f.selected_fraction:.1f} %"],
+        ["empty frames / joints (no evidence, or no pose fits)", f"{f.empty_frames} / {f.empty_joints}"],
         ["median reprojection error (all / selected)", f"{_number(f.reprojection_px)} / {_number(f.reprojection_px_selected)} px"],
         ["median limb-length variation", f"{_number(f.limb_stability_pct_median)} %"],
     ]

@@ -1,6 +1,7 @@
-"""The single-view 3D ConvNet (PAPER.md section 6), trained from scratch on harvested annotations
-only: one hourglass + a fully connected layer regressing x, y (crop pixels) and z (camera-frame
-depth relative to the mid-hip root) for every joint, L2 loss on the selected joints.
+"""The single-view 3D ConvNet (docs/method.md, Single-view network), trained from scratch on
+harvested annotations only: one hourglass + a fully connected layer regressing x, y (crop pixels)
+and z (camera-frame depth relative to the mid-hip root) for every joint, L2 loss on the selected
+joints.
 
     from harvest_tasks.products.single_view import train3d, load_single_view
     figures = train3d([session_dir], store, "single-view.pt", SingleViewConfig(epochs=10))

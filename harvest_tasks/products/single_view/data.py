@@ -10,8 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
-from harvest_tasks.products.personalize.crops import crop_affine, read_context_crops
+from harvest_tasks.geometry.crops import crop_affine
+from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.store.rounds import finished_round_group
 
@@ -43,7 +45,7 @@ class SingleViewSet:
     def concatenate(parts: Sequence["SingleViewSet"]) -> "SingleViewSet":
         first = parts[0]
         if any(p.joint_names != first.joint_names or p.contexts.shape[1:] != first.contexts.shape[1:] for p in parts):
-            raise ValueError("sessions with different skeletons or crop sizes cannot be trained together")
+            raise HarvestError("sessions with different skeletons or crop sizes cannot be trained together")
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
         return SingleViewSet(cat("contexts"), cat("xyz"), cat("mask"), cat("frames"), cat("cameras"), cat("sessions"),
                              first.input_size, first.joint_names)
@@ -52,7 +54,7 @@ class SingleViewSet:
 def root_indices(joint_names: Sequence[str], root_joints: Sequence[str] = ("left_hip", "right_hip")) -> list[int]:
     missing = [j for j in root_joints if j not in joint_names]
     if missing:
-        raise ValueError(f"the skeleton has no root joints {missing} (the root is the mean of {list(root_joints)})")
+        raise HarvestError(f"the skeleton has no root joints {missing} (the root is the mean of {list(root_joints)})")
     return [list(joint_names).index(j) for j in root_joints]
 
 
@@ -121,7 +123,7 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     affines = crop_affine(rois, input_size, geometry.heatmap_size, geometry.heatmap_offset) \
         if input_size == geometry.input_size else None
     if affines is None:
-        raise ValueError(f"input_size {input_size} differs from the round's crops ({geometry.input_size})")
+        raise HarvestError(f"input_size {input_size} differs from the round's crops ({geometry.input_size})")
     start = int(group.attrs.get("frame_start", session.frames.start))
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     try:

@@ -1,6 +1,7 @@
-"""The single-view 3D ConvNet (PAPER.md section 6): one hourglass and a fully connected layer that
-regresses 3N values per crop: x, y in crop pixels and z, the camera-frame depth of each joint
-relative to the root (mid-hip for COCO-17), in world units (metres for metric rigs).
+"""The single-view 3D ConvNet (docs/method.md, Single-view network): one hourglass and a fully
+connected layer that regresses 3N values per crop: x, y in crop pixels and z, the camera-frame
+depth of each joint relative to the root (mid-hip for COCO-17), in world units (metres for metric
+rigs).
 
 Internally the outputs are normalised against the training set: output = (target - mean pose) /
 std, with the mean pose (J, 3) and one std per coordinate (x, y, z) measured on the training

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.single_view.data import SingleViewSet, latest_round, single_view_samples
 from harvest_tasks.products.single_view.train import (
     SingleViewConfig,
@@ -48,7 +49,7 @@ def train3d(session_paths: Sequence[str | Path], store_uri: str, out: str | Path
     data = SingleViewSet.concatenate(parts)
     skeletons = {tuple(s.skeleton.flip_permutation) for s in sessions}
     if len(skeletons) != 1:
-        raise ValueError("the sessions use different skeletons; train them separately")
+        raise HarvestError("the sessions use different skeletons; train them separately")
     starts = np.array([int(finished_round_group(store_uri, s.session_id, k).attrs.get("frame_start", s.frames.start))
                        for s, k in zip(sessions, rounds)])
     held = heldout_mask(data.frames - starts[data.sessions], config)

@@ -7,7 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from harvest_tasks.heatmaps.models.blazepose import Roi
+from harvest_tasks.errors import HarvestError
+from harvest_tasks.geometry.crops import Roi
 from harvest_tasks.products.single_view.train import load_single_view
 
 __all__ = ["parse_roi", "predict_image_file"]
@@ -20,7 +21,7 @@ def parse_roi(text: str) -> Roi:
     except ValueError:
         values = []
     if len(values) not in (3, 4) or values[2] <= 0:
-        raise ValueError(f"--roi {text!r}: expected X,Y,SIDE[,ROTATION] with SIDE > 0")
+        raise HarvestError(f"--roi {text!r}: expected X,Y,SIDE[,ROTATION] with SIDE > 0")
     return Roi(*values)
 
 
@@ -30,14 +31,14 @@ def predict_image_file(image_path: str | Path, model_path: str | Path, roi: Roi 
     predictor = load_single_view(model_path)
     image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
     if image is None:
-        raise ValueError(f"cannot read image {image_path}")
+        raise HarvestError(f"cannot read image {image_path}")
     rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if roi is None:
         from harvest_tasks.heatmaps.tracking import load_detector
 
         detections = load_detector().detect(rgb)
         if not detections:
-            raise ValueError(f"no person detected in {image_path}; give the crop with --roi X,Y,SIDE")
+            raise HarvestError(f"no person detected in {image_path}; give the crop with --roi X,Y,SIDE")
         height, width = rgb.shape[:2]
         roi = detections[0].to_roi(width, height)
     joints = predictor.predict_image(rgb, roi)

@@ -14,6 +14,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from harvest_tasks.device import default_device
+from harvest_tasks.errors import HarvestError
+from harvest_tasks.geometry.crops import crop_roi
 from harvest_tasks.products.personalize.augment import augment_sample, augmentation_affine, draw_augmentation
 from harvest_tasks.products.single_view.data import SingleViewSet
 from harvest_tasks.products.single_view.model import SingleView3D
@@ -87,10 +90,6 @@ def make_batch(data: SingleViewSet, indices: Sequence[int], rng: np.random.Gener
     return x, np.stack(xyzs), torch.from_numpy(np.stack(masks))
 
 
-def _device(device) -> torch.device:
-    return torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def mean_pose(data: SingleViewSet) -> np.ndarray:
     """(J, 3) mean target of every joint over the views where it is selected (x, y pixels of the data's
     crops, z world units); a joint never selected sits at the crop centre at the root's depth."""
@@ -129,8 +128,8 @@ def train_single_view(data: SingleViewSet, config: SingleViewConfig | None = Non
     at `learning_rate` decayed on a cosine to zero over the run."""
     config = config or SingleViewConfig()
     if len(data) == 0:
-        raise ValueError("no training views with selected joints: nothing to train the single-view network on")
-    device = _device(device)
+        raise HarvestError("no training views with selected joints: nothing to train the single-view network on")
+    device = default_device(device)
     perm = tuple(flip_permutation) if flip_permutation is not None else tuple(range(len(data.joint_names)))
     torch.manual_seed(config.seed)
     mean, std = target_statistics(data, config.input_size)
@@ -261,12 +260,9 @@ class SingleViewPredictor:
     def predict_image(self, image_rgb: np.ndarray, roi) -> np.ndarray:
         """A person in a whole image: the crop of `roi` (a `Roi`, upright body); returns (J, 3) with
         x, y in image pixels and z relative depth."""
-        from harvest_tasks.heatmaps.models.blazepose import crop_roi
-        from harvest_tasks.heatmaps.tracking import crop_matrix
-
         crop = crop_roi(image_rgb, roi, self.input_size)
         xyz = self.predict(crop)
-        m = crop_matrix(roi, self.input_size)
+        m = roi.crop_to_image_matrix(self.input_size)
         xy = xyz[:, :2] @ m[:, :2].T + m[:, 2]
         return np.concatenate([xy, xyz[:, 2:]], axis=-1)
 
@@ -275,23 +271,23 @@ def load_single_view(path: str | Path, device: torch.device | str | None = None)
     """Read a checkpoint written by `save_single_view` (weights_only); one-line ValueError otherwise."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"single-view model {path} does not exist")
+        raise HarvestError(f"single-view model {path} does not exist")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - unpickling errors come in many types
-        raise ValueError(f"{path} is not a single-view model checkpoint: {str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__}") from None
+        raise HarvestError(f"{path} is not a single-view model checkpoint: {str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__}") from None
     if isinstance(data, dict) and data.get("format") in OLD_FORMATS:
-        raise ValueError(f"{path} is a single-view checkpoint of an older format ({data['format']}, outputs not "
+        raise HarvestError(f"{path} is a single-view checkpoint of an older format ({data['format']}, outputs not "
                          f"normalised by the mean pose); retrain it with `harvest train3d`")
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a single-view model checkpoint (format {CHECKPOINT_FORMAT}); "
+        raise HarvestError(f"{path} is not a single-view model checkpoint (format {CHECKPOINT_FORMAT}); "
                          "`harvest train3d` writes them")
     try:
         model = SingleView3D(**data["hyperparameters"])
     except (KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{path}: bad single-view hyperparameters: {str(err).splitlines()[0][:200] if str(err) else type(err).__name__}") from None
+        raise HarvestError(f"{path}: bad single-view hyperparameters: {str(err).splitlines()[0][:200] if str(err) else type(err).__name__}") from None
     try:
         model.load_state_dict(data["state_dict"], strict=True)
     except (KeyError, RuntimeError) as err:
-        raise ValueError(f"{path}: weights do not fit the single-view network: {str(err).splitlines()[0][:200]}") from None
-    return SingleViewPredictor(model.to(_device(device)), data.get("joint_names", []), data.get("meta"))
+        raise HarvestError(f"{path}: weights do not fit the single-view network: {str(err).splitlines()[0][:200]}") from None
+    return SingleViewPredictor(model.to(default_device(device)), data.get("joint_names", []), data.get("meta"))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from harvest_tasks.errors import HarvestError
 
-class CalibrationError(ValueError):
+
+class CalibrationError(HarvestError):
     """A calibration file that cannot be used as it is. The message is one line naming the file,
     and where it applies the camera and the field."""

@@ -1,0 +1,127 @@
+"""The layout of harvest_tasks: no import cycle between its packages or modules, no cited file the
+repository does not have."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "harvest_tasks"
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def source_modules() -> dict[str, Path]:
+    """Dotted name -> file of every module of harvest_tasks."""
+    return {module_name(p): p for p in sorted((ROOT / PACKAGE).rglob("*.py"))}
+
+
+def imported_names(path: Path, name: str) -> set[str]:
+    """Absolute dotted names a module imports, at module level or inside functions alike; relative
+    imports resolved against the module's package; `from a import b` yields a.b (a name inside
+    module a or its submodule b)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            parts = package[:len(package) - node.level + 1] if node.level else []
+            base = ".".join(parts + ([node.module] if node.module else []))
+            found.update(base if alias.name == "*" else f"{base}.{alias.name}" for alias in node.names)
+    return found
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the harvest_tasks modules it imports: a name counts as the longest module its
+    dotted name starts with (a package's __init__ for a name it defines)."""
+    modules = source_modules()
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets = set()
+        for imported in imported_names(path, name):
+            while imported and imported not in modules:
+                imported = imported.rpartition(".")[0]
+            if imported and imported != name:
+                targets.add(imported)
+        graph[name] = targets
+    return graph
+
+
+def package_of(module: str, modules: dict[str, Path]) -> str:
+    """The package a module lies in (a package's __init__ lies in the package itself), at any depth:
+    harvest_tasks.products.exports and harvest_tasks.products.evaluation are distinct packages."""
+    return module if modules[module].name == "__init__.py" else module.rpartition(".")[0]
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of a directed graph as [a, b, ..., a], or None (iterative depth-first search)."""
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    for start in sorted(graph):
+        if state.get(start):
+            continue
+        path, stack = [start], [iter(sorted(graph[start]))]
+        state[start] = 1
+        while stack:
+            nxt = next(stack[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt]
+            elif not state.get(nxt):
+                state[nxt] = 1
+                path.append(nxt)
+                stack.append(iter(sorted(graph.get(nxt, ()))))
+    return None
+
+
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    modules = source_modules()
+    packages: dict[str, set[str]] = {}
+    for module, targets in graph.items():
+        own = package_of(module, modules)
+        packages.setdefault(own, set()).update(
+            package_of(t, modules) for t in targets if package_of(t, modules) != own)
+    return packages
+
+
+def test_find_cycle_finds_a_cycle_and_only_a_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
+
+
+def test_imports_resolve_relative_and_function_level(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text("from .sibling import f\n\ndef g():\n    from ..other import h\n    import x.y\n")
+    names = imported_names(path, "pkg.sub.mod")
+    assert "pkg.sub.sibling.f" in names
+    assert "pkg.other.h" in names
+    assert "x.y" in names
+
+
+def test_no_module_cycle():
+    graph = import_graph()
+    assert "harvest_tasks.ps.sum_product" in graph["harvest_tasks.ps.sparse"]  # the graph sees real imports
+    assert find_cycle(graph) is None
+
+
+def test_no_package_cycle():
+    packages = package_graph(import_graph())
+    assert "harvest_tasks.products.exports" in packages
+    assert find_cycle(packages) is None
+
+
+def test_no_source_cites_a_file_the_repository_does_not_have():
+    cited = re.compile(r"\b(DESIGN|PAPER)\.md\b")
+    offenders = [str(path.relative_to(ROOT)) for folder in (PACKAGE, "flows", "bench", "storage_schemas", "tests")
+                 for path in sorted((ROOT / folder).rglob("*.py")) if cited.search(path.read_text(encoding="utf-8"))]
+    assert offenders == []
