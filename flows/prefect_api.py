@@ -74,6 +74,7 @@ def tie_temporary_servers_to_this_process() -> None:
 
     def start_tied_process(self):
         process = start_process(self)
+        watch_server(process.pid)
         return process
 
     start_tied_process.tied_to_harvest = True

@@ -66,9 +66,7 @@ def test_nan_heatmaps_name_frame_camera_joint(session_dir, tmp_path, capfd, pref
     code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
     assert_one_line_error(code, err, "frame 5", f"camera {zarr.open_group(str(session / 'heatmaps.zarr')).attrs['camera_names'][2]}",
                           "left_wrist", "NaN")
-    round_group = zarr.open_group(str(tmp_path / "store" / "walk.zarr" / "round-0"), mode="r")
-    assert not round_group["done/heatmaps"][:].any()  # the bad chunk was not marked done
-    assert not round_group["done/ps"][:].any()
+    assert not (tmp_path / "store" / "walk.zarr").exists()  # checked before anything is written
 
 
 def test_missing_session(tmp_path, capfd):

@@ -59,13 +59,14 @@ def _imported_top_levels(directories: tuple[str, ...]) -> set[str]:
 
 def _distributions_imported(directories: tuple[str, ...]) -> set[str]:
     providers = importlib.metadata.packages_distributions()
-    return {canonicalize_name(dist) for module in _imported_top_levels(directories) for dist in providers.get(module, [])}
+    return {canonicalize_name(dist) for module in _imported_top_levels(directories)
+            for dist in providers.get(module, [])}
 
 
 @pytest.mark.parametrize("group", ["project", "test"])
 def test_dependencies_are_ranges(group):
     exact = [str(r) for r in _requirements(group) if any(s.operator in ("==", "===") for s in r.specifier)]
-    assert not exact, f"{group} dependencies pinned exactly in pyproject.toml (pin in constraints.txt instead): {exact}"
+    assert not exact, f"{group} dependencies pinned exactly in pyproject.toml (pin them in constraints.txt): {exact}"
 
 
 @pytest.mark.parametrize("group", ["project", "test"])
@@ -74,7 +75,8 @@ def test_every_dependency_is_pinned_inside_its_range(group):
     for requirement in _requirements(group):
         name = canonicalize_name(requirement.name)
         assert name in pins, f"constraints.txt lacks {requirement.name}"
-        assert requirement.specifier.contains(pins[name]), f"constraints.txt's {name}=={pins[name]} is outside {requirement}"
+        pinned = pins[name]
+        assert requirement.specifier.contains(pinned), f"constraints.txt's {name}=={pinned} is not in {requirement}"
 
 
 @pytest.mark.parametrize("group, directories", [("project", PROJECT_CODE), ("test", ("tests",))])
@@ -88,7 +90,7 @@ def test_every_import_is_declared():
     project = {canonicalize_name(r.name) for r in _requirements("project")} | {"harvest"}
     test = {canonicalize_name(r.name) for r in _requirements("test")}
     undeclared_by_code = _distributions_imported(PROJECT_CODE) - project
-    assert not undeclared_by_code, f"imported by the project's code, missing from [project] dependencies: {undeclared_by_code}"
+    assert not undeclared_by_code, f"imported by the project's code, not in [project]: {undeclared_by_code}"
     undeclared_by_tests = _distributions_imported(("tests",)) - project - test
     assert not undeclared_by_tests, f"imported by tests, missing from the test extra: {undeclared_by_tests}"
 
@@ -96,7 +98,7 @@ def test_every_import_is_declared():
 def test_test_only_imports_are_not_project_dependencies():
     project = {canonicalize_name(r.name) for r in _requirements("project")}
     only_tests = _distributions_imported(("tests",)) - _distributions_imported(PROJECT_CODE)
-    assert not project & only_tests, f"imported by tests only, so they belong to the test extra: {project & only_tests}"
+    assert not project & only_tests, f"imported by tests only, so they belong in the test extra: {project & only_tests}"
 
 
 def test_the_installed_environment_is_the_pinned_one():

@@ -80,6 +80,30 @@ def test_every_named_path_exists(page):
     assert missing == []
 
 
+def toml_blocks(page: Path) -> list[str]:
+    return re.findall(r"```toml\n(.*?)```", page.read_text(encoding="utf-8"), re.DOTALL)
+
+
+def test_documented_pipeline_config_is_the_default(tmp_path):
+    from storage_schemas.configs import PipelineConfig, load_config
+
+    documented = [block for block in toml_blocks(DOCS / "formats.md") if "[fusion]" in block]
+    assert len(documented) == 1
+    (tmp_path / "config.toml").write_text(documented[0])
+    assert load_config(tmp_path / "config.toml") == PipelineConfig()
+
+
+def test_documented_session_toml_is_valid():
+    import tomllib
+
+    from storage_schemas.manifest import SessionManifest
+
+    documented = [block for block in toml_blocks(DOCS / "formats.md") if "session_id" in block]
+    assert len(documented) == 1
+    manifest = SessionManifest.model_validate(tomllib.loads(documented[0]))
+    assert manifest.cameras == ["cam01", "cam02"]
+
+
 @pytest.mark.parametrize("page", sorted(DOCS.glob("*.md")), ids=lambda p: p.name)
 def test_docs_stand_on_their_own(page):
     """The docs are the project's: they cite no file outside the repository."""

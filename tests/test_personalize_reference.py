@@ -78,7 +78,7 @@ def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those
     synthetic, full, subset, root, ctx = harvests
     names = full.camera_names
     assert subset.camera_names == [names[2], names[0], names[1]]
-    np.testing.assert_array_equal(subset.rig[names[2]].projection_matrix(), full.rig[names[2]].projection_matrix())
+    assert subset.rig[names[2]].to_spec() == full.rig[names[2]].to_spec()
     assert subset.input_digest() != full.input_digest()
     assert subset.external_camera_map == [2, 0, 1]
     group = finished_round_group(str(root / "store-subset"), subset.session_id, 0)

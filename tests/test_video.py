@@ -152,13 +152,14 @@ def test_image_folder_source(reference_frames, tmp_path):
 DEMO_SEEKS = [99, 50, 3, 61, 26, 88, 41]
 CLIP_SEEKS = [110, 57, 5, 62, 13, 91, 37]
 
-# x264 settings: B-frames in a pyramid, and either one GOP for the whole clip or short open GOPs
-# (key frames that B-frames of the GOP before depend on), in the containers that seek differently.
+# x264 settings: three B-frames between P-frames (b-adapt=0: always), in a pyramid, and either one
+# GOP for the whole clip or short open GOPs (key frames that B-frames of the GOP before depend on),
+# in the containers that seek differently.
 B_FRAME_CLIPS = {
-    "long-gop.mp4": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-pyramid=normal",
-    "long-gop.ts": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-pyramid=normal",
-    "open-gop.mkv": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-pyramid=normal:open-gop=1",
-    "open-gop.ts": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-pyramid=normal:open-gop=1",
+    "long-gop.mp4": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal",
+    "long-gop.ts": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal",
+    "open-gop.mkv": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal:open-gop=1",
+    "open-gop.ts": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal:open-gop=1",
 }
 
 
@@ -238,6 +239,6 @@ def test_seek_on_b_frame_clips_gives_the_sequential_frames(tmp_path, name):
     assert len(types) == 120
     assert count_frames(clip) == 120
     assert types.count(PictureType.B) > 40
-    assert [k for k in CLIP_SEEKS if k not in keys and k > keys[-1]], keys  # mid-GOP, after the last key frame
-    assert [k for k in CLIP_SEEKS if k not in keys and k < keys[-1]], keys  # mid-GOP, before it
+    assert len(keys) == (1 if name.startswith("long-gop") else 4), keys
+    assert len([k for k in CLIP_SEEKS if k not in keys]) >= 6, keys  # in the middle of a GOP
     _assert_seeks_give_sequential_frames(clip, CLIP_SEEKS)

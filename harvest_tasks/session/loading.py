@@ -49,7 +49,7 @@ def infer_manifest(root: Path) -> SessionManifest:
         try:
             with open(root / "session.toml", "rb") as f:
                 data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as err:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:  # text that is not UTF-8 is not TOML either
             raise SessionError(f"{root / 'session.toml'} is not valid TOML: {err}") from None
     data.setdefault("session_id", root.name)
     if "calibration" not in data:

@@ -198,10 +198,11 @@ class HarvestContext:
     def output_specs(self, stage: str) -> dict[str, ArraySpec]:
         """The arrays `stage` writes, by name."""
         frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
+        if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
+            return {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
+                    "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
         window = min(self.config.ps.window, self.config.fusion.grid_size)
         return {
-            "heatmaps": {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
-                         "rois": ArraySpec((frames, cameras, 2, 3), np.float64)},
             "cubes": {"peaks": ArraySpec((frames, cameras, joints, 3), np.float32),
                       "triangulated": ArraySpec((frames, joints, 3), np.float32, np.nan),
                       "triangulated_inliers": ArraySpec((frames, joints), np.int8),

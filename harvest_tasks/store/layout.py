@@ -1,5 +1,6 @@
 """Every zarr helper in one place: opening stores over fsspec, the session/round layout, chunked
-array creation, done markers and version checks.
+array creation, done markers and version checks, and the one guarded way to read chunks
+(read_array: a chunk that cannot be decoded is a one-line ChunkError naming the array and chunk).
 
 Layout (docs/formats.md, Store layout):
     <store>/<session_id>.zarr/            attrs: store version, session, joints, cameras, skeleton
@@ -248,20 +249,35 @@ def unreadable_blocks(array: zarr.Array, blocks: Iterable[int]) -> list[int]:
     return [b for b in blocks if _first_unreadable_chunk(array, b) is not None]
 
 
+def _chunk_error(array: zarr.Array, blocks: Iterable[int], hint: str) -> ChunkError | None:
+    """The ChunkError of the first unreadable chunk among axis-0 `blocks` of `array`, if any."""
+    for block in blocks:
+        found = _first_unreadable_chunk(array, block)
+        if found is not None:
+            coords, cause = found
+            detail = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+            return ChunkError(f"array {array.path}: chunk {chunk_location(array, coords)} cannot be read "
+                              f"({detail}): {hint}")
+    return None
+
+
 def read_array(array: zarr.Array, frames: Any = slice(None), hint: str = REPAIR_HINT) -> np.ndarray:
     """array[frames] (a selection along axis 0: slice, int or int array), or one line naming
     the array and its first unreadable chunk (ChunkError) followed by `hint`, what to do."""
     try:
         return np.asarray(array.get_orthogonal_selection((frames,)))
     except DECODE_ERRORS:
-        for block in _axis0_blocks(array, frames):
-            found = _first_unreadable_chunk(array, block)
-            if found is not None:
-                coords, cause = found
-                detail = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
-                raise ChunkError(f"array {array.path}: chunk {chunk_location(array, coords)} cannot be read "
-                                 f"({detail}): {hint}") from None
-        raise
+        error = _chunk_error(array, _axis0_blocks(array, frames), hint)
+        if error is None:
+            raise
+        raise error from None
+
+
+def check_readable(array: zarr.Array, hint: str = REPAIR_HINT) -> None:
+    """Decode every chunk of `array`; the ChunkError of the first that cannot be read back."""
+    error = _chunk_error(array, range(array.cdata_shape[0]), hint)
+    if error is not None:
+        raise error
 
 
 def done_markers(group: zarr.Group, stage: str, num_chunks: int) -> zarr.Array:

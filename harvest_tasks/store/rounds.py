@@ -13,9 +13,12 @@ import numpy as np
 import zarr
 
 from harvest_tasks.selection.rules import covariance_uncertainty
-from harvest_tasks.store.layout import StoreError, done_flags, open_session, read_array, round_group
+from harvest_tasks.store.layout import StoreError, check_readable, done_flags, open_session, read_array, round_group
 from storage_schemas.skeleton import Skeleton
 
+# The round's big arrays, a heatmap or a marginal window per joint and frame: too big to decode
+# whole before every export.
+PER_PIXEL_ARRAYS = ("heatmaps", "marginals")
 # det(cov) is clamped here before the log: a marginal on one voxel has a zero determinant.
 LOG_DET_FLOOR = 1e-30
 
@@ -97,13 +100,18 @@ class RoundData:
 
 def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> zarr.Group:
     """A finished round's group, read-only; refuses (one-line StoreError) a round whose PS or
-    selection has not finished, so nothing is written for it."""
+    selection has not finished, or whose per-joint arrays have a chunk that cannot be read back
+    (ChunkError, naming it: the next `harvest run` recomputes it), so nothing is written for it.
+    The per-pixel arrays (PER_PIXEL_ARRAYS) are read, and checked, frame by frame by their readers."""
     group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)
     for stage in ("ps", "selection"):
         done = done_flags(group, stage)
         if not done.size or not done.all():
             raise StoreError(f"session {session_id} round {round_index}: stage {stage} has not finished; "
                              "run `harvest run` first")
+    for name, array in group.arrays():
+        if name not in PER_PIXEL_ARRAYS:
+            check_readable(array)
     return group
 
 
