@@ -90,9 +90,10 @@ def configured_api_url() -> str | None:
 @contextmanager
 def prefect_api() -> Iterator[str]:
     """The API URL this block's flow runs report to: PREFECT_API_URL when set; otherwise a
-    temporary server started now (tied to this process, stopped when the block ends). Its URL is
-    made the setting of this block and the environment of the processes started in it, so that
-    tasks in local Dask workers report to the same server instead of each starting its own."""
+    temporary server started now, tied to this process (Prefect stops it at exit, after its log
+    worker has sent the last run logs; the watchdog if the process is killed). Its URL is made the
+    setting of this block and the environment of the processes started in it, so that tasks in
+    local Dask workers report to the same server instead of each starting its own."""
     url = configured_api_url()
     if url is not None:
         yield url
@@ -113,4 +114,3 @@ def prefect_api() -> Iterator[str]:
             os.environ.pop("PREFECT_API_URL", None)
         else:
             os.environ["PREFECT_API_URL"] = previous
-        server.stop()
