@@ -20,18 +20,19 @@ from harvest_tasks.threads import available_cores, thread_env, threads_per_task
 NUM_FRAMES = 8  # distinct synthetic frames, harvested over and over for the window
 
 
-def worker(concurrency: int, seconds: float) -> dict:
-    """One run: set up, say "ready", wait for "go" on stdin, then harvest frames for `seconds`."""
+def worker(concurrency: int, seconds: float, threads: int | None = None) -> dict:
+    """One run among `concurrency`: set up, say "ready", wait for "go" on stdin, then harvest
+    frames for `seconds`. `threads` overrides the threads harvest_tasks.threads gives it."""
     import torch
 
     from bench.bench_ps import synthetic_frames
     from harvest_tasks.device import default_device
     from harvest_tasks.fusion.unaries import fusion_cameras
     from harvest_tasks.ps.frame import harvest_frame
-    from harvest_tasks.threads import threads_for_tasks
+    from harvest_tasks.threads import threads_for_tasks, use_threads
     from storage_schemas.configs import FusionConfig, PSConfig
 
-    threads = threads_for_tasks(concurrency)
+    threads = threads_for_tasks(concurrency) if threads is None else use_threads(threads)
     device = default_device()
     rig, skeleton, frames, limb_lengths = synthetic_frames(NUM_FRAMES, 4)
     cameras = fusion_cameras(rig, device)
@@ -54,11 +55,12 @@ def worker(concurrency: int, seconds: float) -> dict:
     return {"frames": done, "seconds": round(elapsed, 3), "threads": threads}
 
 
-def run_together(n: int, seconds: float) -> dict:
+def run_together(n: int, seconds: float, threads: int | None = None) -> dict:
     """N worker processes started together, released at the same moment once all are set up."""
-    threads = threads_per_task(n)
+    threads = threads_per_task(n) if threads is None else threads
     env = {**os.environ, **thread_env(threads)}  # numpy's BLAS reads these once, at start
-    command = [sys.executable, "-m", "bench.bench_concurrency", "--worker", str(n), "--seconds", str(seconds)]
+    command = [sys.executable, "-m", "bench.bench_concurrency", "--worker", str(n), "--seconds", str(seconds),
+               "--threads", str(threads)]
     processes = [subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
                  for _ in range(n)]
     try:
@@ -79,8 +81,8 @@ def run_together(n: int, seconds: float) -> dict:
             "load_average_at_start": round(load, 2)}
 
 
-def bench_concurrency(runs: tuple[int, ...] = (1, 2), seconds: float = 20.0) -> dict:
-    results = {str(n): run_together(n, seconds) for n in runs}
+def bench_concurrency(runs: tuple[int, ...] = (1, 2), seconds: float = 20.0, threads: int | None = None) -> dict:
+    results = {str(n): run_together(n, seconds, threads) for n in runs}
     ratios = {}
     if "1" in results:
         alone = results["1"]["frames_per_s_total"]
@@ -92,12 +94,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 2], help="numbers of concurrent runs to measure")
     parser.add_argument("--seconds", type=float, default=20.0, help="measured window of each run")
+    parser.add_argument("--threads", type=int, help="threads of every run, instead of cores // N (to compare)")
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)  # internal: one run among N
     args = parser.parse_args(argv)
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.seconds)))
+        print(json.dumps(worker(args.worker, args.seconds, args.threads)))
     else:
-        print(json.dumps(bench_concurrency(tuple(args.runs), args.seconds)))
+        print(json.dumps(bench_concurrency(tuple(args.runs), args.seconds, args.threads)))
     return 0
 
 

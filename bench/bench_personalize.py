@@ -38,6 +38,7 @@ import torch
 
 from harvest_tasks import stages
 from harvest_tasks.heatmaps.registry import load_heatmap_model
+from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.personalize import (
     ARMS,
     PersonalizeConfig,
@@ -172,7 +173,7 @@ def main() -> None:
               "round0": round0, "arms": {}}
     for arm in arms:
         store = str(args.workdir / f"store-{arm}-seed{args.seed}{tag}")
-        zarr_name = f"{session.session_id}.zarr"
+        zarr_name = safe_file_name("session", session.session_id, ".zarr")
         if not (Path(store) / zarr_name).exists():
             shutil.copytree(Path(base_store) / zarr_name, Path(store) / zarr_name)
         arm_config = pconfig.model_copy(update={"arm": arm})

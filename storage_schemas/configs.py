@@ -113,6 +113,9 @@ def load_config(path: str | Path | None) -> PipelineConfig:
         raise HarvestError(f"config {path} does not exist") from None
     except tomllib.TOMLDecodeError as err:
         raise HarvestError(f"config {path} is not valid TOML: {err}") from None
+    except UnicodeDecodeError as err:  # TOML is UTF-8 text: a binary file fails before parsing
+        raise HarvestError(f"config {path} is not valid TOML: not UTF-8 text (byte {err.start} is "
+                           f"0x{err.object[err.start]:02x})") from None
     try:
         return PipelineConfig.model_validate(data)
     except ValidationError as err:

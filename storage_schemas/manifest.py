@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from harvest_tasks.errors import HarvestError
+from harvest_tasks.names import name_problem
 
 
 class FrameRange(BaseModel):
@@ -21,14 +22,20 @@ class FrameRange(BaseModel):
 
     @classmethod
     def parse(cls, text: str) -> "FrameRange":
-        """'A:B', 'A:' or ':B' as on the command line."""
-        if ":" not in text:
-            raise HarvestError(f"--frames must look like A:B, got {text!r}")
-        a, b = text.split(":", 1)
+        """'A:B', 'A:' or ':B' as on the command line (B exclusive); a HarvestError says what is wrong."""
+        a, sep, b = text.partition(":")
+        if not sep:
+            raise HarvestError(f"--frames {text}: must look like A:B, A: or :B (frames A to B-1)")
         try:
-            return cls(start=int(a) if a else 0, stop=int(b) if b else None)
-        except ValueError as err:
-            raise HarvestError(f"--frames {text!r}: {err}") from None
+            start = int(a) if a.strip() else 0
+            stop = int(b) if b.strip() else None
+        except ValueError:
+            raise HarvestError(f"--frames {text}: A and B must be whole numbers") from None
+        if start < 0:
+            raise HarvestError(f"--frames {text}: start must be 0 or more")
+        if stop is not None and stop <= start:
+            raise HarvestError(f"--frames {text}: stop must be after start")
+        return cls(start=start, stop=stop)
 
 
 class SessionManifest(BaseModel):
@@ -46,3 +53,30 @@ class SessionManifest(BaseModel):
     cameras: list[str] | None = Field(
         None, min_length=1,
         description="harvest only these calibrated cameras, in this order (None: all of the calibration's)")
+
+    @field_validator("session_id")
+    @classmethod
+    def _session_file_name(cls, session_id: str) -> str:
+        return _plain_name("session", session_id)
+
+    @field_validator("videos")
+    @classmethod
+    def _video_camera_file_names(cls, videos: dict[str, str]) -> dict[str, str]:
+        for camera in videos:
+            _plain_name("camera", camera)
+        return videos
+
+    @field_validator("cameras")
+    @classmethod
+    def _camera_file_names(cls, cameras: list[str] | None) -> list[str] | None:
+        for camera in cameras or []:
+            _plain_name("camera", camera)
+        return cameras
+
+
+def _plain_name(kind: str, name: str) -> str:
+    """A pydantic field error (ValueError) for a name that is not a plain file name."""
+    problem = name_problem(name)
+    if problem is not None:
+        raise ValueError(f"{kind} name {name!r} {problem} (names become file names)")
+    return name

@@ -12,6 +12,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from harvest_tasks.names import name_problem
+
 SKELETON_DIR = Path(__file__).parent / "skeletons"
 
 
@@ -30,6 +32,10 @@ class Skeleton(BaseModel):
         names = list(self.joint_names)
         if len(set(names)) != len(names):
             raise ValueError(f"skeleton {self.name!r}: joint_names are not unique")
+        for n in names:
+            problem = name_problem(n)
+            if problem is not None:  # joint names become file names
+                raise ValueError(f"skeleton {self.name!r}: joint name {n!r} {problem}")
         known = set(names)
         for field, pairs in (("edges", self.edges), ("symmetric_pairs", self.symmetric_pairs)):
             for a, b in pairs:

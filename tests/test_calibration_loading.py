@@ -1,11 +1,12 @@
 """Finding the calibration in a directory and dispatching on its format."""
 
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from harvest_tasks.geometry.camera import random_rig
+from harvest_tasks.geometry.camera import CameraGroup, random_rig
 from harvest_tasks.session.calibration import (
     CalibrationError,
     check_video_sizes,
@@ -73,3 +74,24 @@ def test_check_video_sizes_over_a_group(rig):
     warnings = check_video_sizes(rig, sizes)
     assert len(warnings) == 1
     assert "cam02" in warnings[0]
+
+
+@pytest.mark.parametrize("bad", ["../../x", "sub/cam", "..", "cam\\01", "cam\n01", " cam01"])
+@pytest.mark.parametrize("file_name", ["calibration.toml", "cameras.json"])  # YAML keys cannot hold them
+def test_camera_name_that_is_not_a_plain_file_name_is_refused_at_load(tmp_path, rig, file_name, bad):
+    renamed = CameraGroup([replace(rig.cameras[0], name=bad), rig.cameras[1]])
+    path = save_calibration(renamed, tmp_path / file_name)
+    with pytest.raises(CalibrationError) as err:
+        load_calibration(path)
+    message = str(err.value)
+    assert "\n" not in message
+    assert message.startswith(str(path))
+    assert f"camera name {bad!r}" in message
+
+
+def test_qualisys_serial_that_is_a_path_is_refused_at_load(tmp_path):
+    text = (DATA / "pose2sim_demo_Calib.qca.txt").read_text()
+    path = tmp_path / "Calib.qca.txt"
+    path.write_text(text.replace('serial="cam02"', 'serial="../../x"', 1))
+    with pytest.raises(CalibrationError, match=r"Calib\.qca\.txt: camera name '\.\./\.\./x' contains a path separator"):
+        load_calibration(path)

@@ -122,3 +122,114 @@ def test_console_script_installed():
     result = subprocess.run([harvest, "run", "/nonexistent/session"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines()[-1].startswith("harvest: error: session directory")
+
+
+# --------------------------------------------------------------------------- names that are paths
+
+def files_under(root):
+    return sorted(p.relative_to(root) for p in root.rglob("*"))
+
+
+def test_camera_named_like_a_path_is_refused_and_nothing_is_written(session_dir, tmp_path, capfd):
+    session = copy_session(session_dir, tmp_path)
+    calibration = session / "calibration.toml"
+    calibration.write_text(calibration.read_text().replace('name = "cam01"', 'name = "../../x"'))
+    group = zarr.open_group(str(session / "heatmaps.zarr"), mode="a")
+    group.attrs["camera_names"] = ["../../x", *list(group.attrs["camera_names"])[1:]]
+    before = files_under(tmp_path)
+    store = tmp_path / "store"
+    for args in (("run", session, "--store", store),
+                 ("export", session, "--store", store, "--format", "coco", "--out", tmp_path / "out"),
+                 ("export", session, "--store", store, "--format", "coco", "--crops", "--out", tmp_path / "out")):
+        code, _, err = run_cli(capfd, *args)
+        assert_one_line_error(code, err, "calibration.toml", "camera name '../../x'", "path separator")
+    assert files_under(tmp_path) == before
+
+
+@pytest.mark.parametrize("attr, kind", [("camera_names", "camera"), ("joint_names", "joint")])
+def test_heatmap_names_that_are_paths_are_refused(session_dir, tmp_path, capfd, attr, kind):
+    session = copy_session(session_dir, tmp_path)
+    group = zarr.open_group(str(session / "heatmaps.zarr"), mode="a")
+    group.attrs[attr] = [*list(group.attrs[attr])[:-1], "../up"]
+    code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
+    assert_one_line_error(code, err, "heatmaps.zarr", f"attribute {attr}", f"{kind} name '../up'")
+    assert not (tmp_path / "store").exists()
+
+
+@pytest.mark.parametrize("extra, fragments", [
+    ('session_id = ".."\n', ("field session_id", "session name '..'")),
+    ('cameras = ["cam01", "cam02/../cam03"]\n', ("field cameras", "camera name 'cam02/../cam03'")),
+    ('[videos]\n"../x" = "videos/a.mp4"\n', ("field videos", "camera name '../x'")),
+])
+def test_session_toml_names_that_are_paths_are_refused(session_dir, tmp_path, capfd, extra, fragments):
+    session = copy_session(session_dir, tmp_path)
+    (session / "session.toml").write_text('calibration = "calibration.toml"\nheatmaps = "heatmaps.zarr"\n' + extra)
+    code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
+    assert_one_line_error(code, err, "session.toml", *fragments)
+    assert not (tmp_path / "store").exists()
+
+
+# --------------------------------------------------------------------------- other bad input
+
+@pytest.mark.parametrize("roi, fragment", [
+    ("nan,150,200", "X must be a finite number, got nan"),
+    ("100,inf,200", "Y must be a finite number, got inf"),
+    ("100,150,1e999", "SIDE must be a finite number, got inf"),
+    ("100,150,200,nan", "ROTATION must be a finite number"),
+    ("100,150,0", "SIDE must be positive"),
+    ("100,150", "expected X,Y,SIDE[,ROTATION]"),
+])
+def test_predict3d_refuses_a_roi_that_is_not_finite_or_has_no_size(tmp_path, capfd, roi, fragment):
+    code, out, err = run_cli(capfd, "predict3d", tmp_path / "image.png", "--model", tmp_path / "model.pt",
+                             "--roi", roi)
+    assert_one_line_error(code, err, f"--roi {roi}: {fragment}")
+    assert out == ""
+
+
+@pytest.mark.parametrize("frames, fragment", [
+    ("8:2", "stop must be after start"),
+    ("4:4", "stop must be after start"),
+    ("a:4", "A and B must be whole numbers"),
+    ("6", "must look like A:B"),
+])
+def test_frames_that_are_not_a_range_say_what_is_wrong(session_dir, tmp_path, capfd, frames, fragment):
+    code, _, err = run_cli(capfd, "run", session_dir, "--store", tmp_path / "store", "--frames", frames)
+    assert_one_line_error(code, err, f"--frames {frames}: {fragment}")
+    assert "validation error" not in err
+    assert not (tmp_path / "store").exists()
+
+
+def test_binary_config_is_a_one_line_error_naming_the_file(session_dir, tmp_path, capfd):
+    config = tmp_path / "weights.bin"
+    config.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
+    code, _, err = run_cli(capfd, "run", session_dir, "--store", tmp_path / "store", "--config", config)
+    assert_one_line_error(code, err, f"config {config} is not valid TOML", "not UTF-8")
+    assert not (tmp_path / "store").exists()
+
+
+def test_video_of_a_camera_the_calibration_does_not_have(session_dir, tmp_path, capfd):
+    session = copy_session(session_dir, tmp_path)
+    shutil.rmtree(session / "heatmaps.zarr")
+    (session / "session.toml").write_text('calibration = "calibration.toml"\n')
+    (session / "videos").mkdir()
+    for camera in ("cam01", "cam02", "cam03", "cam04", "cam05"):
+        (session / "videos" / f"{camera}.mp4").write_bytes(b"")
+    code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
+    assert_one_line_error(code, err, "has videos for cameras ['cam05'] the calibration does not have",
+                          "session.toml's `cameras`")
+    assert not (tmp_path / "store").exists()
+    # cameras listed in session.toml leave the others out on purpose: now the empty videos fail
+    (session / "session.toml").write_text('calibration = "calibration.toml"\ncameras = ["cam01", "cam02"]\n')
+    code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
+    assert_one_line_error(code, err, "cam01.mp4")
+    assert "cam05" not in err
+
+
+def test_heatmaps_of_a_camera_the_calibration_does_not_have(session_dir, tmp_path, capfd):
+    session = copy_session(session_dir, tmp_path)
+    calibration = session / "calibration.toml"
+    text = calibration.read_text()
+    calibration.write_text(text[:text.index("[cam04]")] + text[text.index("[metadata]"):])
+    code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
+    assert_one_line_error(code, err, "heatmaps.zarr has heatmaps for cameras ['cam04'] the calibration does not have")
+    assert not (tmp_path / "store").exists()

@@ -2,15 +2,20 @@
 one-line refusals of unfinished rounds with nothing written."""
 
 import json
+import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
+import zarr
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
 from flows.cli import main
 from harvest_tasks import stages
+from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.names import UnsafeNameError
 from harvest_tasks.products.exports import (
     ExportError,
     coco_dataset,
@@ -160,6 +165,24 @@ def test_coco_refuses_to_replace_a_folder_that_is_not_an_export(finished, tmp_pa
     (tmp_path / "again" / "stale.json").write_text("{}")
     export_coco(finished["store"], finished["session"], tmp_path / "again")
     assert not (tmp_path / "again" / "stale.json").exists()
+
+
+
+def test_coco_never_writes_outside_out_even_for_a_store_with_path_camera_names(finished, tmp_path):
+    """The loaders refuse such names; a store written by hand or by another tool is not trusted either."""
+    store = tmp_path / "store"
+    shutil.copytree(finished["store"], store)
+    session = finished["session"]
+    group = zarr.open_group(str(store / f"{session.session_id}.zarr"), mode="a")
+    group.attrs["camera_names"] = ["../../x", *session.camera_names[1:]]
+    rig = CameraGroup([replace(session.rig.cameras[0], name="../../x"), *session.rig.cameras[1:]])
+    forged = replace(session, rig=rig)
+    work = tmp_path / "work"
+    work.mkdir()
+    with pytest.raises(UnsafeNameError, match=r"camera name '\.\./\.\./x'"):
+        export_coco(store, forged, work / "out" / "coco")
+    assert list(work.iterdir()) == []
+    assert not (tmp_path / "x.json").exists()
 
 
 # --------------------------------------------------------------------------- TRC

@@ -170,8 +170,10 @@ def test_runs_are_named_after_session_round_stage_and_frames(two_rounds):
 def test_the_runs_figures_reach_the_run_log(two_rounds):
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+    from prefect.logging.handlers import APILogHandler
 
     second = two_rounds[2]
+    APILogHandler().flush()  # logs reach the API in batches: send what is queued
     with get_client(sync_client=True) as client:
         logs = client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[second.state_details.flow_run_id])))
     messages = "\n".join(log.message for log in logs)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+from fractions import Fraction
 
 import av
 import cv2
@@ -148,18 +149,23 @@ def test_image_folder_source(reference_frames, tmp_path):
 
 
 # Seeking: frame k read after a jump is frame k of a decode from the start. Each step of these orders
-# jumps back or further ahead than MAX_FORWARD_GRAB, so every read but the first seeks.
+# jumps back or further ahead than MAX_FORWARD_GRAB, so every read but the first seeks. (OpenCV's
+# CAP_PROP_POS_FRAMES seek, used before, read other frames or none in 4 of the 6 clips below: both
+# MPEG-TS and both dropped-frames clips.)
 DEMO_SEEKS = [99, 50, 3, 61, 26, 88, 41]
 CLIP_SEEKS = [110, 57, 5, 62, 13, 91, 37]
 
 # x264 settings: three B-frames between P-frames (b-adapt=0: always), in a pyramid, and either one
 # GOP for the whole clip or short open GOPs (key frames that B-frames of the GOP before depend on),
-# in the containers that seek differently.
+# in the containers that seek differently; and short GOPs with dropped frames (timestamps that skip).
+_B_FRAMES = "scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal"
 B_FRAME_CLIPS = {
-    "long-gop.mp4": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal",
-    "long-gop.ts": "keyint=300:min-keyint=300:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal",
-    "open-gop.mkv": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal:open-gop=1",
-    "open-gop.ts": "keyint=30:min-keyint=30:scenecut=0:bframes=3:b-adapt=0:b-pyramid=normal:open-gop=1",
+    "long-gop.mp4": (f"keyint=300:min-keyint=300:{_B_FRAMES}", 0),
+    "long-gop.ts": (f"keyint=300:min-keyint=300:{_B_FRAMES}", 0),
+    "open-gop.mkv": (f"keyint=30:min-keyint=30:{_B_FRAMES}:open-gop=1", 0),
+    "open-gop.ts": (f"keyint=30:min-keyint=30:{_B_FRAMES}:open-gop=1", 0),
+    "dropped-frames.mp4": (f"keyint=30:min-keyint=30:{_B_FRAMES}", 10),
+    "dropped-frames.mkv": (f"keyint=30:min-keyint=30:{_B_FRAMES}", 10),
 }
 
 
@@ -186,18 +192,26 @@ def _assert_seeks_give_sequential_frames(path, order: list[int]) -> None:
             np.testing.assert_array_equal(source.read([k])[0], sequential[k], err_msg=f"{path.name} frame {k}")
 
 
-def _encode_clip(path, num_frames: int, x264_params: str) -> None:
-    """A 160x96 H.264 clip whose frames all differ (a sliding noise texture, a growing bar)."""
+def _encode_clip(path, num_frames: int, x264_params: str, dropped_every: int = 0) -> None:
+    """A 160x96 H.264 clip at 30 fps whose frames all differ (a sliding noise texture, a growing bar);
+    with `dropped_every`, the timestamps skip a frame after every that many frames, as in a phone's
+    recording that drops frames (variable frame rate)."""
     texture = np.random.default_rng(0).integers(0, 255, (192, 320, 3), dtype=np.uint8)
+    tick = Fraction(1, 30_000)
     with av.open(str(path), "w") as out:
         stream = out.add_stream("libx264", rate=30)
         stream.width, stream.height, stream.pix_fmt = 160, 96, "yuv420p"
+        stream.codec_context.time_base = tick
         stream.options = {"x264-params": x264_params}
+        pts = 0
         for i in range(num_frames):
             y, x = (3 * i) % 96, (5 * i) % 160
             image = texture[y:y + 96, x:x + 160].copy()
             image[:6, :i + 1] = 255
-            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+            frame.pts, frame.time_base = pts, tick
+            pts += 2000 if dropped_every and (i + 1) % dropped_every == 0 else 1000
+            for packet in stream.encode(frame):
                 out.mux(packet)
         for packet in stream.encode():
             out.mux(packet)
@@ -234,7 +248,7 @@ def test_seek_on_the_demo_videos_gives_the_sequential_frames(which):
 @pytest.mark.parametrize("name", sorted(B_FRAME_CLIPS))
 def test_seek_on_b_frame_clips_gives_the_sequential_frames(tmp_path, name):
     clip = tmp_path / name
-    _encode_clip(clip, 120, B_FRAME_CLIPS[name])
+    _encode_clip(clip, 120, *B_FRAME_CLIPS[name])
     types, keys = _frame_types(clip)
     assert len(types) == 120
     assert count_frames(clip) == 120

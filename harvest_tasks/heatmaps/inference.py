@@ -93,7 +93,7 @@ def infer_heatmaps(
         missing = [f for f in block if f not in cache]
         if missing:
             t = time.perf_counter()
-            # one thread per camera: OpenCV decodes without the GIL
+            # one thread per camera: FFmpeg (PyAV) decodes and converts without the GIL
             per_camera = list(pool.map(read, rig.names, sources, [missing] * num_cameras))
             for n, f in enumerate(missing):
                 cache[f] = [images[n] for images in per_camera]

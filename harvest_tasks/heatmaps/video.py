@@ -143,6 +143,17 @@ class _IndexMismatch(Exception):
 _INDEXES: dict[tuple[str, int, int], _FrameIndex] = {}
 
 
+def _open_container(path: Path) -> av.container.InputContainer:
+    try:
+        container = av.open(str(path))
+    except (av.FFmpegError, OSError):
+        raise VideoError(f"{path}: cannot open video: {_why_unopenable(path)}") from None
+    if not container.streams.video:
+        container.close()
+        raise VideoError(f"{path}: cannot open video: the file has no video stream")
+    return container
+
+
 def _decode(container: av.container.InputContainer, stream: av.VideoStream) -> Iterator[av.VideoFrame]:
     """The frames in presentation order from the container's position; ends at the first packet that
     cannot be read or decoded, after the frames the decoder still holds."""
@@ -164,7 +175,8 @@ class VideoSource(FrameSource):
     Frame k is the k-th frame of a decode from the start. Reading decodes forward; a jump back or far
     ahead seeks by timestamp to the key frame before frame k and decodes forward to the frame that has
     frame k's timestamp, so a read after a seek gives the pixels a sequential decode gives. (OpenCV's
-    CAP_PROP_POS_FRAMES turns a frame number into a time and lands elsewhere for MPEG-TS and open GOPs.)
+    CAP_PROP_POS_FRAMES seek read other frames, or none, in MPEG-TS files and in recordings with
+    dropped frames: it turns a frame number into a time.)
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -174,7 +186,10 @@ class VideoSource(FrameSource):
         self._container: av.container.InputContainer | None = None
         self._frames: Iterator[av.VideoFrame] | None = None
         self._next = 0  # index of the frame next(self._frames) returns
-        container, stream = self._open()
+        stream = self._open()[1]
+        self.header_frames = max(int(stream.frames or 0), 0)
+        self.fps = float(stream.average_rate) if stream.average_rate else None
+        self._num_frames: int | None = None
         width, height = stream.codec_context.width, stream.codec_context.height
         if width <= 0 or height <= 0:
             frame = next(self._frames, None)
@@ -183,20 +198,10 @@ class VideoSource(FrameSource):
                 raise VideoError(f"{self.path}: no frame decodes ({_why_unopenable(self.path)})")
             width, height = frame.width, frame.height
         self._size = (width, height)
-        self.header_frames = max(int(stream.frames or 0), 0)
-        self.fps = float(stream.average_rate) if stream.average_rate else None
-        self._num_frames: int | None = None
 
     def _open(self) -> tuple[av.container.InputContainer, av.VideoStream]:
         if self._container is None:
-            try:
-                container = av.open(str(self.path))
-            except (av.FFmpegError, OSError):
-                raise VideoError(f"{self.path}: cannot open video: {_why_unopenable(self.path)}") from None
-            if not container.streams.video:
-                container.close()
-                raise VideoError(f"{self.path}: cannot open video: the file has no video stream")
-            self._container = container
+            container = self._container = _open_container(self.path)
             self._frames, self._next = _decode(container, container.streams.video[0]), 0
         return self._container, self._container.streams.video[0]
 
@@ -247,7 +252,7 @@ class VideoSource(FrameSource):
         """The frames' timestamps from the packets alone, the ones before the first frame that decodes
         left out; None when a packet has no timestamp or two share one (decode them all instead)."""
         pts, keyframes = [], []
-        with av.open(str(self.path)) as container:
+        with _open_container(self.path) as container:
             try:
                 for packet in container.demux(container.streams.video[0]):
                     if packet.size == 0 or packet.is_corrupt or packet.is_discard:
@@ -259,7 +264,7 @@ class VideoSource(FrameSource):
                         keyframes.append(packet.pts)
             except av.FFmpegError:
                 pass  # the packets before the unreadable one
-        with av.open(str(self.path)) as container:
+        with _open_container(self.path) as container:
             first = next(_decode(container, container.streams.video[0]), None)
         pts, keyframes = np.sort(np.asarray(pts, np.int64)), np.sort(np.asarray(keyframes, np.int64))
         if first is None or first.pts is None or np.any(np.diff(pts) == 0) or first.pts not in pts:
@@ -270,7 +275,7 @@ class VideoSource(FrameSource):
     def _index_from_decoding(self) -> _FrameIndex:
         """Every frame decoded from the start: the definition of frame k (slow, the last resort)."""
         pts, keyframes = [], []
-        with av.open(str(self.path)) as container:
+        with _open_container(self.path) as container:
             for frame in _decode(container, container.streams.video[0]):
                 pts.append(frame.pts)
                 if frame.key_frame:

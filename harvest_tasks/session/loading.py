@@ -18,6 +18,7 @@ from pydantic import ValidationError
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.names import check_name
 from harvest_tasks.session.calibration import CalibrationError, find_calibration, load_calibration
 from storage_schemas.manifest import FrameRange, SessionManifest
 from storage_schemas.skeleton import Skeleton, load_skeleton
@@ -51,7 +52,7 @@ def infer_manifest(root: Path) -> SessionManifest:
                 data = tomllib.load(f)
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:  # text that is not UTF-8 is not TOML either
             raise SessionError(f"{root / 'session.toml'} is not valid TOML: {err}") from None
-    data.setdefault("session_id", root.name)
+    data.setdefault("session_id", root.resolve().name)  # resolved: `harvest run .` is named after the folder
     if "calibration" not in data:
         try:
             data["calibration"] = str(find_calibration(root).relative_to(root))
@@ -67,7 +68,8 @@ def infer_manifest(root: Path) -> SessionManifest:
         return SessionManifest.model_validate(data)
     except ValidationError as err:
         first = err.errors()[0]
-        raise SessionError(f"{root / 'session.toml'}: field {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        message = first["msg"].removeprefix("Value error, ")
+        raise SessionError(f"{root / 'session.toml'}: field {'.'.join(map(str, first['loc']))}: {message}") from None
 
 
 def file_digest(path: Path, digest: "hashlib._Hash | None" = None) -> "hashlib._Hash":
@@ -169,15 +171,14 @@ def _check_external_heatmaps(session: Session) -> None:
         if attr not in group.attrs:
             raise SessionError(f"{where}: missing group attribute {attr!r}")
     cameras = list(group.attrs["camera_names"])
+    for kind, attr in (("camera", "camera_names"), ("joint", "joint_names")):
+        for name in group.attrs[attr]:
+            check_name(kind, name, f"{where}: attribute {attr}", error=SessionError)
     missing = [c for c in session.camera_names if c not in cameras]
-    # a `cameras` list in the manifest may leave out cameras the heatmaps have
-    extra = [] if session.manifest.cameras is not None else [c for c in cameras if c not in session.camera_names]
-    if missing or extra:
-        raise SessionError(
-            f"{where}: cameras {cameras} do not match the calibration's {session.camera_names}"
-            + (f" (no heatmaps for {missing})" if missing else "")
-            + (f" (not calibrated: {extra})" if extra else "")
-        )
+    if missing:
+        raise SessionError(f"{where}: cameras {cameras} do not match the calibration's {session.camera_names} "
+                           f"(no heatmaps for {missing})")
+    _refuse_uncalibrated(session, cameras, f"{where} has heatmaps")
     heatmaps, rois = group["heatmaps"], group["rois"]
     check_real_dtype(heatmaps, "heatmaps", where)
     check_real_dtype(rois, "rois", where)
@@ -187,6 +188,19 @@ def _check_external_heatmaps(session: Session) -> None:
     if tuple(rois.shape) != (heatmaps.shape[0], heatmaps.shape[1], 2, 3):
         raise SessionError(f"{where}: rois shape {rois.shape}, expected {(heatmaps.shape[0], heatmaps.shape[1], 2, 3)}")
     session.external_joint_map  # raises on joints missing by name
+
+
+def _refuse_uncalibrated(session: Session, recorded: list[str], what: str) -> None:
+    """Recordings (videos, image folders or heatmaps) of cameras the calibration does not have are
+    an error, not silently left out (a misnamed camera would lose a view), unless session.toml's
+    `cameras` lists the cameras to harvest: the others are then left out on purpose."""
+    if session.manifest.cameras is not None:
+        return
+    extra = [c for c in recorded if c not in session.camera_names]
+    if extra:
+        raise SessionError(f"{what} for cameras {extra} the calibration does not have (calibrated: "
+                           f"{session.camera_names}); rename them, or list the cameras to harvest in "
+                           "session.toml's `cameras`")
 
 
 def load_session(path: str | Path, frames: FrameRange | None = None) -> Session:
@@ -222,5 +236,6 @@ def load_session(path: str | Path, frames: FrameRange | None = None) -> Session:
         missing = [c for c in rig.names if c not in manifest.videos]
         if missing:
             raise SessionError(f"session {root}: no video for calibrated cameras {missing} (found {sorted(manifest.videos)})")
+        _refuse_uncalibrated(session, list(manifest.videos), f"session {root} has videos")
     session.frames  # validates the frame range against the recordings
     return session

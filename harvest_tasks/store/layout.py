@@ -28,6 +28,7 @@ import zarr.errors
 import zarr.storage
 
 from harvest_tasks.errors import HarvestError
+from harvest_tasks.names import safe_file_name
 
 STORE_FORMAT_VERSION = 1
 DEFAULT_STORE = "harvest-store"
@@ -71,7 +72,7 @@ def open_zarr_store(uri: str | Path, read_only: bool = False) -> zarr.storage.St
 
 
 def session_uri(store_uri: str | Path, session_id: str) -> str:
-    return f"{str(store_uri).rstrip('/')}/{session_id}.zarr"
+    return f"{str(store_uri).rstrip('/')}/{safe_file_name('session', session_id, '.zarr')}"
 
 
 def check_version(group: zarr.Group, where: str) -> None:
@@ -383,7 +384,7 @@ class SessionLock:
     """
 
     def __init__(self, store_uri: str | Path, session_id: str, stale_after_s: float = 3600.0) -> None:
-        uri = f"{str(store_uri).rstrip('/')}/{session_id}.lock"
+        uri = f"{str(store_uri).rstrip('/')}/{safe_file_name('session', session_id, '.lock')}"
         self.fs, self.path = fsspec.core.url_to_fs(uri, **storage_options(uri))
         self.stale_after_s = stale_after_s
         self.token: str | None = None

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from harvest_tasks import __version__
+from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.exports._common import (
     ExportError,
     atomic_dir,
@@ -79,7 +80,8 @@ def coco_dataset(data: RoundData, rig, camera: str, margin: float = 0.1, crops: 
     images, annotations = [], []
     for f in range(data.num_frames):
         frame = data.frame_start + f
-        image = {"id": frame + 1, "file_name": f"{camera}/{frame:06d}.jpg", "width": int(width), "height": int(height),
+        image = {"id": frame + 1, "file_name": f"{safe_file_name('camera', camera)}/{frame:06d}.jpg",
+                 "width": int(width), "height": int(height),
                  "frame": frame}
         bbox = _bbox(pixels[f], valid[f], (width, height), margin)
         offset = np.zeros(2)
@@ -130,7 +132,7 @@ def _write_images(session: Session, data: RoundData, datasets: dict[str, dict], 
     from harvest_tasks.heatmaps.video import open_frames
 
     for camera, dataset in datasets.items():
-        folder = root / "images" / camera
+        folder = root / "images" / safe_file_name("camera", camera)
         folder.mkdir(parents=True, exist_ok=True)
         by_frame = {image["frame"]: image for image in dataset["images"]}
         frames = sorted(by_frame)
@@ -164,11 +166,12 @@ def export_coco(store_uri: str | os.PathLike, session: Session, out: str | os.Pa
     _check_target(out)
     datasets = {camera: coco_dataset(data, session.rig, camera, margin, crops=images == "crops")
                 for camera in data.camera_names}
+    files = {camera: safe_file_name("camera", camera, ".json") for camera in datasets}  # before anything is written
     with atomic_dir(out) as root:
         for camera, dataset in datasets.items():
-            (root / f"{camera}.json").write_text(json.dumps(dataset))
+            (root / files[camera]).write_text(json.dumps(dataset))
         if images is not None:
             _write_images(session, data, datasets, root, images == "crops", jpeg_quality)
         (root / MARKER).write_text(json.dumps({"format": "coco", "session_id": session.session_id,
                                                "round": round_index, "images": images}))
-    return {camera: out / f"{camera}.json" for camera in datasets}
+    return {camera: out / files[camera] for camera in datasets}

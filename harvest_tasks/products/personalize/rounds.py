@@ -31,6 +31,7 @@ from harvest_tasks.device import default_device
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec, state_dict_sha256
+from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.personalize.config import PersonalizeConfig
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune
@@ -83,7 +84,7 @@ def split_frames(num_frames: int, config: PersonalizeConfig) -> tuple[np.ndarray
 
 
 def models_dir(store_uri: str, session_id: str) -> str:
-    return join(store_uri, f"{session_id}.models")
+    return join(store_uri, safe_file_name("session", session_id, ".models"))
 
 
 def spec_with_checkpoint(base_spec: str, checkpoint: str) -> str:
@@ -122,7 +123,7 @@ def _local_checkpoint(store_uri: str, session_id: str, name: str, sha: str) -> s
         return str(local_path(target).resolve())
     from harvest_tasks.heatmaps.models.cache import cache_root
 
-    path = cache_root() / "personalized" / session_id / f"{sha[:16]}.pt"
+    path = cache_root() / "personalized" / safe_file_name("session", session_id) / f"{sha[:16]}.pt"
     if not path.is_file():
         write_bytes(read_bytes(target), path)
     return str(path)

@@ -15,6 +15,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
 from harvest_tasks.products.report.figures import (
     JointFigures,
@@ -58,7 +59,7 @@ class Report:
 
 def default_report_dir(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> str:
     """`<store>/<session_id>.report/round-<k>`: beside the session's zarr store, not inside it."""
-    return join(store_uri, f"{session_id}.report/round-{round_index}")
+    return join(store_uri, f"{safe_file_name('session', session_id, '.report')}/round-{round_index}")
 
 
 def build_report(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import re
 
 import fsspec
 
@@ -35,8 +34,3 @@ def read_bytes(target: str | os.PathLike) -> bytes:
         with fsspec.open(str(target), "rb", **storage_options(str(target))) as f:
             return f.read()
     return path.read_bytes()
-
-
-def safe_name(text: str) -> str:
-    """A file-name-safe version of a camera or session name."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-.") or "x"

@@ -14,7 +14,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # Figure + Agg canv
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from harvest_tasks.products.report._io import join, safe_name, write_bytes
+from harvest_tasks.names import safe_file_name
+from harvest_tasks.products.report._io import join, write_bytes
 from harvest_tasks.products.report.figures import RoundData
 
 # RGB, by the side of the joint (bones take their child's colour).
@@ -221,7 +222,7 @@ def render_pictures(data: RoundData, rig, frame: int | None = None, groundtruth:
     out = {}
     for cam in rig:
         image = reprojection_overlay(data, rig, frame, cam.name, backgrounds.get(cam.name))
-        out[f"overlay-{safe_name(cam.name)}-{tag}.png"] = encode_png(image)
+        out[f"overlay-{safe_file_name('camera', cam.name)}-{tag}.png"] = encode_png(image)
     out[f"skeleton3d-{tag}.png"] = skeleton3d_png(data, frame, rig if show_cameras else None, groundtruth)
     out["uncertainty.png"] = uncertainty_png(data)
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -15,13 +16,19 @@ __all__ = ["parse_roi", "predict_image_file"]
 
 
 def parse_roi(text: str) -> Roi:
-    """'X,Y,SIDE[,ROTATION_RAD]' (image pixels: the crop's centre and side)."""
+    """'X,Y,SIDE[,ROTATION_RAD]' (image pixels: the crop's centre and side); finite numbers, SIDE > 0
+    (a NaN would reach the crop's affine warp, an infinity the JSON as `Infinity`)."""
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
         values = []
-    if len(values) not in (3, 4) or values[2] <= 0:
-        raise HarvestError(f"--roi {text!r}: expected X,Y,SIDE[,ROTATION] with SIDE > 0")
+    if len(values) not in (3, 4):
+        raise HarvestError(f"--roi {text}: expected X,Y,SIDE[,ROTATION] (numbers, SIDE > 0)")
+    for name, value in zip(("X", "Y", "SIDE", "ROTATION"), values):
+        if not math.isfinite(value):
+            raise HarvestError(f"--roi {text}: {name} must be a finite number, got {value}")
+    if values[2] <= 0:
+        raise HarvestError(f"--roi {text}: SIDE must be positive, got {values[2]:g}")
     return Roi(*values)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from harvest_tasks.geometry.camera import Camera
+from harvest_tasks.names import check_name
 from harvest_tasks.session.calibration.errors import CalibrationError
 from storage_schemas.camera import CameraSpec
 
@@ -69,6 +70,7 @@ def camera_from_fields(source: str | Path, name: str, fields: Mapping[str, objec
     """
     if not isinstance(name, str) or not name:
         raise CalibrationError(f"{where(source, str(name))}: camera name must be a non-empty string")
+    check_name("camera", name, where(source), error=CalibrationError)
     for key in REQUIRED_FIELDS:
         if key not in fields:
             raise CalibrationError(f"{where(source, name, key)}: missing")
