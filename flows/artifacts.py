@@ -81,7 +81,7 @@ class RunProgress:
         self.last = 0.0
 
     @classmethod
-    def create(cls, session_id: str, round_index: int = 0, stages: Sequence[str] = STAGES) -> "RunProgress":
+    def create(cls, session_id: str, round_index: int = 0, stages: Sequence[str] = STAGES) -> RunProgress:
         key = artifact_key(session_id, round_index, "progress")
         artifact_id = None
         if in_run():

@@ -97,15 +97,21 @@ class HarvestRequest(BaseModel):
 
 def session_id_of(session_path: str) -> str:
     """The session's id from its session.toml or its folder name (no calibration or video read)."""
+    return infer_manifest(Path(session_path)).session_id
+
+
+def run_name_of(session_path: str) -> str:
+    """The session's id for a run's name; its folder name where session.toml does not parse
+    (naming must not fail the run: the flow reports the error itself)."""
     try:
-        return infer_manifest(Path(session_path)).session_id
+        return session_id_of(session_path)
     except SessionError:
-        return Path(session_path).name  # the plan task reports what is wrong with the session
+        return Path(session_path).name
 
 
 def _flow_run_name() -> str:
     parameters = flow_run.parameters
-    return f"{session_id_of(parameters['session_path'])} round {parameters.get('round_index', 0)}"
+    return f"{run_name_of(parameters['session_path'])} round {parameters.get('round_index', 0)}"
 
 
 def _stage_run_name(parameters: dict) -> str:
@@ -187,7 +193,6 @@ def harvest_session(session_path: str, store_uri: str, config: PipelineConfig | 
     logger = get_run_logger()
     session_id = session_id_of(session_path)
     artifact = RunProgress.create(session_id, round_index)
-    run_context = FlowRunContext.get()
 
     def progress(stage: str, done: int, total: int) -> None:
         artifact(stage, done, total)
@@ -196,7 +201,7 @@ def harvest_session(session_path: str, store_uri: str, config: PipelineConfig | 
     results: list[stages.StageResult] = []
     with SessionLock(store_uri, session_id):
         request = plan_session(session_path, store_uri, config, frames, round_index,
-                               tasks_at_once(run_context.task_runner if run_context else None))
+                               tasks_at_once(FlowRunContext.get().task_runner))
         logger.info("%s round %d: frames %d-%d in %d chunks of %d, store %s", session_id, round_index,
                     request.frame_start, request.frame_stop - 1, request.num_chunks, config.chunk_frames, store_uri)
         for stage in stages.STAGES:

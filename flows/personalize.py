@@ -9,7 +9,7 @@ from prefect import flow, task
 from prefect.runtime import flow_run
 from pydantic import ValidationError
 
-from flows.harvest_session import harvest_session, session_id_of
+from flows.harvest_session import harvest_session, run_name_of
 from flows.progress import report
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.personalize import (
@@ -46,7 +46,7 @@ def evaluate_task(session_path: str, store_uri: str, round_index: int, heldout: 
 
 def _flow_run_name() -> str:
     parameters = flow_run.parameters
-    sessions = ", ".join(session_id_of(p) for p in parameters["session_paths"])
+    sessions = ", ".join(run_name_of(p) for p in parameters["session_paths"])
     return f"personalize {sessions} ({parameters.get('rounds', 1)} rounds, {parameters.get('arm', 'ps-sel')})"
 
 

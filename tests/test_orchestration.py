@@ -263,9 +263,9 @@ def test_a_killed_harvest_leaves_no_temporary_server(tmp_path, sig):
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="180",
                PREFECT_SERVER_ANALYTICS_ENABLED="false", DO_NOT_TRACK="1")
-    log = open(tmp_path / "harvest.log", "w")
-    harvest = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session), "--store", str(store),
-                                "--config", str(tmp_path / "config.toml")], env=env, stdout=log, stderr=log)
+    with open(tmp_path / "harvest.log", "w") as log:
+        harvest = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session), "--store", str(store),
+                                    "--config", str(tmp_path / "config.toml")], env=env, stdout=log, stderr=log)
     started = []
     try:
         deadline = time.monotonic() + 240
@@ -285,7 +285,6 @@ def test_a_killed_harvest_leaves_no_temporary_server(tmp_path, sig):
         assert [pid for pid in started if alive(pid)] == []  # the watchdog is gone too
     finally:
         harvest.kill()
-        log.close()
         for pid in started:
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
