@@ -95,3 +95,28 @@ def test_qualisys_serial_that_is_a_path_is_refused_at_load(tmp_path):
     path.write_text(text.replace('serial="cam02"', 'serial="../../x"', 1))
     with pytest.raises(CalibrationError, match=r"Calib\.qca\.txt: camera name '\.\./\.\./x' contains a path separator"):
         load_calibration(path)
+
+
+@pytest.mark.parametrize("calibrated_size, shown", [((640, 480), True), ((320, 248), False), ((320, 240), False)])
+def test_a_run_checks_video_sizes_against_the_calibration(tmp_path, caplog, calibrated_size, shown):
+    """Before anything is computed, every video's size is compared with its calibration: a resampled
+    video is a warning (shown by the CLI); encoder padding at the right/bottom is only logged."""
+    import logging
+
+    import numpy as np
+    from conftest import write_noise_video_session
+
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.stages import HarvestContext
+    from storage_schemas.configs import PipelineConfig
+
+    rig = random_rig(2, radius=4.5, height=1.6, size=calibrated_size, focal=180.0, seed=1, target=(0.0, 0.0, 0.9))
+    root = write_noise_video_session(tmp_path / "session", rig, 3, np.random.default_rng(0))
+    ctx = HarvestContext(load_session(root), str(tmp_path / "store"), PipelineConfig())
+    with caplog.at_level(logging.INFO, logger="harvest_tasks"):
+        ctx.check_inputs()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    mismatch = [r.getMessage() for r in caplog.records if "video is 320x240" in r.getMessage()]
+    assert len(warnings) == (2 if shown else 0), warnings
+    assert len(mismatch) == (0 if calibrated_size == (320, 240) else 2), mismatch
+    assert not (tmp_path / "store").exists()  # a check, nothing written

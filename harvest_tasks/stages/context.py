@@ -161,12 +161,24 @@ class HarvestContext:
         only: nothing is written before they pass)."""
         source = self.session.external_heatmaps
         if source is None:
+            self.check_video_sizes()
             return
         chunks = pending_chunks_read_only(self.store_uri, self.session.session_id, self.round_index, "heatmaps",
                                           self.record("heatmaps"), self.plan.num_chunks)
         check_external_heatmaps(source, str(self.session.manifest.heatmaps), self.plan, chunks,
                                 self.session.external_camera_map, self.session.camera_names,
                                 self.session.external_joint_map, self.session.skeleton.joint_names)
+
+    def check_video_sizes(self) -> None:
+        """Warn (never fail) where a camera's video is not the size its calibration is for."""
+        from harvest_tasks.heatmaps.video import open_frames
+        from harvest_tasks.session.calibration import check_video_sizes
+
+        sizes = {}
+        for camera in self.session.camera_names:
+            with open_frames(self.session.root / self.session.manifest.videos[camera]) as source:
+                sizes[camera] = source.size
+        check_video_sizes(self.session.rig, sizes)
 
     def drop_unreadable_chunks(self) -> bool:
         """Mark as not done every done chunk with an output chunk that cannot be read back (or

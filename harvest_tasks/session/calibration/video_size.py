@@ -32,7 +32,10 @@ def check_video_size(camera: Camera, video_size: tuple[int, int]) -> str | None:
     crop_x, crop_y = calibrated_width - width, calibrated_height - height
     if 0 <= crop_x < CODEC_PADDING_PX and 0 <= crop_y < CODEC_PADDING_PX:
         message += " (likely encoder cropping at the right/bottom, which leaves pixel coordinates unchanged)"
-    elif abs(width * calibrated_height - height * calibrated_width) <= max(width, height):
+        # Nothing for the user to do (Pose2Sim's own demo is like this): logged, not shown.
+        logger.info(message)
+        return message
+    if abs(width * calibrated_height - height * calibrated_width) <= max(width, height):
         message += " (same aspect ratio: if the video was resampled, use Camera.resized)"
     else:
         message += " (if the video was cropped, use Camera.cropped)"
