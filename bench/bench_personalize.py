@@ -38,7 +38,6 @@ import torch
 
 from harvest_tasks import stages
 from harvest_tasks.heatmaps.registry import load_heatmap_model
-from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.personalize import (
     ARMS,
     PersonalizeConfig,
@@ -50,6 +49,7 @@ from harvest_tasks.products.personalize import (
 from harvest_tasks.products.personalize.evaluate import reference_figures, target_agreement
 from harvest_tasks.session.demo import build_demo_session
 from harvest_tasks.session.loading import load_session
+from harvest_tasks.store.layout import session_uri
 from harvest_tasks.store.rounds import finished_round_group
 from storage_schemas.configs import PipelineConfig
 
@@ -173,9 +173,9 @@ def main() -> None:
               "round0": round0, "arms": {}}
     for arm in arms:
         store = str(args.workdir / f"store-{arm}-seed{args.seed}{tag}")
-        zarr_name = safe_file_name("session", session.session_id, ".zarr")
-        if not (Path(store) / zarr_name).exists():
-            shutil.copytree(Path(base_store) / zarr_name, Path(store) / zarr_name)
+        copy = Path(session_uri(store, session.session_id))
+        if not copy.exists():
+            shutil.copytree(session_uri(base_store, session.session_id), copy)
         arm_config = pconfig.model_copy(update={"arm": arm})
         log(f"[{arm}] fine-tuning on {len(train)} frames x {len(session.camera_names)} views")
         t = time.perf_counter()

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench import BENCHMARKS
 from harvest_tasks.errors import HarvestError, user_error
 from harvest_tasks.store.layout import DEFAULT_STORE
 
@@ -121,9 +122,11 @@ def cmd_export(args: argparse.Namespace) -> int:
 def check_out(out: str | Path | None, folder: bool) -> None:
     """Refuse a local --out of the wrong kind (a file for a folder, a folder for a file) before
     the work that ends in writing it: minutes of evaluation or training."""
-    if out is None or "://" in str(out):
+    from harvest_tasks.store.layout import local_path
+
+    path = local_path(out) if out is not None else None
+    if path is None:
         return
-    path = Path(out)
     if folder and path.exists() and not path.is_dir():
         raise HarvestError(f"--out {path} is a file, expected a folder (or a new path)")
     if not folder and path.is_dir():
@@ -301,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     pull.set_defaults(func=cmd_models_pull)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as JSON")
-    bench.add_argument("what", choices=["ps", "pipeline", "single-view"])
+    bench.add_argument("what", choices=list(BENCHMARKS))
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--concurrency", type=int, default=1,
                        help="runs sharing this machine's cores at once (threads = cores // N)")

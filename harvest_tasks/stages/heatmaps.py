@@ -10,7 +10,7 @@ import zarr
 
 from harvest_tasks.session.loading import SessionError
 from harvest_tasks.stages.context import HarvestContext, StageResult
-from harvest_tasks.stages.inputs import INPUT_HINT, check_heatmap_values, check_rois
+from harvest_tasks.stages.inputs import check_heatmap_values, check_rois, read_external_chunk
 from harvest_tasks.store.layout import done_flags, mark_done, read_array
 
 
@@ -47,9 +47,7 @@ def _external_heatmap_writer(ctx: HarvestContext, source: zarr.Group):
     cameras, joints = ctx.session.external_camera_map, ctx.session.external_joint_map
 
     def read(local: slice, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
-        frames = slice(ctx.plan.start + local.start, ctx.plan.start + local.stop)
-        block = read_array(source["heatmaps"], frames, INPUT_HINT)[:, cameras][:, :, joints]
-        return block, read_array(source["rois"], frames, INPUT_HINT)[:, cameras]
+        return read_external_chunk(source, ctx.plan, local, cameras, joints)
 
     return read
 

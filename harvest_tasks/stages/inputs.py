@@ -63,11 +63,19 @@ def check_external_heatmaps(source: zarr.Group, where: str, plan: ChunkPlan, chu
     """Every check of a session's own heatmaps and ROIs over the frames of `chunks` of `plan`,
     the channels of `cameras` and `joints` (their indices in the source): type and size first,
     then the values chunk by chunk (an unreadable input chunk is named too)."""
-    heatmaps, rois = source["heatmaps"], source["rois"]
-    check_heatmap_size(where, heatmaps.shape)
+    check_heatmap_size(where, source["heatmaps"].shape)
     for chunk in chunks:
         local = plan.chunk(chunk)
-        frames = slice(plan.start + local.start, plan.start + local.stop)
-        block = read_array(heatmaps, frames, INPUT_HINT)[:, cameras][:, :, joints]
-        check_heatmap_values(block, frames.start, camera_names, joint_names)
-        check_rois(read_array(rois, frames, INPUT_HINT)[:, cameras], frames.start, camera_names)
+        block, block_rois = read_external_chunk(source, plan, local, cameras, joints)
+        check_heatmap_values(block, plan.start + local.start, camera_names, joint_names)
+        check_rois(block_rois, plan.start + local.start, camera_names)
+
+
+def read_external_chunk(source: zarr.Group, plan: ChunkPlan, local: slice, cameras: Sequence[int],
+                        joints: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Heatmaps (F, C, J, H, W) and rois (F, C, 2, 3) of the store-local frames `local` of `plan`,
+    read from a session's own heatmaps.zarr with its channels `cameras` and `joints` (their
+    indices in the source) in the round's order; an unreadable input chunk is a ChunkError."""
+    frames = slice(plan.start + local.start, plan.start + local.stop)
+    block = read_array(source["heatmaps"], frames, INPUT_HINT)[:, cameras][:, :, joints]
+    return block, read_array(source["rois"], frames, INPUT_HINT)[:, cameras]

@@ -71,8 +71,13 @@ def open_zarr_store(uri: str | Path, read_only: bool = False) -> zarr.storage.St
     return zarr.storage.FsspecStore.from_url(uri, storage_options=storage_options(uri), read_only=read_only)
 
 
+def session_file_uri(store_uri: str | Path, session_id: str, suffix: str) -> str:
+    """`<store>/<session_id><suffix>`: the session's group (.zarr) and what lies beside it (.lock)."""
+    return f"{str(store_uri).rstrip('/')}/{safe_file_name('session', session_id, suffix)}"
+
+
 def session_uri(store_uri: str | Path, session_id: str) -> str:
-    return f"{str(store_uri).rstrip('/')}/{safe_file_name('session', session_id, '.zarr')}"
+    return session_file_uri(store_uri, session_id, ".zarr")
 
 
 def check_version(group: zarr.Group, where: str) -> None:
@@ -384,7 +389,7 @@ class SessionLock:
     """
 
     def __init__(self, store_uri: str | Path, session_id: str, stale_after_s: float = 3600.0) -> None:
-        uri = f"{str(store_uri).rstrip('/')}/{safe_file_name('session', session_id, '.lock')}"
+        uri = session_file_uri(store_uri, session_id, ".lock")
         self.fs, self.path = fsspec.core.url_to_fs(uri, **storage_options(uri))
         self.stale_after_s = stale_after_s
         self.token: str | None = None

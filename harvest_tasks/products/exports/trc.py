@@ -42,24 +42,22 @@ AXES = ("pose2sim", "world")
 POSE2SIM_PERMUTATION = (1, 2, 0)
 
 
+def _axis_order(axes: str, inverse: bool) -> list[int]:
+    """The world -> TRC axis order of `axes` (TRC -> world when `inverse`)."""
+    if axes not in AXES:
+        raise ExportError(f"TRC axes must be one of {AXES}, got {axes!r}")
+    order = (0, 1, 2) if axes == "world" else POSE2SIM_PERMUTATION
+    return list(np.argsort(order)) if inverse else list(order)
+
+
 def world_to_trc(points: np.ndarray, axes: str = "pose2sim") -> np.ndarray:
     """(..., 3) world (Z up) -> TRC axes."""
-    points = np.asarray(points)
-    if axes == "world":
-        return points
-    if axes != "pose2sim":
-        raise ExportError(f"TRC axes must be one of {AXES}, got {axes!r}")
-    return points[..., list(POSE2SIM_PERMUTATION)]
+    return np.asarray(points)[..., _axis_order(axes, inverse=False)]
 
 
 def trc_to_world(points: np.ndarray, axes: str = "pose2sim") -> np.ndarray:
     """(..., 3) TRC axes -> world (the inverse of `world_to_trc`)."""
-    points = np.asarray(points)
-    if axes == "world":
-        return points
-    if axes != "pose2sim":
-        raise ExportError(f"TRC axes must be one of {AXES}, got {axes!r}")
-    return points[..., list(np.argsort(POSE2SIM_PERMUTATION))]
+    return np.asarray(points)[..., _axis_order(axes, inverse=True)]
 
 
 def pose2sim_marker_name(joint: str) -> str:
