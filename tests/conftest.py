@@ -103,6 +103,26 @@ def fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
     return r, mean, selected, rois, peaks
 
 
+@pytest.fixture
+def tiny_round(tmp_path, rig):
+    """A tiny noise-video session with a finished fake round 0 "harvested" by the hourglass
+    model in tmp_path/store: (session, store URI, session group)."""
+    from harvest_tasks.heatmaps.registry import load_heatmap_model
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.store.layout import open_session
+    from storage_schemas.skeleton import load_skeleton
+
+    skeleton = load_skeleton("coco17")
+    session = load_session(tiny_video_session(tmp_path, rig))
+    store = str(tmp_path / "store")
+    group = open_session(store, session.session_id, joint_names=list(skeleton.joint_names), camera_names=rig.names,
+                         skeleton=skeleton.model_dump(mode="json"))
+    r, *_ = fake_round(group, session.rig)
+    r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0, "frame_stop": 24,
+                    "heatmap_weights_sha256": load_heatmap_model("hourglass", device="cpu").weights_sha256})
+    return session, store, group
+
+
 # A personalisation round small enough for a test: one epoch over two frames.
 FAST_PERSONALIZE = {"epochs": 1, "block_frames": 6, "min_annotations": 10, "batch_size": 4, "max_train_frames": 2}
 

@@ -255,22 +255,8 @@ def test_checkpoint_of_another_architecture_is_a_clear_error(blazepose, tmp_path
 
 # --------------------------------------------------------------------------- rounds on a tiny video session
 
-@pytest.fixture
-def tiny_round(tmp_path, rig):
-    root = tiny_video_session(tmp_path, rig)
-    session = load_session(root)
-    store = str(tmp_path / "store")
-    group = open_session(store, session.session_id, joint_names=list(SKELETON.joint_names), camera_names=rig.names,
-                         skeleton=SKELETON.model_dump(mode="json"))
-    r, *_ = fake_round(group, session.rig)
-    hourglass = load_heatmap_model("hourglass", device="cpu")
-    r.attrs.update({"heatmap_model": "hourglass", "heatmap_weights_sha256": hourglass.weights_sha256,
-                    "frame_start": 0, "frame_stop": 24})
-    return session, store
-
-
 def test_round_is_versioned_cached_and_loads_for_the_next_round(tiny_round, tmp_path):
-    session, store = tiny_round
+    session, store, _ = tiny_round
     config = PipelineConfig(heatmaps={"model": "hourglass"})
     pconfig = PersonalizeConfig(**FAST_PERSONALIZE)
     result = personalize_round(session, store, config, 0, pconfig, device="cpu")
@@ -304,7 +290,7 @@ def test_round_is_versioned_cached_and_loads_for_the_next_round(tiny_round, tmp_
 
 
 def test_too_few_annotations_refuses_and_writes_nothing(tiny_round, tmp_path):
-    session, store = tiny_round
+    session, store, _ = tiny_round
     with pytest.raises(ValueError, match="fewer than min_annotations=100000: not fine-tuning"):
         personalize_round(session, store, PipelineConfig(), 0, PersonalizeConfig(**{**FAST_PERSONALIZE, "min_annotations": 100000}),
                           device="cpu")
@@ -312,7 +298,7 @@ def test_too_few_annotations_refuses_and_writes_nothing(tiny_round, tmp_path):
 
 
 def test_unfinished_round_and_heatmap_only_sessions_are_refused(tiny_round, tmp_path):
-    session, store = tiny_round
+    session, store, _ = tiny_round
     with pytest.raises(ValueError, match="has no round-3"):
         personalize_round(session, store, PipelineConfig(), 3, PersonalizeConfig(**FAST_PERSONALIZE), device="cpu")
     synthetic = make_synthetic_session(tmp_path / "synthetic", num_frames=4)

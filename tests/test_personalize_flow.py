@@ -6,30 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import FAST_PERSONALIZE, fake_round, tiny_video_session
+from conftest import FAST_PERSONALIZE
 
 from harvest_tasks.heatmaps.registry import StackedHourglass
-from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.store.layout import round_group
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
-
-
-@pytest.fixture
-def tiny(tmp_path, rig):
-    from harvest_tasks.heatmaps.registry import load_heatmap_model
-
-    root = tiny_video_session(tmp_path, rig)
-    session = load_session(root)
-    store = str(tmp_path / "store")
-    group = open_session(store, session.session_id, joint_names=list(SKELETON.joint_names), camera_names=rig.names,
-                         skeleton=SKELETON.model_dump(mode="json"))
-    r, *_ = fake_round(group, session.rig)
-    r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0, "frame_stop": 24,
-                    "heatmap_weights_sha256": load_heatmap_model("hourglass", device="cpu").weights_sha256})
-    return root, store, group
 
 
 def fake_harvest(calls, group):
@@ -44,12 +28,13 @@ def fake_harvest(calls, group):
     return harvest
 
 
-def test_flow_harvests_each_round_with_the_previous_rounds_model(tiny, monkeypatch, prefect_harness):
+def test_flow_harvests_each_round_with_the_previous_rounds_model(tiny_round, monkeypatch, prefect_harness):
     import flows.personalize as module
     from harvest_tasks.products.personalize import PersonalizeConfig
     from storage_schemas.configs import PipelineConfig
 
-    root, store, group = tiny
+    session, store, group = tiny_round
+    root = session.root
     calls = []
     monkeypatch.setattr(module, "harvest_session", fake_harvest(calls, group))
     summaries = module.personalize([str(root)], store, rounds=2, arm="ps-sel",
@@ -76,10 +61,11 @@ def run_cli(capfd, *argv):
     return code, out, err
 
 
-def test_cli_reports_a_checkpoint_of_another_architecture_in_one_line(tiny, tmp_path, capfd, monkeypatch):
+def test_cli_reports_a_checkpoint_of_another_architecture_in_one_line(tiny_round, tmp_path, capfd, monkeypatch):
     import flows.personalize as module
 
-    root, store, group = tiny
+    session, store, group = tiny_round
+    root = session.root
     wrong = tmp_path / "hourglass.pt"
     torch.save(StackedHourglass(channels=32).state_dict(), wrong)
     group["round-0"].attrs["heatmap_model"] = f"hourglass@{wrong}"
