@@ -118,5 +118,5 @@ def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_in
 def read_finished_round(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> RoundData:
     """The small arrays of a finished round (see finished_round_group). A chunk that cannot be
     read back is a one-line ChunkError naming it: the next `harvest run` recomputes it."""
-    group = finished_round_group(store_uri, session_id, round_index)
-    return RoundData.from_group(group, dict(open_session(store_uri, session_id, mode="r").attrs))
+    # from_group reads the session's attributes from the group's parent: no second open.
+    return RoundData.from_group(finished_round_group(store_uri, session_id, round_index))
