@@ -34,9 +34,7 @@ class ProgressPrinter:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from flows.harvest_session import harvest_session
-    from flows.prefect_api import prefect_api
-    from flows.progress import reporting_to
+    from flows.finished import finished_run
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import load_config
     from storage_schemas.manifest import FrameRange
@@ -46,13 +44,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     session = load_session(args.session, frames)  # validate everything before anything is written
     print(f"harvest: session {session.session_id}: {len(session.camera_names)} cameras, "
           f"frames {session.frames.start}:{session.frames.stop}, store {args.store}", file=sys.stderr)
-    from flows.runners import task_runner
+    results = finished_run(session, args.store, config)
+    if results is not None:
+        print(f"harvest: {session.session_id} is already harvested in this store with these inputs and this "
+              "config: nothing to compute", file=sys.stderr)
+    else:
+        from flows.harvest_session import harvest_session
+        from flows.prefect_api import prefect_api
+        from flows.progress import reporting_to
+        from flows.runners import task_runner
 
-    # Before prefect_api: an existing Dask cluster is checked against the API configured by the
-    # user, not against the temporary server that its remote workers could not reach.
-    flow = harvest_session.with_options(task_runner=task_runner(args.runner, args.workers, args.dask_address))
-    with prefect_api(), reporting_to(ProgressPrinter()):
-        results = flow(str(args.session), args.store, config, frames)
+        # Before prefect_api: an existing Dask cluster is checked against the API configured by the
+        # user, not against the temporary server that its remote workers could not reach.
+        flow = harvest_session.with_options(task_runner=task_runner(args.runner, args.workers, args.dask_address))
+        with prefect_api(), reporting_to(ProgressPrinter()):
+            results = flow(str(args.session), args.store, config, frames)
     for result in results:
         figures = " ".join(f"{k}={v:.4g}" for k, v in result.figures.items())
         print(f"{result.stage:10s} {result.chunks_computed}/{result.chunks_total} chunks computed "

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-import scipy.fft
 import torch
 
 from harvest_tasks.ps.kernels import shell_kernel_spectrum, shell_radius
@@ -27,9 +26,16 @@ def fast_length(n: int) -> int:
     (measured: ~95% spectrum cache hits on a pose sequence instead of ~55%, at no loss in speed).
     """
     candidate = max(8, (int(n) + 7) // 8 * 8)
-    while int(scipy.fft.next_fast_len(candidate, real=True)) != candidate:
+    while not _only_factors_235(candidate):
         candidate += 8
     return candidate
+
+
+def _only_factors_235(n: int) -> bool:
+    for prime in (2, 3, 5):
+        while n % prime == 0:
+            n //= prime
+    return n == 1
 
 
 def fft_size(belief_shape: Triple, output_lo: Triple, output_hi: Triple, radius: int) -> Triple:

@@ -21,6 +21,7 @@ from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.stages.inputs import check_external_heatmaps
 from harvest_tasks.store.layout import (
     ChunkPlan,
+    StoreError,
     done_flags,
     mark_done,
     open_session,
@@ -30,6 +31,7 @@ from harvest_tasks.store.layout import (
     reset_stage,
     round_group,
     session_uri,
+    stage_record,
     unreadable_blocks,
 )
 from storage_schemas.configs import PipelineConfig
@@ -185,21 +187,49 @@ class HarvestContext:
         an output array that is gone); True if there was one."""
         dropped = False
         for stage in STAGES:
-            done = np.flatnonzero(done_flags(self.round, stage))
-            if not len(done):
-                continue
-            bad: set[int] = set()
-            for name in self.output_specs(stage):
-                if name not in self.round:
-                    bad.update(int(c) for c in done)
-                elif stage in CHUNKED_STAGES:
-                    bad.update(unreadable_blocks(self.round[name], done))
-                elif unreadable_blocks(self.round[name], range(self.round[name].cdata_shape[0])):
-                    bad.add(0)
+            bad = self.unreadable_done_chunks(self.round, stage)
             for chunk in sorted(bad):
                 mark_done(self.round, stage, self.num_chunks(stage), chunk, done=False)
             dropped = dropped or bool(bad)
         return dropped
+
+    def unreadable_done_chunks(self, group: zarr.Group, stage: str) -> set[int]:
+        """The done chunks of `stage` in round `group` with an output that cannot be read back."""
+        done = np.flatnonzero(done_flags(group, stage))
+        bad: set[int] = set()
+        if not len(done):
+            return bad
+        for name in self.output_specs(stage):
+            if name not in group:
+                bad.update(int(c) for c in done)
+            elif stage in CHUNKED_STAGES:
+                bad.update(unreadable_blocks(group[name], done))
+            elif unreadable_blocks(group[name], range(group[name].cdata_shape[0])):
+                bad.add(0)
+        return bad
+
+    def finished_results(self) -> list[StageResult] | None:
+        """Every stage's result, computing nothing, when the store already holds this round whole
+        under the current keys with every output readable; None when anything is left to do.
+        Read only: a run that finds its session finished needs no lock, no flow and no write."""
+        started = time.perf_counter()
+        try:
+            group = round_group(open_session(self.store_uri, self.session.session_id, mode="r"), self.round_index,
+                                create=False)
+        except StoreError:
+            return None
+        round_attrs = {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop}
+        if any(group.attrs.get(k) != v for k, v in round_attrs.items()):
+            return None
+        for stage in STAGES:
+            num_chunks = self.num_chunks(stage)
+            done = done_flags(group, stage, num_chunks)
+            if stage_record(group, stage) != self.record(stage) or done.shape != (num_chunks,) or not done.all():
+                return None
+            if self.unreadable_done_chunks(group, stage):
+                return None
+        return [self.result(stage, self.keys[stage], self.num_chunks(stage), 0, started).model_copy(
+                    update={"cached": True, "seconds": 0.0}) for stage in STAGES]
 
     def heatmap_size(self) -> tuple[int, int]:
         source = self.session.external_heatmaps

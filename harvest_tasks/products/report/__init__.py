@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from harvest_tasks.names import safe_file_name
-from harvest_tasks.products.report._io import join, write_bytes
+from harvest_tasks.products.report._io import exists, join, read_bytes, write_bytes
 from harvest_tasks.products.report.figures import (
     JointFigures,
     RoundData,
@@ -39,7 +39,7 @@ from harvest_tasks.store.rounds import read_finished_round
 
 __all__ = [
     "JointFigures", "Report", "RoundData", "RoundFigures", "align_groundtruth", "build_report", "default_report_dir",
-    "joint_colors", "load_groundtruth", "render_pictures", "report_html", "reprojection_overlay",
+    "joint_colors", "load_groundtruth", "render_pictures", "report_html", "report_is_current", "reprojection_overlay",
     "round_figures", "skeleton3d_png", "uncertainty_png", "video_backgrounds", "viewer_data", "write_bytes",
     "write_pictures", "write_report_html",
 ]
@@ -60,6 +60,18 @@ class Report:
 def default_report_dir(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> str:
     """`<store>/<session_id>.report/round-<k>`: beside the session's zarr store, not inside it."""
     return join(store_uri, f"{safe_file_name('session', session_id, '.report')}/round-{round_index}")
+
+
+def report_is_current(store_uri: str | os.PathLike, session_id: str, stage_keys: Mapping[str, str],
+                      round_index: int = 0) -> bool:
+    """True when the round's report in its default place shows the store round of these stage
+    keys, with its HTML beside its figures."""
+    out_dir = default_report_dir(store_uri, session_id, round_index)
+    try:
+        figures = RoundFigures.model_validate_json(read_bytes(join(out_dir, FIGURES_NAME)))
+    except (OSError, ValueError):  # missing, unreadable, or figures of an older layout
+        return False
+    return figures.stage_keys == dict(stage_keys) and exists(join(out_dir, REPORT_NAME))
 
 
 def build_report(

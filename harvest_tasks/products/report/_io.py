@@ -34,3 +34,11 @@ def read_bytes(target: str | os.PathLike) -> bytes:
         with fsspec.open(str(target), "rb", **storage_options(str(target))) as f:
             return f.read()
     return path.read_bytes()
+
+
+def exists(target: str | os.PathLike) -> bool:
+    path = local_path(target)
+    if path is None:
+        fs, _, paths = fsspec.get_fs_token_paths(str(target), storage_options=storage_options(str(target)))
+        return fs.exists(paths[0])
+    return path.exists()

@@ -70,6 +70,8 @@ class RoundFigures(BaseModel):
     empty_joints: int = 0  # joints without a pose (no view has evidence), those of empty frames included
     stage_seconds: dict[str, float] = {}
     total_seconds: float | None = None
+    # The stage keys of the round shown: a run that finds the same keys needs no new report.
+    stage_keys: dict[str, str] = {}
     mpjpe_all: float | None = None
     mpjpe_selected: float | None = None
     joints: list[JointFigures]
@@ -159,6 +161,7 @@ def round_figures(
         for stage, value in items:
             seconds[str(stage)] = seconds.get(str(stage), 0.0) + float(value)
 
+    records = data.group.attrs.get("stages", {}) if data.group is not None else {}
     joints = []
     for j, name in enumerate(names):
         joints.append(JointFigures(
@@ -187,6 +190,7 @@ def round_figures(
         empty_joints=int(empty.sum()),
         stage_seconds=seconds,
         total_seconds=float(sum(seconds.values())) if seconds else None,
+        stage_keys={stage: str(record["key"]) for stage, record in records.items() if "key" in record},
         mpjpe_all=None if errors_3d is None else _mean(errors_3d),
         mpjpe_selected=None if errors_3d is None else _mean(errors_3d[selected]),
         joints=joints,

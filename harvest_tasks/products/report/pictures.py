@@ -7,16 +7,17 @@ from __future__ import annotations
 import io
 import os
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg  # Figure + Agg canvas: no pyplot, no GUI backend
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
 
 from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
 from harvest_tasks.products.report.figures import RoundData
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 # RGB, by the side of the joint (bones take their child's colour).
 LEFT_RGB, RIGHT_RGB, CENTRE_RGB = (255, 140, 0), (40, 140, 255), (60, 220, 90)
@@ -132,8 +133,18 @@ def video_backgrounds(session, frame: int) -> dict[str, np.ndarray]:
     return out
 
 
-def _figure_png(fig: Figure, dpi: int = 100) -> bytes:
+def _new_figure(**options) -> Figure:
+    """A Matplotlib figure on the Agg canvas (no pyplot, no GUI backend). Matplotlib is imported
+    here, not with the module: a run that finds its report current must not pay its second."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**options)
     FigureCanvasAgg(fig)
+    return fig
+
+
+def _figure_png(fig: Figure, dpi: int = 100) -> bytes:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
     return buffer.getvalue()
@@ -144,7 +155,9 @@ def skeleton3d_png(data: RoundData, frame: int, rig=None, groundtruth: np.ndarra
     """PNG of the harvested skeleton of store frame `frame` in 3D (Z up, equal axes): bones by side,
     selected joints filled, unselected hollow; the cameras' positions as small markers if `rig` is
     given; the (round-aligned) ground truth dashed if given."""
-    fig = Figure(figsize=(size_px / 100, size_px / 100))
+    from matplotlib.lines import Line2D
+
+    fig = _new_figure(figsize=(size_px / 100, size_px / 100))
     ax = fig.add_subplot(projection="3d")
     means = data.mean[frame]
     colors = joint_colors(data.joint_names) / 255.0
@@ -192,7 +205,7 @@ def skeleton3d_png(data: RoundData, frame: int, rig=None, groundtruth: np.ndarra
 def uncertainty_png(data: RoundData, width_px: int = 900) -> bytes:
     """PNG of log det(cov) per joint over time (top) and the harvested selection (bottom)."""
     log_det = data.log_det_cov()
-    fig = Figure(figsize=(width_px / 100, 0.17 * data.num_joints * 2 + 1.6))
+    fig = _new_figure(figsize=(width_px / 100, 0.17 * data.num_joints * 2 + 1.6))
     axes = fig.subplots(2, 1, sharex=True)
     extent = (data.frame_start - 0.5, data.frame_start + data.num_frames - 0.5, data.num_joints - 0.5, -0.5)
     image = axes[0].imshow(log_det.T, aspect="auto", interpolation="nearest", cmap="viridis", extent=extent)
