@@ -1,4 +1,7 @@
 import flows  # noqa: F401, I001 - first: it turns Prefect's analytics off (flows/__init__.py) before Prefect loads
+import os
+from pathlib import Path
+
 import pytest
 from prefect.logging.configuration import setup_logging
 
@@ -175,3 +178,13 @@ def faststart(data: bytes) -> bytes:
             out += index
         out += data[i:i + size]
     return bytes(out)
+
+
+@pytest.fixture(scope="session")
+def shelf_dir():
+    """The Shelf test range (frames 300-600; see its README): HARVEST_SHELF_DATA, else the
+    workplace's shared data beside the repository; skips where it is absent."""
+    directory = Path(os.environ.get("HARVEST_SHELF_DATA", Path(__file__).parents[2] / "shared/data/shelf"))
+    if not (directory / "gt.txt").is_file():
+        pytest.skip(f"Shelf data not found at {directory} (set HARVEST_SHELF_DATA to its folder)")
+    return directory
