@@ -34,6 +34,13 @@ class ProgressPrinter:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from flows.prefect_api import early_server
+
+    with early_server() as server:
+        return _run_session(args, server)
+
+
+def _run_session(args: argparse.Namespace, server) -> int:
     from flows.finished import finished_run
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import load_config
@@ -49,16 +56,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"harvest: {session.session_id} is already harvested in this store with these inputs and this "
               "config: nothing to compute", file=sys.stderr)
     else:
-        from flows.harvest_session import harvest_session
         from flows.prefect_api import prefect_api
-        from flows.progress import reporting_to
         from flows.runners import task_runner
 
-        # Before prefect_api: an existing Dask cluster is checked against the API configured by the
-        # user, not against the temporary server that its remote workers could not reach.
-        flow = harvest_session.with_options(task_runner=task_runner(args.runner, args.workers, args.dask_address))
-        with prefect_api(), reporting_to(ProgressPrinter()):
-            results = flow(str(args.session), args.store, config, frames)
+        # Before prefect_api: an existing Dask cluster is checked against the API configured by
+        # the user, not against the temporary server that its remote workers could not reach.
+        runner = task_runner(args.runner, args.workers, args.dask_address)
+        with prefect_api(server):
+            # Imported once the API is set: with none, importing the flow hooks Prefect's own
+            # temporary server, which costs seconds to import.
+            from flows.harvest_session import harvest_session
+            from flows.progress import reporting_to
+
+            with reporting_to(ProgressPrinter()):
+                results = harvest_session.with_options(task_runner=runner)(str(args.session), args.store, config, frames)
     for result in results:
         figures = " ".join(f"{k}={v:.4g}" for k, v in result.figures.items())
         print(f"{result.stage:10s} {result.chunks_computed}/{result.chunks_total} chunks computed "

@@ -12,11 +12,16 @@ ends, not the process.)
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import socket
 import subprocess
 import sys
+import time
+import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 # Run by the watchdog: argv[1] is the server's pid, stdin the pipe from the harvest process.
 # It ignores Ctrl-C (sent to the whole foreground group) so that it still stops the server.
@@ -87,30 +92,126 @@ def configured_api_url() -> str | None:
     return PREFECT_API_URL.value() or None
 
 
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class TemporaryServer:
+    """A Prefect API server for one command, started as Prefect starts its own temporary server
+    (the same uvicorn command and environment) but at once and without waiting: its start-up (4 to
+    6 s, mostly the server importing itself) overlaps with this process's own imports and checks.
+    Tied to this process by a watchdog; `stop` sends the last run logs and events first."""
+
+    # Uvicorn's exit status when the port was taken between our probe and its bind.
+    PORT_IN_USE = 3
+
+    def __init__(self) -> None:
+        self.port = _free_port()
+        self.process = self._launch()
+
+    @property
+    def api_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/api"
+
+    def _launch(self) -> subprocess.Popen:
+        # The package's parent folder without importing it (importing Prefect costs a second).
+        app_dir = Path(importlib.util.find_spec("prefect").origin).parent.parent
+        command = [sys.executable, "-m", "uvicorn", "--app-dir", str(app_dir), "--factory",
+                   "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(self.port),
+                   "--log-level", "error", "--lifespan", "on"]
+        env = {**os.environ, "PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"}
+        process = subprocess.Popen(command, env=env)
+        watch_server(process.pid)
+        return process
+
+    def wait_ready(self, timeout_s: float = 120.0) -> str:
+        """Block until the server answers its health check; its API URL."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            status = self.process.poll()
+            if status == self.PORT_IN_USE:
+                self.port = _free_port()
+                self.process = self._launch()
+            elif status is not None:
+                raise RuntimeError(f"the temporary Prefect server exited with status {status} before answering")
+            try:
+                with urllib.request.urlopen(f"{self.api_url}/health", timeout=1.0) as response:
+                    if response.status == 200:
+                        return self.api_url
+            except OSError:  # refused, reset or timed out while it starts
+                pass
+            time.sleep(0.05)
+        raise RuntimeError(f"the temporary Prefect server on port {self.port} did not answer within {timeout_s:.0f} s")
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            if "prefect.logging.handlers" in sys.modules:  # runs were reported: send what is queued
+                from prefect.events.worker import EventsWorker
+                from prefect.logging.handlers import APILogWorker
+
+                APILogWorker.drain_all(timeout=5)
+                EventsWorker.drain_all(timeout=5)
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        watch = _WATCHDOGS.pop(self.process.pid, None)
+        if watch is not None:
+            write_end, watchdog = watch
+            os.close(write_end)  # the watchdog reads end-of-file and exits
+            watchdog.wait(timeout=5)
+
+
+def _api_configured() -> bool:
+    """Whether a Prefect API is configured, as far as can be told without importing Prefect."""
+    if os.environ.get("PREFECT_API_URL"):
+        return True
+    return "prefect.settings" in sys.modules and configured_api_url() is not None
+
+
 @contextmanager
-def prefect_api() -> Iterator[str]:
-    """The API URL this block's flow runs report to: PREFECT_API_URL when set; otherwise a
-    temporary server started now, tied to this process (Prefect stops it at exit, after its log
-    worker has sent the last run logs; the watchdog if the process is killed). Its URL is made the
-    setting of this block and the environment of the processes started in it, so that tasks in
-    local Dask workers report to the same server instead of each starting its own."""
+def early_server() -> Iterator[TemporaryServer | None]:
+    """A TemporaryServer started now when the environment names no Prefect API (a profile that
+    names one is seen later, by prefect_api, which then stops this one unused); stopped on exit."""
+    server = None if _api_configured() else TemporaryServer()
+    try:
+        yield server
+    finally:
+        if server is not None:
+            server.stop()
+
+
+@contextmanager
+def prefect_api(server: TemporaryServer | None = None) -> Iterator[str]:
+    """The API URL this block's flow runs report to: PREFECT_API_URL when set; otherwise
+    `server` (or a TemporaryServer started now), once it answers. Its URL is made the setting of
+    this block and the environment of the processes started in it, so that tasks in local Dask
+    workers report to the same server instead of each starting its own. A server started here is
+    stopped at the end of the block."""
     url = configured_api_url()
     if url is not None:
+        if server is not None:
+            server.stop()
         yield url
         return
-    from prefect.server.api.server import SubprocessASGIServer
-    from prefect.settings import PREFECT_API_URL, temporary_settings
+    from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, temporary_settings
 
-    tie_temporary_servers_to_this_process()
-    server = SubprocessASGIServer()
-    server.start()
+    own = server is None
+    server = server or TemporaryServer()
     previous = os.environ.get("PREFECT_API_URL")
-    os.environ["PREFECT_API_URL"] = server.api_url
     try:
-        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
-            yield server.api_url
+        api_url = server.wait_ready(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+        os.environ["PREFECT_API_URL"] = api_url
+        with temporary_settings(updates={PREFECT_API_URL: api_url}):
+            yield api_url
     finally:
         if previous is None:
             os.environ.pop("PREFECT_API_URL", None)
         else:
             os.environ["PREFECT_API_URL"] = previous
+        if own:
+            server.stop()

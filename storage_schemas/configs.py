@@ -71,6 +71,9 @@ class FusionConfig(StageConfig):
 class LimbConfig(StageConfig):
     min_confident_frames: int = Field(5, ge=1)
     refine_passes: int = Field(1, ge=0, description="PS passes whose confident means re-estimate the limb lengths")
+    # Each refinement frame is a PS solve beside the PS stage's own; 16 instead of 48 costs 0.0-0.3 mm
+    # of MPJPE on the synthetic walks (docs/method.md, Limb lengths).
+    refine_frames: int = Field(16, ge=1, le=1000, description="evenly spaced frames of each refinement pass")
 
 
 class PSConfig(StageConfig):

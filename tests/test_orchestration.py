@@ -288,3 +288,38 @@ def test_a_killed_harvest_leaves_no_temporary_server(tmp_path, sig):
         for pid in started:
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the server's process in /proc")
+def test_an_early_server_answers_and_leaves_nothing_behind(monkeypatch):
+    from urllib.request import urlopen
+
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from flows.prefect_api import early_server, prefect_api
+
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    with temporary_settings(restore_defaults={PREFECT_API_URL}):  # not the test harness's server
+        with early_server() as server:
+            assert server is not None
+            before = set(children(os.getpid()))
+            assert server.process.pid in before
+            with prefect_api(server) as url:
+                assert url == server.api_url
+                assert os.environ["PREFECT_API_URL"] == url
+                with urlopen(f"{url}/health", timeout=10) as response:
+                    assert response.status == 200
+            assert "PREFECT_API_URL" not in os.environ
+            assert alive(server.process.pid)  # the block that started it stops it
+        deadline = time.monotonic() + 10
+        while any(alive(pid) for pid in before) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert [pid for pid in before if alive(pid)] == []  # server and watchdog
+
+
+def test_no_early_server_where_an_api_is_configured(monkeypatch):
+    from flows.prefect_api import early_server
+
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:9/api")
+    with early_server() as server:
+        assert server is None

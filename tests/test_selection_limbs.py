@@ -54,3 +54,30 @@ def test_limb_lengths_error_names_limb():
     points = np.full((3, 2, 3), np.nan)
     with pytest.raises(ValueError, match="a-b"):
         estimate_limb_lengths(points, np.ones((3, 2), bool), (-1, 0), ("a", "b"))
+
+
+@pytest.mark.parametrize("refine_frames", [3, 5])
+def test_limb_refinement_solves_refine_frames_evenly_spaced_frames(tmp_path, monkeypatch, refine_frames):
+    from harvest_tasks import stages
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.stages import limbs as limbs_module
+    from harvest_tasks.synthetic.scenes import make_synthetic_session
+    from storage_schemas.configs import PipelineConfig
+
+    session = make_synthetic_session(tmp_path / "walk", num_frames=12, seed=2, heatmap_size=32).path
+    config = PipelineConfig(chunk_frames=4, fusion={"grid_size": 32}, limbs={"refine_frames": refine_frames})
+    ctx = stages.HarvestContext(load_session(session), str(tmp_path / "store"), config)
+    ctx.begin_all()
+    solved = []
+
+    def counting(ctx, frames, *args):
+        solved.extend(int(f) for f in frames)
+        return harvest_frames(ctx, frames, *args)
+
+    harvest_frames = limbs_module.harvest_frames
+    monkeypatch.setattr(limbs_module, "harvest_frames", counting)
+    for stage in ("heatmaps", "cubes", "limbs"):
+        stages.STAGE_FUNCTIONS[stage](ctx)
+    assert solved == np.linspace(0, 11, refine_frames).round().astype(int).tolist()
+    limbs = np.array(ctx.session.skeleton.parents) >= 0
+    assert np.isfinite(ctx.round["limb_lengths"][:][limbs]).all()

@@ -14,7 +14,7 @@ from harvest_tasks.stages.ps import harvest_frames
 from harvest_tasks.store.layout import mark_done, read_array
 
 
-def limbs_stage(ctx: HarvestContext, max_frames: int = 48) -> StageResult:
+def limbs_stage(ctx: HarvestContext) -> StageResult:
     """The subject's limb lengths: medians over confidently triangulated frames, then refined on
     the means of the most confident PS joints of a sample of frames."""
     started = time.perf_counter()
@@ -27,7 +27,7 @@ def limbs_stage(ctx: HarvestContext, max_frames: int = 48) -> StageResult:
     min_views = min(3, len(ctx.session.camera_names))
     lengths, counts = estimate_limb_lengths(points, inliers >= min_views, skeleton.parents, skeleton.joint_names,
                                             ctx.config.limbs.min_confident_frames)
-    sample = np.unique(np.linspace(0, ctx.plan.num_frames - 1, min(max_frames, ctx.plan.num_frames)).round().astype(int))
+    sample = np.unique(np.linspace(0, ctx.plan.num_frames - 1, min(ctx.config.limbs.refine_frames, ctx.plan.num_frames)).round().astype(int))
     device = default_device()
     for refine in range(ctx.config.limbs.refine_passes):
         means = np.empty((len(sample), skeleton.num_joints, 3))
