@@ -10,6 +10,7 @@ BENCHMARKS = {
     "ps": ("bench.bench_ps", "bench_ps"),
     "pipeline": ("bench.bench_pipeline", "bench_pipeline"),
     "single-view": ("bench.bench_single_view", "bench_single_view"),
+    "throughput": ("bench.bench_throughput", "bench_throughput"),
 }
 
 

@@ -1,0 +1,180 @@
+"""Throughput of the whole service, measured from outside (`harvest bench throughput`): `harvest
+run` as a user runs it (a fresh process each time, its own temporary Prefect server), against
+the cost of its parts measured in this process. Prints one JSON object:
+
+- `marginal`: the per-frame cost of a long run over a short one on heatmap-only synthetic
+  sessions, and the same frames' PS cost as `harvest bench ps` measures it (fusion + exact PS,
+  frame by frame, in one process with every core); their ratio.
+- `rerun`: an unchanged, finished session run again, as a share of its first run.
+- `startup`: importing the command line and the flow, and the temporary server's start-up.
+- `breakdown`: where a run's wall time went, stage by stage (from its own report), Prefect
+  (start-up, the flow engine and a task run per chunk) and the report being the rest.
+- `demo` (with --demo): the Pose2Sim demo session, wall time and stages.
+
+    python -m bench.bench_throughput [--short 10] [--long 70] [--rerun-frames 60] [--demo] [--workdir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import flows  # noqa: F401 - Prefect's analytics off before Prefect loads
+
+# A stage line of `harvest run`: "ps         5/5 chunks computed    15.06 s figures..."
+STAGE_LINE = re.compile(r"^(\w+)\s+(\d+)/(\d+) chunks computed\s+([\d.]+) s")
+
+
+def harvest_run(session: Path, store: Path, *options: str) -> dict:
+    """Wall time of `harvest run` in a fresh process, and each stage's seconds from its output."""
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    started = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "run", str(session), "--store", str(store), *options],
+                          capture_output=True, text=True, env=env, check=False)
+    wall = time.perf_counter() - started
+    if done.returncode != 0:
+        raise RuntimeError(f"harvest run {session} failed ({done.returncode}): {done.stderr[-2000:]}")
+    stages, computed = {}, 0
+    for line in done.stdout.splitlines():
+        match = STAGE_LINE.match(line)
+        if match:
+            stages[match[1]] = float(match[4])
+            computed += int(match[2])
+    return {"wall_s": round(wall, 2), "stage_s": stages, "chunks_computed": computed}
+
+
+def ps_seconds(session: Path, store: Path) -> np.ndarray:
+    """Per-frame seconds of fusion + exact PS over every frame of a finished store round, with
+    its cubes and limb lengths, as `harvest bench ps` times them (nothing read or written inside
+    the timing)."""
+    import torch
+
+    from harvest_tasks.device import default_device
+    from harvest_tasks.fusion.unaries import fusion_cameras
+    from harvest_tasks.ps.frame import harvest_frame
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.stages import HarvestContext
+    from harvest_tasks.store.layout import read_array
+    from harvest_tasks.threads import threads_for_tasks
+    from storage_schemas.configs import PipelineConfig
+
+    threads_for_tasks(1)
+    ctx = HarvestContext(load_session(session), str(store), PipelineConfig())
+    device = default_device()
+    cameras = fusion_cameras(ctx.session.rig, device)
+    heatmaps, rois, cubes = (read_array(ctx.round[name]) for name in ("heatmaps", "rois", "cubes"))
+    limb_lengths = read_array(ctx.round["limb_lengths"])
+    config = ctx.config
+    seconds = []
+    for f in range(len(heatmaps)):
+        inputs = (torch.as_tensor(heatmaps[f], device=device).float(),
+                  torch.as_tensor(rois[f], dtype=torch.float32, device=device))
+        cube = torch.as_tensor(cubes[f], dtype=torch.float32, device=device)
+        started = time.perf_counter()
+        harvest_frame(*inputs, cameras, cube, ctx.session.skeleton.parents, limb_lengths, config.fusion, config.ps)
+        seconds.append(time.perf_counter() - started)
+    return np.array(seconds)
+
+
+def startup_seconds() -> dict:
+    """Importing the command line with what a run needs, and a temporary server's start-up alone."""
+    from flows.prefect_api import TemporaryServer
+
+    env = {**os.environ, "PREFECT_API_URL": "http://127.0.0.1:9/api"}  # configured: nothing hooks a server
+    started = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import flows.cli, flows.finished, flows.harvest_session"], env=env,
+                   check=True)
+    imports = time.perf_counter() - started
+    started = time.perf_counter()
+    server = TemporaryServer()
+    try:
+        server.wait_ready()
+        ready = time.perf_counter() - started
+    finally:
+        server.stop()
+    return {"imports_s": round(imports, 2), "temporary_server_s": round(ready, 2)}
+
+
+def breakdown(run: dict, startup: dict) -> dict:
+    """A run's wall time by part: its stages, then the rest (Prefect's start-up, the flow engine,
+    a task run per chunk, the report)."""
+    stage_total = sum(run["stage_s"].values())
+    return {**{f"{stage}_s": s for stage, s in run["stage_s"].items()},
+            "prefect_startup_s": startup["temporary_server_s"],
+            "imports_s": startup["imports_s"],
+            "flow_engine_tasks_and_report_s": round(run["wall_s"] - stage_total - startup["temporary_server_s"], 2)}
+
+
+def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, demo: bool = False,
+                     workdir: str | None = None) -> dict:
+    from harvest_tasks.synthetic.scenes import make_synthetic_session
+
+    with tempfile.TemporaryDirectory(dir=workdir) as scratch:
+        root = Path(scratch)
+        runs, ps = {}, {}
+        for frames in (short, long):
+            session = make_synthetic_session(root / f"walk{frames}", num_frames=frames, seed=0).path
+            runs[frames] = harvest_run(session, root / f"store{frames}")
+            ps[frames] = ps_seconds(session, root / f"store{frames}")
+        marginal_run = (runs[long]["wall_s"] - runs[short]["wall_s"]) / (long - short)
+        # The same frames' bench-ps cost: the long run's frames beyond the short run's count.
+        marginal_ps = float(ps[long].sum() - ps[long][:short].sum()) / (long - short)
+
+        session = make_synthetic_session(root / f"rerun{rerun_frames}", num_frames=rerun_frames, seed=1).path
+        first = harvest_run(session, root / "rerun-store")
+        again = harvest_run(session, root / "rerun-store")
+        startup = startup_seconds()
+        result = {
+            "marginal": {
+                "frames": [short, long], "run_wall_s": [runs[short]["wall_s"], runs[long]["wall_s"]],
+                "run_ms_per_frame": round(1000 * marginal_run, 1),
+                "bench_ps_ms_per_frame": round(1000 * marginal_ps, 1),
+                "ratio": round(marginal_run / marginal_ps, 2),
+            },
+            "rerun": {"frames": rerun_frames, "first_s": first["wall_s"], "again_s": again["wall_s"],
+                      "share": round(again["wall_s"] / first["wall_s"], 3),
+                      "chunks_computed_again": again["chunks_computed"]},
+            "startup": startup,
+            "breakdown": {f"{long}_frames": breakdown(runs[long], startup)},
+        }
+        if demo:
+            result["demo"] = demo_run(root)
+    result["load_average"] = round(os.getloadavg()[0], 2)
+    return result
+
+
+def demo_run(root: Path) -> dict:
+    """`harvest run` of the Pose2Sim demo session (fetched and cached as `harvest demo` does)."""
+    from harvest_tasks.heatmaps.models import pull_models
+    from harvest_tasks.session.demo import build_demo_session
+
+    pull_models()
+    session = build_demo_session(root / "demo")
+    run = harvest_run(session, root / "demo-store")
+    return {"frames": 100, "wall_s": run["wall_s"], "frames_per_s": round(100 / run["wall_s"], 2),
+            "stage_s": run["stage_s"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--short", type=int, default=10)
+    parser.add_argument("--long", type=int, default=70)
+    parser.add_argument("--rerun-frames", type=int, default=60)
+    parser.add_argument("--demo", action="store_true", help="also run the demo session (video, the 2D model)")
+    parser.add_argument("--workdir", default=None)
+    args = parser.parse_args(argv)
+    print(json.dumps(bench_throughput(args.short, args.long, args.rerun_frames, args.demo, args.workdir)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
