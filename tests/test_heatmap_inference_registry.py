@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import textwrap
 
@@ -174,3 +175,21 @@ def test_hourglass_forward_and_checkpoint(tmp_path):
     torch.save(trained.state_dict(), path)
     loaded = load_heatmap_model(f"hourglass@{path}", device="cpu")
     assert loaded.weights_sha256 == state_dict_sha256(trained) != model.weights_sha256
+
+
+def test_inference_models_are_loaded_once_per_spec_device_and_checkpoint(tmp_path):
+    from harvest_tasks.heatmaps.registry import inference_model
+
+    assert inference_model("hourglass", "cpu") is inference_model("hourglass", "cpu")
+    assert inference_model("hourglass", "cpu") is not load_heatmap_model("hourglass", "cpu")  # training gets its own
+    checkpoint = tmp_path / "hourglass.pt"
+    torch.manual_seed(1)
+    torch.save({"state_dict": StackedHourglass(num_joints=17).state_dict()}, checkpoint)
+    first = inference_model(f"hourglass@{checkpoint}", "cpu")
+    assert inference_model(f"hourglass@{checkpoint}", "cpu") is first
+    torch.manual_seed(2)
+    torch.save({"state_dict": StackedHourglass(num_joints=17).state_dict()}, checkpoint)
+    os.utime(checkpoint, ns=(1, 1))  # a rewritten checkpoint: other size or mtime
+    again = inference_model(f"hourglass@{checkpoint}", "cpu")
+    assert again is not first
+    assert again.weights_sha256 != first.weights_sha256

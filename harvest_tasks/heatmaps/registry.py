@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,7 @@ __all__ = [
     "StackedHourglass",
     "BlazePoseHeatmaps",
     "parse_model_spec",
+    "inference_model",
     "load_heatmap_model",
     "state_dict_sha256",
 ]
@@ -339,6 +341,31 @@ _REGISTRY: dict[str, Callable[[ModelSpec, torch.device | None], HeatmapModel]] =
     "blazepose-full": _load_blazepose,
     "hourglass": _load_hourglass,
 }
+
+
+# Models loaded for inference, by spec, device and the checkpoint file's size and mtime: every
+# chunk task of a run rebuilds its context, and building BlazePose costs most of a second.
+_INFERENCE_MODELS: dict[tuple, HeatmapModel] = {}
+_INFERENCE_LOCK = threading.Lock()
+
+
+def inference_model(model_id: str = DEFAULT_MODEL, device: torch.device | str | None = None) -> HeatmapModel:
+    """load_heatmap_model, loaded once per process for the same spec, device and checkpoint file.
+    The model is shared: only for inference, never to train (load_heatmap_model gives a copy of
+    one's own)."""
+    spec = parse_model_spec(model_id)
+    device = default_device(device)
+    checkpoint = None
+    if spec.checkpoint is not None and spec.checkpoint.is_file():
+        stat = spec.checkpoint.stat()
+        checkpoint = (str(spec.checkpoint.resolve()), stat.st_size, stat.st_mtime_ns)
+    key = (model_id, str(device), checkpoint)
+    with _INFERENCE_LOCK:
+        if key not in _INFERENCE_MODELS:
+            if len(_INFERENCE_MODELS) >= 4:
+                _INFERENCE_MODELS.clear()
+            _INFERENCE_MODELS[key] = load_heatmap_model(model_id, device)
+        return _INFERENCE_MODELS[key]
 
 
 def load_heatmap_model(model_id: str = DEFAULT_MODEL, device: torch.device | str | None = None) -> HeatmapModel:

@@ -132,9 +132,9 @@ class HarvestContext:
 
     @cached_property
     def heatmap_model(self):
-        from harvest_tasks.heatmaps.registry import load_heatmap_model
+        from harvest_tasks.heatmaps.registry import inference_model
 
-        return load_heatmap_model(self.config.heatmaps.model, default_device())
+        return inference_model(self.config.heatmaps.model, default_device())
 
     def num_chunks(self, stage: str) -> int:
         return self.plan.num_chunks if stage in CHUNKED_STAGES else 1
