@@ -30,7 +30,7 @@ def test_harvested_peaks_reproject_consistently(demo):
     assert calls[-1] == (20, 20)
     assert all(t == 20 for _, t in calls)
     assert len(calls) <= 8  # 4 frames x 4 views per batch, a few batches cut short
-    assert {"decode_s", "crop_s", "model_s", "track_s", "bootstraps"} <= set(stats)
+    assert {"decode_s", "convert_s", "decode_wait_s", "detect_s", "crop_s", "model_s", "track_s", "bootstraps"} <= set(stats)
     assert state.tracking
     assert state.frame == 59
 

@@ -256,3 +256,32 @@ def test_seek_on_b_frame_clips_gives_the_sequential_frames(tmp_path, name):
     assert len(keys) == (1 if name.startswith("long-gop") else 4), keys
     assert len([k for k in CLIP_SEEKS if k not in keys]) >= 6, keys  # in the middle of a GOP
     _assert_seeks_give_sequential_frames(clip, CLIP_SEEKS)
+
+
+def test_the_frame_index_is_cached_for_later_processes(tmp_path, monkeypatch):
+    import harvest_tasks.heatmaps.video as video
+
+    monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
+    clip = tmp_path / "clip.mp4"
+    _encode_clip(clip, 40, *B_FRAME_CLIPS["long-gop.mp4"])
+    assert count_frames(clip) == 40
+    assert len(list((tmp_path / "cache" / "video-index").glob("*.json"))) == 1
+    first = open_frames(clip).read([0, 39])
+
+    # a later process: nothing in memory, and no decode to count the frames
+    monkeypatch.setattr(video, "_INDEXES", {})
+    monkeypatch.setattr(VideoSource, "_index_from_packets", lambda self: pytest.fail("indexed again"))
+    assert count_frames(clip) == 40
+    for a, b in zip(first, open_frames(clip).read([0, 39])):
+        np.testing.assert_array_equal(a, b)
+
+    # a changed file, or an index file that does not read back, is indexed again
+    monkeypatch.undo()
+    monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(video, "_INDEXES", {})
+    _encode_clip(clip, 30, *B_FRAME_CLIPS["long-gop.mp4"])
+    assert count_frames(clip) == 30
+    for index_file in (tmp_path / "cache" / "video-index").glob("*.json"):
+        index_file.write_text("{not json")
+    monkeypatch.setattr(video, "_INDEXES", {})
+    assert count_frames(clip) == 30

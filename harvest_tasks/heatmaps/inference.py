@@ -9,16 +9,21 @@ and runs the heatmap model on all views of several frames at once (a batch is C 
 
 The crops of a batch's frames come from the 3D pose at its start (extrapolated); a frame where a
 view loses the subject ends the batch early, so the next frames are cropped from the new state.
+Frames are read in order, so a background thread decodes them ahead (`FramePrefetch`, a bounded
+queue of one batch) while the calling thread crops and tracks. It holds back while the model or the
+detector runs: torch's OpenMP pool takes every core, and one more busy thread beside it stalls its
+barriers (on 2 cores one detection took 0.2 to 1.2 s beside a decoding thread, 27 ms alone).
 The returned `TrackerState` resumes tracking in the next chunk (`state.to_dict()` is JSON for the
 store; `tracker_state_from_heatmaps` rebuilds one from the stored last frame instead).
 """
 
 from __future__ import annotations
 
-import os
+import queue
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,9 +43,87 @@ from harvest_tasks.heatmaps.video import FrameSource, VideoError
 from storage_schemas.configs import HeatmapConfig
 
 __all__ = ["infer_heatmaps", "tracker_state_from_heatmaps", "triangulation_summary", "TriangulationSummary",
-           "TrackerState", "TrackingParams"]
+           "TrackerState", "TrackingParams", "FramePrefetch"]
 
 Progress = Callable[[int, int], None]
+
+
+class FramePrefetch:
+    """The frames of every camera, in the order of `frames`, decoded by one background thread at
+    most `depth` multi-view frames ahead of the reader (OpenCV BGR: crops are converted, not whole
+    frames).
+
+    `get(f)` blocks until frame f is decoded (frames are asked in order, each once) and raises, at
+    the frame that failed, the reader's error (a `VideoError` prefixed with the camera). Inside
+    `with prefetch.paused():` no new frame starts decoding. Use it as a context manager: leaving it
+    stops the thread, so the sources can be read again afterwards.
+    """
+
+    def __init__(self, sources: Sequence[FrameSource], cameras: Sequence[str], frames: Sequence[int], depth: int):
+        self._sources, self._cameras, self._frames = list(sources), list(cameras), list(frames)
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self._may_decode = threading.Event()
+        self._may_decode.set()
+        self.wait_s = 0.0  # time get() was blocked: the decoding the pipeline did not hide
+        self._thread = threading.Thread(target=self._decode_all, name="harvest-decode", daemon=True)
+        self._thread.start()
+
+    def _put(self, item: tuple) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _decode_all(self) -> None:
+        for frame in self._frames:
+            images = []
+            for camera, source in zip(self._cameras, self._sources):
+                while not self._may_decode.wait(timeout=0.1):
+                    if self._stop.is_set():
+                        return
+                try:
+                    images.extend(source.read([frame], channels="bgr"))
+                except BaseException as err:  # raised by get() in the reader's thread
+                    self._put((frame, VideoError(f"camera {camera}: {err}") if isinstance(err, VideoError) else err))
+                    return
+            if not self._put((frame, images)):
+                return
+
+    @contextmanager
+    def paused(self) -> Iterator[None]:
+        """No frame starts decoding inside (one already being decoded finishes)."""
+        self._may_decode.clear()
+        try:
+            yield
+        finally:
+            self._may_decode.set()
+
+    def get(self, frame: int) -> list[np.ndarray]:
+        """The (H, W, 3) uint8 BGR images of `frame`, one per camera."""
+        self._may_decode.set()  # a pause that waits for a frame would never end
+        started = time.perf_counter()
+        decoded, images = self._queue.get()
+        self.wait_s += time.perf_counter() - started
+        if isinstance(images, BaseException):
+            raise images
+        if decoded != frame:
+            raise RuntimeError(f"frame {frame} asked, frame {decoded} decoded next: frames are read in order")
+        return images
+
+    def close(self) -> None:
+        self._stop.set()
+        self._may_decode.set()
+        self._thread.join()
+
+    def __enter__(self) -> "FramePrefetch":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def infer_heatmaps(
@@ -61,8 +144,10 @@ def infer_heatmaps(
 
     sources: one per camera, in the rig's order. tracker_state: None (bootstrap on the first frame),
     a `TrackerState` or its `to_dict()`. progress(done_frames, total_frames) is called after each
-    batch. `stats`, when given, receives seconds spent decoding / cropping / in the model / tracking
-    (detector, triangulation) and the tracker's counters (bootstraps, rejected jumps, ...).
+    batch. `stats`, when given, receives seconds spent: decoding and converting frames (in the
+    decode thread; `decode_wait_s`: the part the calling thread waited for), the detector, the rest of
+    tracking (triangulation, planning), cropping, in the model; and the tracker's counters
+    (bootstraps, rejected jumps, ...).
     """
     num_cameras = len(rig)
     if len(sources) != num_cameras:
@@ -79,30 +164,21 @@ def infer_heatmaps(
     heatmaps = np.zeros((len(frames), num_cameras, joints, hm, hm), np.float16)
     rois = np.zeros((len(frames), num_cameras, 2, 3), np.float64)
     per_batch = max(1, config.batch_size // num_cameras)
-    times = {"decode": 0.0, "crop": 0.0, "model": 0.0, "track": 0.0}
+    times = {"crop": 0.0, "model": 0.0, "track": 0.0}
     crops_run = 0
+    decoded_before = [dict(source.seconds) for source in sources]
     cache: dict[int, list[np.ndarray]] = {}
 
-    def read(camera: str, source: FrameSource, missing: list[int]) -> list[np.ndarray]:
-        try:
-            return source.read(missing, channels="bgr")  # crops are converted, not whole frames
-        except VideoError as err:
-            raise VideoError(f"camera {camera}: {err}") from None
-
     def images_of(block: list[int]) -> list[list[np.ndarray]]:
-        missing = [f for f in block if f not in cache]
-        if missing:
-            t = time.perf_counter()
-            # one thread per camera: FFmpeg (PyAV) decodes and converts without the GIL
-            per_camera = list(pool.map(read, rig.names, sources, [missing] * num_cameras))
-            for n, f in enumerate(missing):
-                cache[f] = [images[n] for images in per_camera]
-            times["decode"] += time.perf_counter() - t
+        for f in block:
+            if f not in cache:
+                cache[f] = prefetch.get(f)
         for f in [f for f in cache if f < block[0]]:
             del cache[f]
         return [cache[f] for f in block]
 
-    with ThreadPoolExecutor(max_workers=max(1, min(num_cameras, os.cpu_count() or 1))) as pool:
+    # one batch ahead: the next batch decodes while the model runs on this one
+    with FramePrefetch(sources, rig.names, frames, depth=per_batch) as prefetch:
         i = 0
         while i < len(frames):
             block = frames[i:i + per_batch]
@@ -110,14 +186,15 @@ def infer_heatmaps(
             t = time.perf_counter()
             overrides: dict[int, object] = {}
             planned = None
-            if not state.tracking:
-                state, fallback = tracker.bootstrap(state, block[0], first)
-                if fallback is not None:
-                    planned, block = [fallback], block[:1]
-            else:
-                overrides = tracker.redetect(state, block[0], first)
-                if overrides:
-                    block = block[:1]
+            with prefetch.paused():  # the detector, and the model in a bootstrap
+                if not state.tracking:
+                    state, fallback = tracker.bootstrap(state, block[0], first)
+                    if fallback is not None:
+                        planned, block = [fallback], block[:1]
+                else:
+                    overrides = tracker.redetect(state, block[0], first)
+                    if overrides:
+                        block = block[:1]
             if planned is None:
                 planned = tracker.plan(state, block)
                 for c, roi in overrides.items():
@@ -134,9 +211,8 @@ def infer_heatmaps(
             times["crop"] += time.perf_counter() - t
 
             t = time.perf_counter()
-            scores = model.heatmaps(x)
-            out16 = scores.half().cpu().numpy().reshape(len(block), num_cameras, joints, hm, hm)
-            out = scores.float().cpu().numpy().reshape(len(block), num_cameras, joints, hm, hm)
+            with prefetch.paused():
+                scores = model.heatmaps(x).float().cpu().numpy().reshape(len(block), num_cameras, joints, hm, hm)
             times["model"] += time.perf_counter() - t
             crops_run += len(flat_rois)
 
@@ -144,9 +220,9 @@ def infer_heatmaps(
             affines = affines.reshape(len(block), num_cameras, 2, 3)
             done = 0
             for n, f in enumerate(block):
-                heatmaps[i + n] = out16[n]
+                heatmaps[i + n] = scores[n]
                 rois[i + n] = affines[n]
-                state, replan = tracker.update(state, f, out[n], affines[n])
+                state, replan = tracker.update(state, f, scores[n], affines[n])
                 done = n + 1
                 if replan:
                     break
@@ -154,9 +230,15 @@ def infer_heatmaps(
             i += done
             if progress is not None:
                 progress(i, len(frames))
+    detect = tracker.stats.get("detect_s", 0.0)
+    times["track"] -= detect  # the detector runs inside bootstrap / redetect
+    times["detect"] = detect
+    for part in ("decode", "convert"):
+        times[part] = sum(source.seconds[part] - before[part] for source, before in zip(sources, decoded_before))
+    times["decode_wait"] = prefetch.wait_s
     if stats is not None:
         stats.update({f"{k}_s": round(v, 4) for k, v in times.items()})
-        stats.update(tracker.stats)
+        stats.update({k: v for k, v in tracker.stats.items() if k != "detect_s"})
         stats["frames"] = len(frames)
         stats["crops"] = crops_run  # through the model in the main loop (batches cut short included)
     return heatmaps, rois, state

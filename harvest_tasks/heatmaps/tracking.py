@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from dataclasses import dataclass, field, replace
 from itertools import combinations
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
@@ -289,7 +290,7 @@ class Tracker:
         self.hips = _joint_index(names, ("left_hip", "right_hip"))
         self.shoulders = _joint_index(names, ("left_shoulder", "right_shoulder"))
         self.stats = {"bootstraps": 0, "bootstrap_failures": 0, "redetections": 0, "rejected_jumps": 0,
-                      "lost_frames": 0, "detector_runs": 0}
+                      "lost_frames": 0, "detector_runs": 0, "detect_s": 0.0}
 
     @property
     def num_cameras(self) -> int:
@@ -409,11 +410,14 @@ class Tracker:
     # ---- detection
 
     def _detect(self, image: np.ndarray) -> list["PoseDetection"]:
+        started = time.perf_counter()
         self.stats["detector_runs"] += 1
         if self.images_bgr:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-        return self.detector.detect(image, min_score=self.params.detection_score,
-                                    max_detections=self.params.max_detections)
+        detections = self.detector.detect(image, min_score=self.params.detection_score,
+                                          max_detections=self.params.max_detections)
+        self.stats["detect_s"] += time.perf_counter() - started  # the detector's first load included
+        return detections
 
     def redetect(self, state: TrackerState, frame: int, images: Sequence[np.ndarray]) -> dict[int, Roi]:
         """Crops from detections for views that lost the subject but should see it (and were not

@@ -8,18 +8,31 @@
   sequentially and seeking only for a jump back or far ahead; frame k after a seek is frame k of a
   decode from the start (seeks go by timestamp and are checked); `size` is (width, height).
 * `common_frame_count(videos)`: the frames every camera has (the shortest decides), with a
-  warning naming the cameras that are shorter than the others.
+  warning naming the cameras that are shorter than the others; the cameras are counted in parallel
+  threads (FFmpeg decodes without the GIL).
+
+A video's frame index (its count, the frames' timestamps and key frames) is found once: it is kept
+for the process, and in the cache (`$HARVEST_CACHE/video-index/`, one small JSON file per video, keyed by
+its resolved path, size and modification time), so a later run does not decode the video again to
+count it (a video with one key frame is decoded whole to prove its last frame decodes).
+
+A source adds the seconds it spends decoding and converting frames to `source.seconds`
+({"decode": s, "convert": s}), for profiles.
 
 Every failure is a `VideoError` (a `ValueError`) with a one-line message naming the file, and for a
 truncated video the last frame that decodes; the frames before it stay readable.
 """
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 import logging
 import os
 import re
+import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +41,9 @@ import cv2
 import numpy as np
 
 from harvest_tasks.errors import HarvestError
+from harvest_tasks.heatmaps.models.cache import cache_root
+from harvest_tasks.store.atomic import atomic_write_bytes
+from harvest_tasks.threads import available_cores
 
 logger = logging.getLogger(__name__)
 
@@ -80,6 +96,7 @@ class FrameSource:
     """Frames of one camera. Subclasses: `VideoSource`, `ImageFolderSource`."""
 
     path: Path
+    seconds: dict[str, float]  # time spent decoding and converting frames so far
 
     @property
     def size(self) -> tuple[int, int]:
@@ -141,6 +158,35 @@ class _IndexMismatch(Exception):
 
 # process-wide memo of frame indexes: (path, size, mtime) -> _FrameIndex
 _INDEXES: dict[tuple[str, int, int], _FrameIndex] = {}
+INDEX_FILE_VERSION = 1
+
+
+def _index_file(key: tuple[str, int, int]) -> Path:
+    return cache_root() / "video-index" / (hashlib.sha256(json.dumps(list(key)).encode()).hexdigest()[:32] + ".json")
+
+
+def _load_index(key: tuple[str, int, int]) -> _FrameIndex | None:
+    """The cached index of the video `key` names; None when there is none, or none that reads back."""
+    try:
+        data = json.loads(_index_file(key).read_text())
+        if data.get("version") != INDEX_FILE_VERSION or data.get("video") != list(key):
+            return None
+        pts = None if data["pts"] is None else np.asarray(data["pts"], np.int64)
+        index = _FrameIndex(int(data["count"]), pts, np.asarray(data["keyframes"], np.int64),
+                            bool(data["from_packets"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return index if pts is None or len(pts) == index.count else None
+
+
+def _save_index(key: tuple[str, int, int], index: _FrameIndex) -> None:
+    data = {"version": INDEX_FILE_VERSION, "video": list(key), "count": index.count,
+            "pts": None if index.pts is None else index.pts.tolist(), "keyframes": index.keyframes.tolist(),
+            "from_packets": index.from_packets}
+    try:
+        atomic_write_bytes(_index_file(key), json.dumps(data).encode())
+    except OSError as err:  # a read-only cache: the index is found again next time
+        logger.debug("cannot cache the frame index of %s: %s", key[0], err)
 
 
 def _open_container(path: Path) -> av.container.InputContainer:
@@ -183,6 +229,7 @@ class VideoSource(FrameSource):
         self.path = Path(path)
         if not self.path.is_file():
             raise VideoError(f"{self.path}: no such video file")
+        self.seconds = {"decode": 0.0, "convert": 0.0}
         self._container: av.container.InputContainer | None = None
         self._frames: Iterator[av.VideoFrame] | None = None
         self._next = 0  # index of the frame next(self._frames) returns
@@ -230,13 +277,17 @@ class VideoSource(FrameSource):
     def _index(self) -> _FrameIndex:
         key = self._memo_key()
         if key not in _INDEXES:
-            index = self._index_from_packets()
-            if index is not None:
-                _INDEXES[key] = index
-                if not self._decodes_last_frame(index):
-                    index = None
-            _INDEXES[key] = index or self._index_from_decoding()
-            count = _INDEXES[key].count
+            index = _load_index(key)
+            if index is None:
+                index = self._index_from_packets()
+                if index is not None:
+                    _INDEXES[key] = index
+                    if not self._decodes_last_frame(index):
+                        index = None
+                index = index or self._index_from_decoding()
+                _save_index(key, index)
+            _INDEXES[key] = index
+            count = index.count
             if 0 < count < self.header_frames:
                 logger.warning("%s: the header says %d frames but only %d decode (file truncated?); "
                                "using frames 0..%d", self.path, self.header_frames, count, count - 1)
@@ -244,7 +295,9 @@ class VideoSource(FrameSource):
 
     def _rebuild_index(self) -> _FrameIndex:
         self.close()
-        index = _INDEXES[self._memo_key()] = self._index_from_decoding()
+        key = self._memo_key()
+        index = _INDEXES[key] = self._index_from_decoding()
+        _save_index(key, index)
         self._num_frames = index.count
         return index
 
@@ -305,6 +358,7 @@ class VideoSource(FrameSource):
             limit = self.num_frames
             if i >= limit:
                 raise VideoError(self._truncated_message(i, limit))
+            started = time.perf_counter()
             try:
                 frame = self._read_at(i, self._index())
             except _IndexMismatch:
@@ -312,7 +366,10 @@ class VideoSource(FrameSource):
                 if i >= index.count:
                     raise VideoError(self._truncated_message(i, index.count)) from None
                 frame = self._read_at(i, index)
+            decoded = time.perf_counter()
             frames[i] = frame.to_ndarray(format="rgb24" if channels == "rgb" else "bgr24")
+            self.seconds["decode"] += decoded - started
+            self.seconds["convert"] += time.perf_counter() - decoded
         return [frames[i] for i in indices]
 
     def _truncated_message(self, index: int, limit: int) -> str:
@@ -375,6 +432,7 @@ class ImageFolderSource(FrameSource):
         if not self.path.is_dir():
             raise VideoError(f"{self.path}: no such image folder")
         self.files = list_images(self.path)
+        self.seconds = {"decode": 0.0, "convert": 0.0}
         if not self.files:
             raise VideoError(f"{self.path}: no images (*.jpg, *.jpeg, *.png) in the folder")
         self._size: tuple[int, int] | None = None
@@ -392,10 +450,16 @@ class ImageFolderSource(FrameSource):
 
     def _load(self, index: int, channels: str = "rgb") -> np.ndarray:
         path = self.files[index]
+        started = time.perf_counter()
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        decoded = time.perf_counter()
+        self.seconds["decode"] += decoded - started
         if image is None:
             raise VideoError(f"{path}: cannot read the image (frame {index} of {self.path})")
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if channels == "rgb" else image
+        if channels == "rgb":
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+            self.seconds["convert"] += time.perf_counter() - decoded
+        return image
 
     def read(self, frame_indices: Iterable[int], channels: str = "rgb") -> list[np.ndarray]:
         indices = self._check_indices(frame_indices, channels)
@@ -437,7 +501,9 @@ def common_frame_count(videos: Mapping[str, str | os.PathLike] | Sequence[str | 
     items = list(videos.items()) if isinstance(videos, Mapping) else [(str(p), p) for p in videos]
     if not items:
         raise VideoError("no videos given")
-    counts = {name: count_frames(path) for name, path in items}
+    # a video whose packets do not prove its last frame is decoded up to it (often the whole file)
+    with ThreadPoolExecutor(max_workers=min(len(items), available_cores())) as pool:
+        counts = dict(zip([name for name, _ in items], pool.map(count_frames, [path for _, path in items])))
     shortest, longest = min(counts.values()), max(counts.values())
     if shortest < longest:
         short = [f"{name} ({n} frames)" for name, n in counts.items() if n < longest]
