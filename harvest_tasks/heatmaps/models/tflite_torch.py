@@ -39,16 +39,19 @@ _ACT_NONE, _ACT_RELU, _ACT_RELU_N1_TO_1, _ACT_RELU6, _ACT_TANH = 0, 1, 2, 3, 4
 # --------------------------------------------------------------------------- helpers
 
 def _act(x: torch.Tensor, code: int) -> torch.Tensor:
+    """A fused activation, in place: `x` is always the fresh output of the op it is fused to (a
+    convolution, an elementwise op, a pooling, a concatenation), none of which keeps its output
+    for backward. A new tensor per activation cost a quarter of BlazePose's time on CPU."""
     if code == _ACT_NONE:
         return x
     if code == _ACT_RELU:
-        return F.relu(x)
+        return F.relu(x, inplace=True)
     if code == _ACT_RELU6:
-        return F.hardtanh(x, 0.0, 6.0)
+        return F.hardtanh(x, 0.0, 6.0, inplace=True)
     if code == _ACT_RELU_N1_TO_1:
-        return F.hardtanh(x, -1.0, 1.0)
+        return F.hardtanh(x, -1.0, 1.0, inplace=True)
     if code == _ACT_TANH:
-        return torch.tanh(x)
+        return x.tanh_()
     raise NotImplementedError(f"fused activation {code}")
 
 
