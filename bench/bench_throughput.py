@@ -104,23 +104,61 @@ def startup_seconds() -> dict:
     return {"imports_s": round(imports, 2), "temporary_server_s": round(ready, 2)}
 
 
-def breakdown(run: dict, startup: dict) -> dict:
-    """A run's wall time by part: its stages, then the rest (Prefect's start-up, the flow engine,
-    a task run per chunk, the report)."""
+def store_io_seconds(store: Path, session_id: str) -> float:
+    """Reading every input of the PS stage of a finished round and writing its outputs again (into
+    a copy beside it, same chunks and codecs): the store's share of the PS stage."""
+    import zarr
+
+    from harvest_tasks.store.layout import read_array
+
+    group = zarr.open_group(str(store / f"{session_id}.zarr" / "round-0"), mode="r")
+    started = time.perf_counter()
+    outputs = {name: read_array(group[name]) for name in ("marginals", "marginal_origin", "marginal_mass", "mean",
+                                                          "cov")}
+    for name in ("heatmaps", "rois", "cubes"):
+        read_array(group[name])
+    copy = zarr.open_group(str(store / "io-copy.zarr"), mode="w")
+    for name, values in outputs.items():
+        source = group[name]
+        target = copy.create_array(name, shape=source.shape, chunks=source.chunks, dtype=source.dtype,
+                                   compressors=source.compressors, fill_value=source.fill_value)
+        target[:] = values
+    return time.perf_counter() - started
+
+
+def report_seconds(session: Path, store: Path) -> float:
+    from harvest_tasks.products.report import build_report
+    from harvest_tasks.session.loading import load_session
+
+    started = time.perf_counter()
+    build_report(str(store), load_session(session), out=str(store / "report-again"))
+    return time.perf_counter() - started
+
+
+def breakdown(run: dict, startup: dict, store_io_s: float, report_s: float, frames: int, chunk_frames: int) -> dict:
+    """A run's wall time by part: its stages (the PS stage's store I/O measured apart), the
+    report, Prefect's start-up, and the rest per task run (the flow engine: plan, a task per chunk
+    of `heatmaps` and `ps`, one per other stage, the report)."""
     stage_total = sum(run["stage_s"].values())
+    chunks = -(-frames // chunk_frames)
+    task_runs = 1 + 2 * chunks + 3 + 1
+    rest = run["wall_s"] - stage_total - report_s - startup["temporary_server_s"]
     return {**{f"{stage}_s": s for stage, s in run["stage_s"].items()},
-            "prefect_startup_s": startup["temporary_server_s"],
-            "imports_s": startup["imports_s"],
-            "flow_engine_tasks_and_report_s": round(run["wall_s"] - stage_total - startup["temporary_server_s"], 2)}
+            "ps_store_io_s": round(store_io_s, 2), "report_s": round(report_s, 2),
+            "prefect_startup_s": startup["temporary_server_s"], "imports_s": startup["imports_s"],
+            "task_runs": task_runs, "prefect_per_task_s": round(rest / task_runs, 3)}
 
 
 def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, demo: bool = False,
                      workdir: str | None = None) -> dict:
     from harvest_tasks.synthetic.scenes import make_synthetic_session
+    from storage_schemas.configs import PipelineConfig
 
     with tempfile.TemporaryDirectory(dir=workdir) as scratch:
         root = Path(scratch)
         runs, ps = {}, {}
+        warm = make_synthetic_session(root / "warm-up", num_frames=short, seed=2).path
+        harvest_run(warm, root / "warm-up-store")  # the first run after install pays for cold file caches
         for frames in (short, long):
             session = make_synthetic_session(root / f"walk{frames}", num_frames=frames, seed=0).path
             runs[frames] = harvest_run(session, root / f"store{frames}")
@@ -144,8 +182,11 @@ def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, de
                       "share": round(again["wall_s"] / first["wall_s"], 3),
                       "chunks_computed_again": again["chunks_computed"]},
             "startup": startup,
-            "breakdown": {f"{long}_frames": breakdown(runs[long], startup)},
         }
+        long_session, long_store = root / f"walk{long}", root / f"store{long}"
+        result["breakdown"] = {f"{long}_frames": breakdown(
+            runs[long], startup, store_io_seconds(long_store, long_session.name), report_seconds(long_session, long_store),
+            long, PipelineConfig().chunk_frames)}
         if demo:
             result["demo"] = demo_run(root)
     result["load_average"] = round(os.getloadavg()[0], 2)
@@ -160,8 +201,11 @@ def demo_run(root: Path) -> dict:
     pull_models()
     session = build_demo_session(root / "demo")
     run = harvest_run(session, root / "demo-store")
+    # The heatmaps stage by part (decode, convert, detect, track, crop, model, store write).
+    parts = subprocess.run([sys.executable, str(Path(__file__).with_name("bench_heatmaps.py")), "--frames", "100",
+                            "--workdir", str(root / "demo-heatmaps")], capture_output=True, text=True, check=True)
     return {"frames": 100, "wall_s": run["wall_s"], "frames_per_s": round(100 / run["wall_s"], 2),
-            "stage_s": run["stage_s"]}
+            "stage_s": run["stage_s"], "heatmaps_breakdown": json.loads(parts.stdout.strip().splitlines()[-1])}
 
 
 def main(argv: list[str] | None = None) -> int:
