@@ -82,8 +82,7 @@ def _run_session(args: argparse.Namespace, server) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from flows.harvest_session import harvest_session
-    from flows.prefect_api import prefect_api
+    from flows.prefect_api import early_server, prefect_api
     from flows.progress import reporting_to
     from harvest_tasks.heatmaps.models import pull_models
     from harvest_tasks.products.report import build_report
@@ -91,13 +90,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import PipelineConfig
 
-    print("harvest: fetching the generic 2D model and the demo session (cached after the first time)", file=sys.stderr)
-    pull_models()
-    session_path = build_demo_session(args.workdir, which=args.which)
-    store = args.store or str(Path(args.workdir) / "store")
     printer = ProgressPrinter()
-    with prefect_api(), reporting_to(printer):
-        results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
+    with early_server() as server:  # starts while the model and the session are fetched
+        print("harvest: fetching the generic 2D model and the demo session (cached after the first time)",
+              file=sys.stderr)
+        pull_models()
+        session_path = build_demo_session(args.workdir, which=args.which)
+        store = args.store or str(Path(args.workdir) / "store")
+        with prefect_api(server), reporting_to(printer):
+            from flows.harvest_session import harvest_session  # once the API is set (see _run_session)
+
+            results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
     report = build_report(store, load_session(session_path), stage_results=results)
     figures = report.figures
     print(f"demo session {session_path.name}: harvested in {time.perf_counter() - printer.started:.1f} s")
@@ -181,17 +184,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_personalize(args: argparse.Namespace) -> int:
-    from flows.personalize import personalize
-    from flows.prefect_api import prefect_api
+    from flows.prefect_api import early_server, prefect_api
     from flows.progress import reporting_to
     from harvest_tasks.products.personalize import PersonalizeConfig
     from storage_schemas.configs import load_config
 
-    config = load_config(args.config)
-    pconfig = config_from_options(PersonalizeConfig, arm=args.arm, epochs=args.epochs)
-    with prefect_api(), reporting_to(ProgressPrinter()):
-        summaries = personalize([str(s) for s in args.sessions], args.store, args.rounds, args.arm, config, pconfig,
-                                loco=not args.no_loco)
+    with early_server() as server:
+        config = load_config(args.config)
+        pconfig = config_from_options(PersonalizeConfig, arm=args.arm, epochs=args.epochs)
+        with prefect_api(server), reporting_to(ProgressPrinter()):
+            from flows.personalize import personalize  # once the API is set (see _run_session)
+
+            summaries = personalize([str(s) for s in args.sessions], args.store, args.rounds, args.arm, config,
+                                    pconfig, loco=not args.no_loco)
     for summary in summaries:
         for model in summary["models"]:
             print(f"{summary['session_id']} round {model['round_index']}: {model['model_spec']}"
