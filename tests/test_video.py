@@ -285,3 +285,25 @@ def test_the_frame_index_is_cached_for_later_processes(tmp_path, monkeypatch):
         index_file.write_text("{not json")
     monkeypatch.setattr(video, "_INDEXES", {})
     assert count_frames(clip) == 30
+
+
+def test_a_closed_sources_decoder_is_continued_by_the_next_source_without_a_seek(tmp_path, monkeypatch):
+    clip, reference = tmp_path / "one-key-frame.mp4", tmp_path / "reference.mp4"
+    _encode_clip(clip, 60, *B_FRAME_CLIPS["long-gop.mp4"])
+    shutil.copyfile(clip, reference)
+    sequential = _sequential_frames(reference, set(range(60)))  # another file: its decoder is parked apart
+    assert count_frames(clip) == 60  # indexed first (proving its last frame decodes is a seek of its own)
+    seeks = []
+    original_seek = VideoSource._seek
+    monkeypatch.setattr(VideoSource, "_seek", lambda self, i, index: (seeks.append(i), original_seek(self, i, index)))
+    for start in range(0, 60, 16):  # as the heatmap stage's chunk tasks read it, a new source each time
+        source = open_frames(clip)
+        frames = source.read(range(start, min(start + 16, 60)))
+        source.close()
+        for k, frame in zip(range(start, 60), frames):
+            np.testing.assert_array_equal(frame, sequential[k], err_msg=f"frame {k}")
+    assert seeks == []
+    with open_frames(clip) as source:  # parked at the end: going back seeks, and reads the right frames
+        np.testing.assert_array_equal(source.read([5])[0], sequential[5])
+        np.testing.assert_array_equal(source.read([40])[0], sequential[40])
+    assert seeks == [5]

@@ -24,12 +24,14 @@ truncated video the last frame that decodes; the frames before it stay readable.
 """
 from __future__ import annotations
 
+import atexit
 import hashlib
 import itertools
 import json
 import logging
 import os
 import re
+import threading
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -189,6 +191,39 @@ def _save_index(key: tuple[str, int, int], index: _FrameIndex) -> None:
         logger.debug("cannot cache the frame index of %s: %s", key[0], err)
 
 
+# Open decoders of closed VideoSources, by video (resolved path, size, mtime), oldest first: the
+# next source of the same video continues where the last one stopped, without a seek. The heatmap
+# stage opens the videos again for every chunk, and a video with one key frame (the demo's) would
+# otherwise be decoded from its start again for each of them.
+_PARKED: dict[tuple[str, int, int], tuple[av.container.InputContainer, Iterator[av.VideoFrame], int]] = {}
+_PARKED_LOCK = threading.Lock()
+MAX_PARKED = 16
+
+
+def _park(key: tuple[str, int, int], decoder) -> list[av.container.InputContainer]:
+    """Park `decoder` (container, frame iterator, next frame index); the containers evicted."""
+    with _PARKED_LOCK:
+        evicted = [_PARKED.pop(key)[0]] if key in _PARKED else []
+        _PARKED[key] = decoder
+        while len(_PARKED) > MAX_PARKED:
+            evicted.append(_PARKED.pop(next(iter(_PARKED)))[0])
+    return evicted
+
+
+def _unpark(key: tuple[str, int, int]):
+    with _PARKED_LOCK:
+        return _PARKED.pop(key, None)
+
+
+@atexit.register
+def _close_parked() -> None:
+    with _PARKED_LOCK:
+        decoders = list(_PARKED.values())
+        _PARKED.clear()
+    for container, _, _ in decoders:
+        container.close()
+
+
 def _open_container(path: Path) -> av.container.InputContainer:
     try:
         container = av.open(str(path))
@@ -240,19 +275,36 @@ class VideoSource(FrameSource):
         width, height = stream.codec_context.width, stream.codec_context.height
         if width <= 0 or height <= 0:
             frame = next(self._frames, None)
-            self.close()
+            self._discard()
             if frame is None:
                 raise VideoError(f"{self.path}: no frame decodes ({_why_unopenable(self.path)})")
             width, height = frame.width, frame.height
         self._size = (width, height)
 
-    def _open(self) -> tuple[av.container.InputContainer, av.VideoStream]:
+    def _open(self, fresh: bool = False) -> tuple[av.container.InputContainer, av.VideoStream]:
+        """The open container; a parked decoder of this video continues where it stopped unless
+        `fresh` (a decode from the start)."""
         if self._container is None:
-            container = self._container = _open_container(self.path)
-            self._frames, self._next = _decode(container, container.streams.video[0]), 0
+            parked = None if fresh else _unpark(self._memo_key())
+            if parked is not None:
+                self._container, self._frames, self._next = parked
+            else:
+                container = self._container = _open_container(self.path)
+                self._frames, self._next = _decode(container, container.streams.video[0]), 0
         return self._container, self._container.streams.video[0]
 
     def close(self) -> None:
+        """Done with the video for now: an open decoder is parked (see _PARKED) for the next source
+        of the same file to continue from."""
+        if self._container is None or self._frames is None:
+            self._discard()
+            return
+        evicted = _park(self._memo_key(), (self._container, self._frames, self._next))
+        self._container = self._frames = None
+        for container in evicted:
+            container.close()
+
+    def _discard(self) -> None:
         if self._container is not None:
             self._frames = None
             self._container.close()
@@ -294,7 +346,7 @@ class VideoSource(FrameSource):
         return _INDEXES[key]
 
     def _rebuild_index(self) -> _FrameIndex:
-        self.close()
+        self._discard()
         key = self._memo_key()
         index = _INDEXES[key] = self._index_from_decoding()
         _save_index(key, index)
@@ -347,7 +399,7 @@ class VideoSource(FrameSource):
         except (VideoError, _IndexMismatch):
             return False
         finally:
-            self.close()
+            self._discard()
 
     def read(self, frame_indices: Iterable[int], channels: str = "rgb") -> list[np.ndarray]:
         indices = self._check_indices(frame_indices, channels)
@@ -384,12 +436,12 @@ class VideoSource(FrameSource):
         while True:
             frame = next(self._frames, None)
             if frame is None:
-                self.close()  # the next read reopens: frames before this one stay readable
+                self._discard()  # the next read reopens: frames before this one stay readable
                 raise VideoError(f"{self.path}: frame {self._next} cannot be decoded (the last frame that "
                                  f"decodes is {frame_index.count - 1}; the file may be corrupt)")
             expected = None if frame_index.pts is None else frame_index.pts[self._next]
             if expected is not None and frame.pts != expected:
-                self.close()
+                self._discard()
                 if frame_index.from_packets:
                     raise _IndexMismatch()
                 raise VideoError(f"{self.path}: frame {self._next} decodes with timestamp {frame.pts}, not "
@@ -420,8 +472,8 @@ class VideoSource(FrameSource):
                 if k < frame_index.count and frame_index.pts[k] == first.pts:
                     self._frames, self._next = itertools.chain([first], frames), k
                     return
-        self.close()
-        self._open()
+        self._discard()
+        self._open(fresh=True)
 
 
 class ImageFolderSource(FrameSource):

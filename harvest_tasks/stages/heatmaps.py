@@ -76,9 +76,13 @@ def _model_heatmap_writer(ctx: HarvestContext, model):
                                                 read_array(rois, last), frame=ctx.plan.start + last,
                                                 joint_names=session.skeleton.joint_names)
         frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
-        block, block_rois, _ = infer_heatmaps(
-            sources, session.rig, frames, model, state, ctx.config.heatmaps,
-            progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
+        try:
+            block, block_rois, _ = infer_heatmaps(
+                sources, session.rig, frames, model, state, ctx.config.heatmaps,
+                progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
+        finally:
+            for source in sources:
+                source.close()  # parks each decoder: the next chunk continues it without a seek
         block = block[:, :, joints]
         check_heatmap_values(block, frames.start, session.camera_names, session.skeleton.joint_names)
         check_rois(block_rois, frames.start, session.camera_names)
