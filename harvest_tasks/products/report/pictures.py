@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import os
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import cv2
@@ -121,16 +122,19 @@ def video_backgrounds(session, frame: int) -> dict[str, np.ndarray]:
         return {}
     from harvest_tasks.heatmaps.video import VideoError, open_frames
 
-    out = {}
-    for camera in session.camera_names:
-        if camera not in videos:
-            continue
+    def read(camera: str) -> np.ndarray | None:
         try:
             with open_frames(session.root / videos[camera]) as source:
-                out[camera] = source.read([session.frames.start + frame])[0]
+                return source.read([session.frames.start + frame])[0]
         except (VideoError, OSError, IndexError, ValueError):
-            continue
-    return out
+            return None
+
+    # One thread per video: decoding runs in FFmpeg without the GIL, and reaching a frame in the
+    # middle of a video with few key frames decodes all the frames before it.
+    cameras = [c for c in session.camera_names if c in videos]
+    with ThreadPoolExecutor(max_workers=max(1, len(cameras))) as pool:
+        images = dict(zip(cameras, pool.map(read, cameras)))
+    return {camera: image for camera, image in images.items() if image is not None}
 
 
 def _new_figure(**options) -> Figure:
