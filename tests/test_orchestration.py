@@ -302,8 +302,10 @@ def test_an_early_server_answers_and_leaves_nothing_behind(monkeypatch):
     with temporary_settings(restore_defaults={PREFECT_API_URL}):  # not the test harness's server
         with early_server() as server:
             assert server is not None
-            before = set(children(os.getpid()))
-            assert server.process.pid in before
+            from flows.prefect_api import _WATCHDOGS
+
+            ours = {server.process.pid, _WATCHDOGS[server.process.pid][1].pid}
+            assert ours <= set(children(os.getpid()))
             with prefect_api(server) as url:
                 assert url == server.api_url
                 assert os.environ["PREFECT_API_URL"] == url
@@ -312,9 +314,9 @@ def test_an_early_server_answers_and_leaves_nothing_behind(monkeypatch):
             assert "PREFECT_API_URL" not in os.environ
             assert alive(server.process.pid)  # the block that started it stops it
         deadline = time.monotonic() + 10
-        while any(alive(pid) for pid in before) and time.monotonic() < deadline:
+        while any(alive(pid) for pid in ours) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert [pid for pid in before if alive(pid)] == []  # server and watchdog
+        assert [pid for pid in ours if alive(pid)] == []  # server and watchdog
 
 
 def test_no_early_server_where_an_api_is_configured(monkeypatch):
