@@ -4,6 +4,8 @@ except a report that does not show the round."""
 
 import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -121,3 +123,22 @@ def test_cli_rerun_of_a_finished_session_starts_no_flow(finished_copy, capfd, mo
     assert "already harvested" in captured.err
     assert "ps         0/3 chunks computed" in captured.out
     assert (store / "walk.report" / "round-0" / "report.html").exists()
+
+
+def test_answering_a_finished_session_does_not_import_torch(finished_copy):
+    """Importing torch costs seconds: the answer for a finished heatmap session with a current report
+    must do without it (rebuilding a report projects through the cameras, which needs it)."""
+    session, store = finished_copy
+    finished_run(load_session(session), str(store), CONFIG)  # the report, once
+    script = (
+        "import sys\n"
+        "from flows.finished import finished_run\n"
+        "from harvest_tasks.session.loading import load_session\n"
+        "from storage_schemas.configs import PipelineConfig\n"
+        f"config = PipelineConfig.model_validate_json({CONFIG.model_dump_json()!r})\n"
+        f"results = finished_run(load_session({str(session)!r}), {str(store)!r}, config)\n"
+        "assert results is not None, 'not finished'\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]

@@ -13,21 +13,16 @@ import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import torch
 
-from harvest_tasks.geometry.projection import (
-    camera_center,
-    matrix_to_rodrigues,
-    project_points,
-    rodrigues_to_matrix,
-    undistort_pixels,
-    world_to_camera,
-)
-from harvest_tasks.geometry.triangulation import projection_matrices, triangulate_dlt, triangulate_ransac
 from storage_schemas.camera import CameraSpec, RigSpec
+
+if TYPE_CHECKING:
+    import torch
+
+    from harvest_tasks.geometry import projection, triangulation
 
 DEFAULT_UNDISTORT_ITERATIONS = 20
 
@@ -41,7 +36,17 @@ class CameraTensors(NamedTuple):
     translation: torch.Tensor  # (3,)
 
 
+def _maths() -> tuple[projection, triangulation]:
+    """The torch modules that do the maths, imported on first use: building and checking cameras
+    needs none of them, and a run that finds its session finished must not pay torch's import."""
+    from harvest_tasks.geometry import projection, triangulation
+
+    return projection, triangulation
+
+
 def _tensor(values) -> torch.Tensor:
+    import torch
+
     array = np.asarray(values, dtype=np.float64)
     # torch refuses to share memory with read-only arrays (the camera's own parameters are).
     return torch.as_tensor(array if array.flags.writeable else array.copy())
@@ -82,7 +87,7 @@ class Camera:
             if not (np.isfinite(rotation).all() and np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
                     and np.linalg.det(rotation) > 0):
                 raise ValueError(f"camera {self.name!r}: rotation matrix is not a rotation: {rotation.tolist()}")
-            rotation = matrix_to_rodrigues(torch.tensor(rotation)).numpy()
+            rotation = _maths()[0].matrix_to_rodrigues(_tensor(rotation)).numpy()
         values = {
             "size": (width, height),
             "matrix": _frozen_array(self.matrix, (3, 3), f"camera {self.name!r}: matrix"),
@@ -105,17 +110,21 @@ class Camera:
     @cached_property
     def rotation_matrix(self) -> np.ndarray:
         """(3, 3) world-to-camera rotation."""
-        matrix = rodrigues_to_matrix(_tensor(self.rotation)).numpy()
+        matrix = _maths()[0].rodrigues_to_matrix(_tensor(self.rotation)).numpy()
         matrix.setflags(write=False)
         return matrix
 
     @property
     def center(self) -> np.ndarray:
         """(3,) the camera's position in world coordinates, -R^T t."""
-        return camera_center(_tensor(self.rotation_matrix), _tensor(self.translation)).numpy()
+        return _maths()[0].camera_center(_tensor(self.rotation_matrix), _tensor(self.translation)).numpy()
 
-    def as_tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float64) -> CameraTensors:
-        """The parameters as tensors for the functions of `harvest_tasks.geometry.projection`."""
+    def as_tensors(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> CameraTensors:
+        """The parameters as tensors (float64 unless `dtype`) for the functions of
+        `harvest_tasks.geometry.projection`."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         return CameraTensors(
             *(torch.tensor(a, dtype=dtype, device=device)
               for a in (self.matrix, self.distortions, self.rotation_matrix, self.translation))
@@ -125,12 +134,14 @@ class Camera:
 
     def to_camera(self, points) -> np.ndarray:
         """World points (..., 3) in this camera's frame (..., 3)."""
-        return world_to_camera(_tensor(points), _tensor(self.rotation_matrix), _tensor(self.translation)).numpy()
+        return _maths()[0].world_to_camera(_tensor(points), _tensor(self.rotation_matrix),
+                                           _tensor(self.translation)).numpy()
 
     def project_with_depth(self, points) -> tuple[np.ndarray, np.ndarray]:
         """World points (..., 3) -> distorted pixels (..., 2) and camera-frame depth (...)."""
         t = self.as_tensors()
-        pixels, depth = project_points(_tensor(points), t.matrix, t.distortions, t.rotation_matrix, t.translation)
+        pixels, depth = _maths()[0].project_points(_tensor(points), t.matrix, t.distortions, t.rotation_matrix,
+                                                   t.translation)
         return pixels.numpy(), depth.numpy()
 
     def project(self, points) -> np.ndarray:
@@ -265,9 +276,11 @@ class CameraGroup:
     def to_spec(self) -> RigSpec:
         return RigSpec(cameras=tuple(c.to_spec() for c in self.cameras), metadata=dict(self.metadata))
 
-    def as_tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float64) -> CameraTensors:
+    def as_tensors(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> CameraTensors:
         """Parameters stacked camera-first: matrix (C, 3, 3), distortions (C, 5), ..."""
         per_camera = [c.as_tensors(device, dtype) for c in self.cameras]
+        import torch
+
         return CameraTensors(*(torch.stack(parts) for parts in zip(*per_camera)))
 
     # --- projection ---------------------------------------------------------------------------
@@ -288,7 +301,7 @@ class CameraGroup:
         """World points (..., 3) -> pixels (C, ..., 2) and depth (C, ...)."""
         points = _tensor(points)
         t = self._broadcast(self.as_tensors(), points.dim() - 1)
-        pixels, depth = project_points(points, t.matrix, t.distortions, t.rotation_matrix, t.translation)
+        pixels, depth = _maths()[0].project_points(points, t.matrix, t.distortions, t.rotation_matrix, t.translation)
         return pixels.numpy(), depth.numpy()
 
     def project(self, points) -> np.ndarray:
@@ -303,7 +316,7 @@ class CameraGroup:
         """Pixel distance between projected points3d (..., 3) and observed points2d (C, ..., 2):
         (C, ...), NaN where either is missing."""
         observed = self._per_camera(points2d)
-        projected = torch.as_tensor(self.project(points3d))
+        projected = _tensor(self.project(points3d))
         return (projected - observed).norm(dim=-1).numpy()
 
     # --- triangulation ------------------------------------------------------------------------
@@ -317,11 +330,13 @@ class CameraGroup:
         pixels = self._per_camera(points2d)
         batch_shape = pixels.shape[1:-1]
         t = self.as_tensors()
-        normalized = undistort_pixels(pixels.reshape(len(self), -1, 2), t.matrix[:, None], t.distortions[:, None],
-                                      DEFAULT_UNDISTORT_ITERATIONS)
+        projection, triangulation = _maths()
+        normalized = projection.undistort_pixels(pixels.reshape(len(self), -1, 2), t.matrix[:, None],
+                                                 t.distortions[:, None], DEFAULT_UNDISTORT_ITERATIONS)
         if weights is not None:
             weights = _tensor(weights).reshape(len(self), -1)
-        points = triangulate_dlt(normalized, projection_matrices(t.rotation_matrix, t.translation), weights)
+        points = triangulation.triangulate_dlt(normalized, triangulation.projection_matrices(t.rotation_matrix,
+                                                                                             t.translation), weights)
         return points.reshape(*batch_shape, 3).numpy()
 
     def triangulate_ransac(self, points2d, scores=None, threshold_px: float = 10.0, min_views: int = 2) -> RansacResult:
@@ -337,7 +352,7 @@ class CameraGroup:
         if scores is not None:
             scores = _tensor(scores).reshape(len(self), -1)
         t = self.as_tensors()
-        result = triangulate_ransac(
+        result = _maths()[1].triangulate_ransac(
             pixels.reshape(len(self), -1, 2), scores, t.matrix, t.distortions, t.rotation_matrix, t.translation,
             threshold_px=threshold_px, min_views=min_views, undistort_iterations=DEFAULT_UNDISTORT_ITERATIONS,
         )

@@ -7,7 +7,8 @@ these together. The stages, their keys and their chunks: docs/architecture.md, S
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
+from typing import TYPE_CHECKING
 
 from harvest_tasks.stages.context import (
     CHUNKED_STAGES,
@@ -17,29 +18,54 @@ from harvest_tasks.stages.context import (
     Progress,
     StageResult,
 )
-from harvest_tasks.stages.cubes import cubes_stage
-from harvest_tasks.stages.heatmaps import heatmaps_stage
-from harvest_tasks.stages.inputs import HeatmapError
-from harvest_tasks.stages.limbs import limbs_stage
-from harvest_tasks.stages.ps import ps_stage
-from harvest_tasks.stages.selection import selection_stage
 
-# The registry the flow and run_all_stages look stages up in, in pipeline order.
-STAGE_FUNCTIONS: dict[str, Callable[..., StageResult]] = {
-    "heatmaps": heatmaps_stage, "cubes": cubes_stage, "limbs": limbs_stage, "ps": ps_stage, "selection": selection_stage,
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+# Where each stage function lives. The stage modules (and torch with them) are imported on first
+# use: a run that finds its session finished in the store needs the context only.
+_STAGE_FUNCTIONS = {
+    "heatmaps": ("harvest_tasks.stages.heatmaps", "heatmaps_stage"),
+    "cubes": ("harvest_tasks.stages.cubes", "cubes_stage"),
+    "limbs": ("harvest_tasks.stages.limbs", "limbs_stage"),
+    "ps": ("harvest_tasks.stages.ps", "ps_stage"),
+    "selection": ("harvest_tasks.stages.selection", "selection_stage"),
 }
-assert tuple(STAGE_FUNCTIONS) == STAGES
+assert tuple(_STAGE_FUNCTIONS) == STAGES
+
+
+def stage_functions() -> dict[str, Callable[..., StageResult]]:
+    """The registry the flow and run_all_stages look stages up in, in pipeline order: one dict
+    for the process (also `STAGE_FUNCTIONS`), built on first use."""
+    registry = globals().get("STAGE_FUNCTIONS")
+    if registry is None:
+        registry = globals()["STAGE_FUNCTIONS"] = {
+            stage: getattr(importlib.import_module(module), name) for stage, (module, name) in _STAGE_FUNCTIONS.items()}
+    return registry
+
+
+def __getattr__(name: str):
+    if name == "STAGE_FUNCTIONS":
+        return stage_functions()
+    for module, function in _STAGE_FUNCTIONS.values():
+        if name == function:
+            return getattr(importlib.import_module(module), function)
+    if name == "HeatmapError":
+        from harvest_tasks.stages.inputs import HeatmapError
+
+        return HeatmapError
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def run_all_stages(ctx: HarvestContext) -> list[StageResult]:
     """Every stage of `ctx`'s round in this process, in order, without orchestration (benchmarks,
     tests): the keys are recorded first, as a flow's plan task does."""
     ctx.begin_all()
-    return [STAGE_FUNCTIONS[stage](ctx) for stage in STAGES]
+    return [function(ctx) for function in stage_functions().values()]
 
 
 __all__ = [
     "CHUNKED_STAGES", "STAGES", "STAGE_FUNCTIONS", "STAGE_VERSIONS", "HarvestContext", "HeatmapError", "Progress",
     "StageResult", "cubes_stage", "heatmaps_stage", "limbs_stage", "ps_stage", "run_all_stages",
-    "selection_stage",
+    "selection_stage", "stage_functions",
 ]

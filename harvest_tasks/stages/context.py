@@ -16,7 +16,6 @@ import zarr
 from pydantic import BaseModel
 
 from harvest_tasks import __version__
-from harvest_tasks.device import default_device
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.stages.inputs import check_external_heatmaps
 from harvest_tasks.store.layout import (
@@ -132,6 +131,7 @@ class HarvestContext:
 
     @cached_property
     def heatmap_model(self):
+        from harvest_tasks.device import default_device
         from harvest_tasks.heatmaps.registry import inference_model
 
         return inference_model(self.config.heatmaps.model, default_device())

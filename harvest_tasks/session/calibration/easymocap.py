@@ -13,10 +13,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.geometry.rotation import matrix_to_rodrigues
 from harvest_tasks.session.calibration._fields import camera_from_fields, numbers, where
 from harvest_tasks.session.calibration.errors import CalibrationError
 
@@ -104,7 +102,7 @@ def read_intri_extri(intri_path: str | Path, extri_path: str | Path | None = Non
             rotation_matrix = numbers(extri.matrix(f"Rot_{name}", name), (3, 3), extri_path, name, f"Rot_{name}")
             if not (np.allclose(rotation_matrix @ rotation_matrix.T, np.eye(3), atol=1e-6) and np.linalg.det(rotation_matrix) > 0):
                 raise CalibrationError(f"{where(extri_path, name, f'Rot_{name}')}: not a rotation matrix")
-            rotation = matrix_to_rodrigues(torch.as_tensor(rotation_matrix)).numpy()
+            rotation = cv2.Rodrigues(rotation_matrix)[0].ravel()  # OpenCV's: no torch to load a calibration
         translation = extri.matrix(f"T_{name}", name).ravel()
         # Distortions beyond k3 (the rational model) are not supported; zeros are harmless.
         if len(distortions) > 5 and not np.any(distortions[5:]):

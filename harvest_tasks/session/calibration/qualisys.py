@@ -38,11 +38,10 @@ import re
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
+import cv2
 import numpy as np
-import torch
 
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.geometry.rotation import matrix_to_rodrigues
 from harvest_tasks.session.calibration._fields import camera_from_fields, finite_float, where
 from harvest_tasks.session.calibration.errors import CalibrationError
 
@@ -128,7 +127,7 @@ def _camera_fields(element, source, name, binning_factor: float, pose2sim_distor
         "size": [width, height],
         "matrix": [[focal_u, 0.0, center_u], [0.0, focal_v, center_v], [0.0, 0.0, 1.0]],
         "distortions": distortions,
-        "rotation": matrix_to_rodrigues(torch.as_tensor(rotation_matrix)).numpy(),
+        "rotation": cv2.Rodrigues(rotation_matrix)[0].ravel(),  # OpenCV's: no torch to load a calibration
         "translation": -rotation_matrix @ position,
     }
 
