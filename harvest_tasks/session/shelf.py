@@ -15,7 +15,6 @@ detection file parses in tens of milliseconds.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ import torch
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.geometry.rotation import matrix_to_rodrigues
-from harvest_tasks.session.calibration._fields import camera_from_fields, numbers, where
+from harvest_tasks.session.calibration._fields import camera_from_fields, numbers, read_json_document, where
 from harvest_tasks.session.calibration.errors import CalibrationError
 from harvest_tasks.session.keypoints import KEYPOINT_LAYOUTS
 
@@ -87,12 +86,7 @@ class ShelfData:
 def read_shelf_calibration(path: str | Path) -> CameraGroup:
     """The cameras of a Shelf `calibration.json`, named by their ids, world to camera in metres."""
     path = Path(path)
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        raise CalibrationError(f"{path}: cannot read: {err}") from None
-    except json.JSONDecodeError as err:
-        raise CalibrationError(f"{path}: not valid JSON: {err}") from None
+    document = read_json_document(path)
     if not isinstance(document, dict) or not document:
         raise CalibrationError(f"{path}: expected an object of cameras keyed by id")
     cameras = []

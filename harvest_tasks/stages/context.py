@@ -105,10 +105,14 @@ class HarvestContext:
     @cached_property
     def round(self) -> zarr.Group:
         group = round_group(self.group, self.round_index)
-        round_attrs = {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop}
+        round_attrs = self.round_attributes()
         if any(group.attrs.get(k) != v for k, v in round_attrs.items()):
             group.update_attributes(round_attrs)  # one write of zarr.json
         return group
+
+    def round_attributes(self) -> dict[str, Any]:
+        """What the round group records of the run that writes it: code version and frames."""
+        return {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop}
 
     @property
     def uri(self) -> str:
@@ -218,8 +222,7 @@ class HarvestContext:
                                 create=False)
         except StoreError:
             return None
-        round_attrs = {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop}
-        if any(group.attrs.get(k) != v for k, v in round_attrs.items()):
+        if any(group.attrs.get(k) != v for k, v in self.round_attributes().items()):
             return None
         for stage in STAGES:
             num_chunks = self.num_chunks(stage)

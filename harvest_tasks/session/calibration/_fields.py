@@ -3,6 +3,7 @@ naming the file, the camera and the field."""
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -119,3 +120,13 @@ def finite_float(value: str | None, source, camera, field) -> float:
     if not math.isfinite(number):
         raise CalibrationError(f"{where(source, camera, field)}: non-finite value {value!r}")
     return number
+
+
+def read_json_document(path: Path):
+    """A calibration file's JSON, or a one-line CalibrationError naming the file."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as err:
+        raise CalibrationError(f"{path}: cannot read: {err}") from None
+    except json.JSONDecodeError as err:
+        raise CalibrationError(f"{path}: not valid JSON: {err}") from None

@@ -10,18 +10,13 @@ import json
 from pathlib import Path
 
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.session.calibration._fields import camera_from_fields, where
+from harvest_tasks.session.calibration._fields import camera_from_fields, read_json_document, where
 from harvest_tasks.session.calibration.errors import CalibrationError
 
 
 def read_cameras_json(path: str | Path) -> CameraGroup:
     path = Path(path)
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        raise CalibrationError(f"{path}: cannot read: {err}") from None
-    except json.JSONDecodeError as err:
-        raise CalibrationError(f"{path}: not valid JSON: {err}") from None
+    document = read_json_document(path)
     metadata: dict = {}
     if isinstance(document, dict):
         metadata = document.get("metadata", {})
