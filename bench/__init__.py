@@ -11,11 +11,12 @@ BENCHMARKS = {
     "pipeline": ("bench.bench_pipeline", "bench_pipeline"),
     "single-view": ("bench.bench_single_view", "bench_single_view"),
     "throughput": ("bench.bench_throughput", "bench_throughput"),
+    "shelf": ("bench.bench_shelf", "bench_shelf"),
 }
 
 
-def run_benchmark(name: str) -> dict:
+def run_benchmark(name: str, **options) -> dict:
     if name not in BENCHMARKS:
         raise ValueError(f"unknown benchmark {name!r} ({', '.join(BENCHMARKS)})")
     module, function = BENCHMARKS[name]
-    return getattr(importlib.import_module(module), function)()
+    return getattr(importlib.import_module(module), function)(**options)

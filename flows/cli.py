@@ -135,7 +135,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         session = load_session_id(args.session) if args.format == "npz" else load_session(args.session)
     options = {"images": "crops"} if args.format == "coco" and getattr(args, "crops", False) else {}
     out = export_round(args.format, args.store, session, args.out, args.round, **options)
-    print(f"wrote {out}")
+    for path in out if isinstance(out, list) else [out]:
+        print(f"wrote {path}")
     return 0
 
 
@@ -178,7 +179,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from harvest_tasks.threads import threads_for_tasks
 
     threads_for_tasks(args.concurrency)
-    result = run_benchmark(args.what)
+    if args.data is not None and args.what != "shelf":
+        raise HarvestError(f"--data is for the shelf benchmark, not {args.what}")
+    result = run_benchmark(args.what, **({"data": args.data} if args.data is not None else {}))
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
@@ -328,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks, printed as JSON")
     bench.add_argument("what", choices=list(BENCHMARKS))
     bench.add_argument("--json", action="store_true")
+    bench.add_argument("--data", type=Path, help="the benchmark's data directory (shelf: the Shelf test range)")
     bench.add_argument("--concurrency", type=int, default=1,
                        help="runs sharing this machine's cores at once (threads = cores // N)")
     bench.set_defaults(func=cmd_bench)

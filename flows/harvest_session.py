@@ -127,7 +127,7 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
     return HarvestRequest(session_path=session_path, store_uri=store_uri, config=config, frames=frames,
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
-                          sequential_heatmaps=ctx.session.external_heatmaps is None, parallel_tasks=parallel_tasks)
+                          sequential_heatmaps=ctx.session.evidence == "video", parallel_tasks=parallel_tasks)
 
 
 # The task's whole identity is its `call`; the request only says how to rebuild the context.

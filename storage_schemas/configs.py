@@ -92,11 +92,54 @@ class SelectionConfig(StageConfig):
     fraction: float = Field(0.7, gt=0, le=1)
 
 
+class AssociationConfig(StageConfig):
+    """Cross-view association of per-view 2D people into 3D people (harvest_tasks/multiperson/
+    association.py). Distances are in world units (the defaults assume metres)."""
+
+    min_confidence: float = Field(0.1, ge=0, le=1, description="a 2D joint scored below this is missing")
+    support_distance: float = Field(0.15, gt=0, description="median joint distance under which a 2D person fits a 3D one")
+    inlier_distance: float = Field(0.08, gt=0, description="RANSAC threshold of the final triangulation, per joint")
+    min_common_joints: int = Field(4, ge=1, description="joints a 2D person must share with a 3D one to be compared")
+    min_joints: int = Field(6, ge=2, description="triangulated joints a 3D person needs to be kept")
+    max_limb_length: float = Field(0.75, gt=0, description="no limb of a human body is longer")
+    max_extent: float = Field(2.5, gt=0, description="no two joints of one body are further apart")
+    duplicate_distance: float = Field(0.2, ge=0, description="a person closer than this to one already found is its double")
+    # A joint no two views agree on is put on the ray of the view most confident of it, at the depth
+    # of a triangulated neighbour in the skeleton: an ear seen in profile, a wrist behind the body.
+    complete_from_one_view: bool = True
+
+
+class TrackingConfig(StageConfig):
+    """Identities over time (harvest_tasks/multiperson/tracking.py)."""
+
+    gate_distance: float = Field(0.5, gt=0, description="world units: mean joint distance beyond which a "
+                                                          "detection cannot continue a track")
+    max_gap: int = Field(10, ge=0, description="frames a track may miss and still continue")
+
+
+class PersonPSConfig(StageConfig):
+    """One person's PS inputs from its own 2D keypoints (harvest_tasks/multiperson/person_ps.py)."""
+
+    heatmap_size: int = Field(64, ge=8, le=256, description="heatmap pixels per side of a person's crop")
+    heatmap_sigma: float = Field(1.5, gt=0, description="heatmap pixels: about 2 % of the crop, a 2D detector's spread")
+    crop_margin: float = Field(0.25, ge=0, le=2, description="of the 2D joints' extent, on each side")
+    cube_side: float = Field(2.2, gt=0, le=10, description="world units: a standing person with the arms up")
+
+
+class PersonsConfig(StageConfig):
+    """Finding every person of a keypoint session: association, tracking, per-person PS inputs."""
+
+    association: AssociationConfig = AssociationConfig()
+    tracking: TrackingConfig = TrackingConfig()
+    person_heatmaps: PersonPSConfig = PersonPSConfig()
+
+
 class PipelineConfig(StageConfig):
     """Everything `harvest run` needs; a `--config FILE` TOML overrides any field."""
 
     chunk_frames: int = Field(16, ge=1)
     heatmaps: HeatmapConfig = HeatmapConfig()
+    persons: PersonsConfig = PersonsConfig()
     cube: CubeConfig = CubeConfig()
     fusion: FusionConfig = FusionConfig()
     limbs: LimbConfig = LimbConfig()

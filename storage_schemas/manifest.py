@@ -47,12 +47,25 @@ class SessionManifest(BaseModel):
     calibration: str = Field(description="calibration file or directory, relative to the session")
     videos: dict[str, str] = Field(default_factory=dict, description="camera name -> video path or image folder")
     heatmaps: str | None = Field(None, description="precomputed heatmaps.zarr, relative to the session")
+    keypoints: str | None = Field(
+        None, description="2D keypoint JSON (OpenPose / Pose2Sim) folder, relative to the session: "
+                          "<keypoints>/<camera>/ or <keypoints>/<camera>_json/, one file per frame")
+    keypoint_layout: str | None = Field(
+        None, description="body_25, body_25b, coco17 or halpe26 (None: told from the number of values)")
+    persons: int | None = Field(
+        None, ge=1, description="keep at most this many people, the longest tracks (None: everyone found)")
     groundtruth: str | None = None
     skeleton: str = "coco17"
     subject: str | None = None
     cameras: list[str] | None = Field(
         None, min_length=1,
         description="harvest only these calibrated cameras, in this order (None: all of the calibration's)")
+
+    @model_validator(mode="after")
+    def _one_evidence(self) -> "SessionManifest":
+        if self.heatmaps is not None and self.keypoints is not None:
+            raise ValueError("give heatmaps or keypoints, not both")
+        return self
 
     @field_validator("session_id")
     @classmethod

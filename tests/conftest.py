@@ -97,10 +97,10 @@ def fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
     peaks = np.concatenate([pixels + rng.normal(0, 2.0, pixels.shape), rng.uniform(0.2, 1.0, pixels.shape[:3] + (1,))], -1)
     selected = rng.random((num_frames, skeleton.num_joints)) < 0.7
     r = round_group(group, 0)
-    r.create_array("mean", data=mean.astype(np.float32))
-    r.create_array("selected", data=selected)
+    r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
+    r.create_array("selected", data=selected[:, None])
     r.create_array("rois", data=rois)
-    r.create_array("peaks", data=peaks.astype(np.float32))
+    r.create_array("peaks", data=peaks.astype(np.float32)[:, None])
     for stage in ("ps", "selection"):
         r.create_array(f"done/{stage}", data=np.ones(1, bool))
     return r, mean, selected, rois, peaks

@@ -61,7 +61,7 @@ def test_outside_a_run_nothing_is_published(report):
     progress("ps", 1, 2)  # no-op, no server started
     assert publish_summary(report.figures) is None
     assert publish_report(report) == {}
-    assert progress.percent("limbs (refine 1)", 1, 2) == pytest.approx(100 * 2.5 / len(stages.STAGES))
+    assert progress.percent("limbs (refine 1)", 1, 2) == pytest.approx(100 * (stages.STAGES.index("limbs") + 0.5) / len(stages.STAGES), abs=0.01)
 
 
 def test_a_flow_run_publishes_progress_summary_table_and_link(prefect_harness, report):

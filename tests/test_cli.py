@@ -46,15 +46,39 @@ def test_run_and_export_npz(session_dir, tmp_path, capfd, prefect_harness):
     code, out, err = run_cli(capfd, "export", session_dir, "--store", store, "--format", "npz", "--out", out_file)
     assert code == 0, err
     with np.load(out_file) as data:
-        assert data["joints3d"].shape == (8, 17, 3)
+        assert data["joints3d"].shape == (8, 1, 17, 3)  # one subject: a person axis of 1
         assert data["joints3d"].dtype == np.float32
-        assert data["cov"].shape == (8, 17, 3, 3)
+        assert data["cov"].shape == (8, 1, 17, 3, 3)
         assert data["selected"].dtype == bool
         assert data["selected"].sum() == 17 * 6
+        assert data["person_ids"].tolist() == [0]
         assert list(data["joint_names"])[:2] == ["nose", "left_eye"]
         assert data["frames"].tolist() == list(range(8))
         truth = np.load(session_dir / "groundtruth.npz")["joints3d"]
-        assert np.linalg.norm(data["joints3d"] - truth, axis=-1).mean() < 0.05
+        assert np.linalg.norm(data["joints3d"][:, 0] - truth, axis=-1).mean() < 0.05
+
+
+def test_run_keypoint_session_of_several_people(tmp_path, capfd, prefect_harness):
+    """A Pose2Sim-style keypoint session through the flow: everyone found, and a rerun answered
+    from the store without a flow."""
+    from harvest_tasks.synthetic.multiperson import make_multiperson_session
+
+    synthetic = make_multiperson_session(tmp_path / "crowd", num_frames=8, num_people=2)
+    config = tmp_path / "config.toml"
+    config.write_text("chunk_frames = 4\n[fusion]\ngrid_size = 32\n")
+    store = tmp_path / "store"
+    code, out, err = run_cli(capfd, "run", synthetic.path, "--store", store, "--config", config)
+    assert code == 0, err
+    assert "persons=2" in out
+    code, out, err = run_cli(capfd, "export", synthetic.path, "--store", store, "--format", "npz",
+                             "--out", tmp_path / "crowd.npz")
+    assert code == 0, err
+    with np.load(tmp_path / "crowd.npz") as data:
+        assert data["joints3d"].shape == (8, 2, 17, 3)
+        error = np.linalg.norm(data["joints3d"][:, None] - synthetic.truth[:, :, None], axis=-1).mean(axis=(0, 3))
+        assert sorted(error.argmin(axis=1).tolist()) == [0, 1] and error.min(axis=1).max() < 0.04
+    code, _, err = run_cli(capfd, "run", synthetic.path, "--store", store, "--config", config)
+    assert code == 0 and "nothing to compute" in err
 
 
 def test_nan_heatmaps_name_frame_camera_joint(session_dir, tmp_path, capfd, prefect_harness):

@@ -272,12 +272,12 @@ def test_run_deployment_harvests_into_s3(deployment):
     assert flow_run.parameters["store_uri"] == deployment["store_uri"]  # the deployment's default
 
     arrays, attrs = _read_round(deployment, deployment["store_uri"], "walk")
-    assert arrays["mean"].shape == synthetic.joints3d.shape
-    error = np.linalg.norm(arrays["mean"] - synthetic.joints3d, axis=-1)
+    assert arrays["mean"].shape == (synthetic.joints3d.shape[0], 1, *synthetic.joints3d.shape[1:])  # one person
+    error = np.linalg.norm(arrays["mean"][:, 0] - synthetic.joints3d, axis=-1)
     assert np.isfinite(error).all()
     assert error.mean() < 0.06
     assert arrays["selected"].any()
-    assert set(attrs["stages"]) >= {"heatmaps", "cubes", "limbs", "ps", "selection"}
+    assert set(attrs["stages"]) >= {"heatmaps", "persons", "cubes", "limbs", "ps", "selection"}
 
 
 def test_scan_sessions_deployment_harvests_new_sessions(deployment):

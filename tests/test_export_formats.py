@@ -49,7 +49,7 @@ def finished(tmp_path_factory):
     synthetic = make_synthetic_session(root / "walk", num_frames=NUM_FRAMES, seed=0)
     harvest(synthetic.path, root / "store")
     unfinished = root / "unfinished"
-    harvest(synthetic.path, unfinished, upto=("heatmaps", "cubes"))
+    harvest(synthetic.path, unfinished, upto=("heatmaps", "persons", "cubes"))
     return {"session": load_session(synthetic.path), "store": str(root / "store"), "unfinished": str(unfinished),
             "path": synthetic.path}
 
@@ -253,7 +253,7 @@ def test_trc_options(finished, tmp_path):
 def test_export_round_dispatch_and_npz(finished, tmp_path):
     out = export_round("npz", finished["store"], "walk", tmp_path / "walk.npz")
     with np.load(out) as data:
-        assert data["joints3d"].shape == (NUM_FRAMES, 17, 3)
+        assert data["joints3d"].shape == (NUM_FRAMES, 1, 17, 3)
     with pytest.raises(ExportError, match="needs the session directory"):
         export_round("coco", finished["store"], "walk", tmp_path / "coco")
     with pytest.raises(ExportError, match="unknown export format"):

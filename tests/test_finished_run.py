@@ -49,7 +49,7 @@ def test_finished_round_is_answered_without_computing(finished):
     results = context(session, store).finished_results()
     assert [r.stage for r in results] == list(stages.STAGES)
     assert all(r.cached and r.chunks_computed == 0 for r in results)
-    assert [r.chunks_total for r in results] == [3, 1, 1, 3, 1]
+    assert [r.chunks_total for r in results] == [3, 1, 1, 1, 3, 1]
 
 
 def test_no_store_or_an_unfinished_round_is_not_finished(finished_copy, tmp_path):
@@ -78,7 +78,7 @@ def test_other_frames_are_not_finished(finished):
 
 def test_unreadable_done_chunk_is_not_finished_and_nothing_is_written(finished_copy):
     session, store = finished_copy
-    chunk = store / "walk.zarr" / "round-0" / "mean" / "c" / "1" / "0" / "0"
+    chunk = store / "walk.zarr" / "round-0" / "mean" / "c" / "1" / "0" / "0" / "0"
     chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
     before = snapshot(store)
     assert context(session, store).finished_results() is None

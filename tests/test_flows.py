@@ -37,7 +37,7 @@ def session_dir(tmp_path_factory):
 def test_second_run_is_all_cache_hits_and_a_ps_change_recomputes_from_ps(session_dir, tmp_path, prefect_harness):
     store = str(tmp_path / "store")
     first = harvest_session(str(session_dir), store, CONFIG, report=False)
-    assert [r.chunks_computed for r in first] == [2, 1, 1, 2, 1]
+    assert [r.chunks_computed for r in first] == [2, 1, 1, 1, 2, 1]
     second = harvest_session(str(session_dir), store, CONFIG, report=False)
     assert all(r.cached for r in second), [(r.stage, r.cached) for r in second]
     changed = CONFIG.model_copy(update={"ps": CONFIG.ps.model_copy(update={"eps_voxels": 1.5})})
@@ -53,7 +53,7 @@ def test_dask_runner_gives_the_same_harvest(session_dir, tmp_path, prefect_harne
     dask = harvest_session.with_options(task_runner=task_runner("dask", 2))
     threads(str(session_dir), str(tmp_path / "threads"), CONFIG, report=False)
     results = dask(str(session_dir), str(tmp_path / "dask"), CONFIG, report=False)
-    assert [r.chunks_computed for r in results] == [2, 1, 1, 2, 1]
+    assert [r.chunks_computed for r in results] == [2, 1, 1, 1, 2, 1]
     import zarr
 
     a = zarr.open_group(str(tmp_path / "threads" / "walk.zarr" / "round-0"), mode="r")

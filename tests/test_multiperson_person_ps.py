@@ -7,7 +7,7 @@ import torch
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson.association import associate_frame
-from harvest_tasks.multiperson.person_ps import person_heatmaps, person_limb_lengths, refine_person
+from harvest_tasks.multiperson.person_ps import keypoint_heatmaps, person_limb_lengths, person_views2d, refine_person
 from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.configs import FusionConfig
 from storage_schemas.skeleton import load_skeleton
@@ -53,7 +53,7 @@ def test_heatmaps_are_blank_outside_the_persons_views_and_peak_on_its_joints(rin
     found = associate_frame(views, ring, SKELETON.edge_indices)
     first = next(p for p in found if np.nanmean(np.linalg.norm(p.joints - people[0], axis=-1)) < 0.05)
     assert 4 not in first.members
-    heatmaps, rois = person_heatmaps(first, views)
+    heatmaps, rois = keypoint_heatmaps(person_views2d(first, views))
     assert heatmaps.shape == (5, SKELETON.num_joints, 64, 64) and not heatmaps[4].any()
     for view, index in first.members.items():
         joints2d = views[view][index]

@@ -140,8 +140,8 @@ def two_rounds(session_dir, tmp_path_factory, prefect_harness):
 def test_round_1_with_round_0s_config_is_computed(two_rounds):
     store, _, second, _ = two_rounds
     results = second.result()
-    assert [r.cached for r in results] == [False] * 5
-    assert [r.chunks_computed for r in results] == [2, 1, 1, 2, 1]
+    assert [r.cached for r in results] == [False] * len(stages.STAGES)
+    assert [r.chunks_computed for r in results] == [2, 1, 1, 1, 2, 1]
     group = zarr.open_group(str(store / "walk.zarr" / "round-1"), mode="r")
     for stage in stages.STAGES:
         assert np.asarray(group[f"done/{stage}"][:]).all(), stage

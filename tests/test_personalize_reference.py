@@ -82,9 +82,9 @@ def test_cameras_list_selects_and_orders_the_rig_and_the_harvest_uses_only_those
     assert subset.input_digest() != full.input_digest()
     assert subset.external_camera_map == [2, 0, 1]
     group = finished_round_group(str(root / "store-subset"), subset.session_id, 0)
-    assert group["peaks"].shape[1] == 3
+    assert group["peaks"].shape[1:3] == (1, 3)  # one person, three cameras
     assert list(ctx.group.attrs["camera_names"]) == subset.camera_names
-    error = np.linalg.norm(group["mean"][:] - synthetic.joints3d, axis=-1)
+    error = np.linalg.norm(group["mean"][:, 0] - synthetic.joints3d, axis=-1)
     assert np.nanmedian(error) < 0.06  # three cameras still harvest the walk to a few centimetres
 
 
@@ -126,8 +126,8 @@ def test_bad_cameras_list_is_a_one_line_error(tmp_path, cameras, message):
 
 def _round(group, mean, selected, rois=None, frame_stop=None):
     r = round_group(group, 0)
-    r.create_array("mean", data=mean.astype(np.float32))
-    r.create_array("selected", data=selected)
+    r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
+    r.create_array("selected", data=selected[:, None])
     if rois is not None:
         r.create_array("rois", data=rois)
     r.attrs.update({"frame_start": 0, "frame_stop": frame_stop or len(mean)})

@@ -27,8 +27,8 @@ def harvested(tmp_path_factory):
 def test_ps_beats_ransac_triangulation_of_the_same_peaks(harvested):
     synthetic, ctx, _ = harvested
     truth = synthetic.joints3d
-    ps_error = np.linalg.norm(ctx.round["mean"][:] - truth, axis=-1)
-    ransac = ctx.round["triangulated"][:]
+    ps_error = np.linalg.norm(ctx.round["mean"][:, 0] - truth, axis=-1)
+    ransac = ctx.round["triangulated"][:, 0]
     ransac_error = np.linalg.norm(ransac - truth, axis=-1)
     # RANSAC leaves some joints untriangulated (NaN); count those as failures of 0.5 m.
     ransac_error = np.where(np.isfinite(ransac_error), ransac_error, 0.5)
@@ -39,8 +39,8 @@ def test_ps_beats_ransac_triangulation_of_the_same_peaks(harvested):
 
 def test_selected_joints_are_more_accurate_than_all(harvested):
     synthetic, ctx, _ = harvested
-    error = np.linalg.norm(ctx.round["mean"][:] - synthetic.joints3d, axis=-1)
-    selected = ctx.round["selected"][:]
+    error = np.linalg.norm(ctx.round["mean"][:, 0] - synthetic.joints3d, axis=-1)
+    selected = ctx.round["selected"][:, 0]
     assert selected.sum(axis=0).tolist() == [int(np.ceil(0.7 * 24))] * 17
     assert error[selected].mean() < 0.9 * error.mean()
     assert np.percentile(error[selected], 95) < np.percentile(error, 95)
@@ -49,14 +49,14 @@ def test_selected_joints_are_more_accurate_than_all(harvested):
 def test_limb_lengths_estimated_without_ground_truth(harvested):
     synthetic, ctx, _ = harvested
     truth = np.linalg.norm(synthetic.joints3d[0] - synthetic.joints3d[0, list(ctx.session.skeleton.parents)], axis=-1)
-    estimated = ctx.round["limb_lengths"][:]
+    estimated = ctx.round["limb_lengths"][0]
     limbs = [j for j, p in enumerate(ctx.session.skeleton.parents) if p >= 0]
     assert np.abs(estimated[limbs] - truth[limbs]).max() < 0.04
 
 
 def test_cube_contains_the_whole_body(harvested):
     synthetic, ctx, _ = harvested
-    cubes = ctx.round["cubes"][:]
+    cubes = ctx.round["cubes"][:, 0]
     offset = np.abs(synthetic.joints3d - cubes[:, None, :3])
     assert (offset < cubes[:, None, 3:4] / 2).all()
 
@@ -94,7 +94,7 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path):
     ctx_full, _ = run_all(synthetic.path, tmp_path / "full")
 
     ctx = stages.HarvestContext(load_session(synthetic.path), str(tmp_path / "resumed"), CONFIG)
-    for stage in ("heatmaps", "cubes", "limbs"):
+    for stage in ("heatmaps", "persons", "cubes", "limbs"):
         getattr(stages, f"{stage}_stage")(ctx)
     partial = stages.ps_stage(ctx, chunks=[1])  # as if killed after the second chunk
     assert partial.chunks_computed == 1

@@ -97,7 +97,7 @@ def test_stages_on_synthetic_session_with_s3_store(bucket, tmp_path):
     assert results[-1].uri.startswith(f"s3://{bucket}/stores/run/")
 
     session_id = ctx.session.session_id
-    mean = finished_round_group(store_uri, session_id)["mean"][:]
+    mean = finished_round_group(store_uri, session_id)["mean"][:, 0]
     assert mean.shape == synthetic.joints3d.shape
     error = np.linalg.norm(mean - synthetic.joints3d, axis=-1)
     assert np.isfinite(error).all()

@@ -76,8 +76,8 @@ def test_limb_refinement_solves_refine_frames_evenly_spaced_frames(tmp_path, mon
 
     harvest_frames = limbs_module.harvest_frames
     monkeypatch.setattr(limbs_module, "harvest_frames", counting)
-    for stage in ("heatmaps", "cubes", "limbs"):
+    for stage in ("heatmaps", "persons", "cubes", "limbs"):
         stages.STAGE_FUNCTIONS[stage](ctx)
     assert solved == np.linspace(0, 11, refine_frames).round().astype(int).tolist()
     limbs = np.array(ctx.session.skeleton.parents) >= 0
-    assert np.isfinite(ctx.round["limb_lengths"][:][limbs]).all()
+    assert np.isfinite(ctx.round["limb_lengths"][0][limbs]).all()

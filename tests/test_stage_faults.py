@@ -92,22 +92,22 @@ def without_evidence(tmp_path_factory):
 
 def test_frames_and_joints_without_evidence_are_empty(without_evidence):
     _, ctx, _ = without_evidence
-    mean, cov = ctx.round["mean"][:], ctx.round["cov"][:]
+    mean, cov = ctx.round["mean"][:, 0], ctx.round["cov"][:, 0]
     empty = ~np.isfinite(mean).all(axis=-1)
     expected = np.zeros(empty.shape, bool)
     expected[5] = expected[8:] = True
     expected[2, 9] = True
     assert np.array_equal(empty, expected)
     assert np.isnan(cov[expected]).all()
-    assert (ctx.round["marginal_mass"][:][expected] == 0).all()
-    assert (ctx.round["marginals"][:][expected] == 0).all()
+    assert (ctx.round["marginal_mass"][:, 0][expected] == 0).all()
+    assert (ctx.round["marginals"][:, 0][expected] == 0).all()
     assert np.isfinite(cov[~expected]).all()
 
 
 def test_empty_joints_are_never_selected(without_evidence):
     _, ctx, _ = without_evidence
-    empty = ~np.isfinite(ctx.round["mean"][:]).all(axis=-1)
-    selected = ctx.round["selected"][:]
+    empty = ~np.isfinite(ctx.round["mean"][:, 0]).all(axis=-1)
+    selected = ctx.round["selected"][:, 0]
     assert not selected[empty].any()
     assert selected[~empty].any()
 
@@ -130,7 +130,7 @@ def test_empty_frames_and_joints_are_counted_in_the_report(without_evidence):
 
 def test_frames_with_evidence_are_still_harvested(without_evidence):
     synthetic, ctx, _ = without_evidence
-    error = np.linalg.norm(ctx.round["mean"][:] - synthetic.joints3d, axis=-1)
+    error = np.linalg.norm(ctx.round["mean"][:, 0] - synthetic.joints3d, axis=-1)
     frames = [0, 1, 3, 4, 6, 7]
     assert np.nanmean(error[frames]) < 0.08
 
@@ -147,8 +147,8 @@ def test_view_without_evidence_contributes_nothing(finished):
     group = zarr.open_group(str(store / "walk.zarr" / "round-0"), mode="r")
     heatmaps = torch.as_tensor(group["heatmaps"][3]).float()
     rois = torch.as_tensor(group["rois"][3], dtype=torch.float32)
-    cube = torch.as_tensor(group["cubes"][3], dtype=torch.float32)
-    lengths = torch.as_tensor(group["limb_lengths"][:] / float(cube[3] / CONFIG.fusion.grid_size)).nan_to_num(0.0)
+    cube = torch.as_tensor(group["cubes"][3, 0], dtype=torch.float32)
+    lengths = torch.as_tensor(group["limb_lengths"][0] / float(cube[3] / CONFIG.fusion.grid_size)).nan_to_num(0.0)
     cameras = fusion_cameras(session.rig, torch.device("cpu"))
     parents = session.skeleton.parents
     blank = heatmaps.clone()
@@ -164,21 +164,21 @@ def test_frame_whose_evidence_cannot_fit_the_limbs_is_empty_and_the_rest_goes_on
     synthetic = make_synthetic_session(tmp_path / "walk", num_frames=8, seed=6, heatmap_size=32)
     ctx = context(synthetic.path, tmp_path / "store", CONFIG.model_copy(update={"chunk_frames": 8}))
     ctx.begin_all()
-    for stage in ("heatmaps", "cubes", "limbs"):
+    for stage in ("heatmaps", "persons", "cubes", "limbs"):
         stages.STAGE_FUNCTIONS[stage](ctx)
     # A 0.2 m cube for frame 3: its thighs (0.45 m) are longer than the cube's diagonal, so no
     # pose has a non-zero posterior there.
-    cubes = ctx.round["cubes"][:]
+    cubes = ctx.round["cubes"][:, 0]
     cubes[3, 3] = 0.2
-    ctx.round["cubes"][:] = cubes
+    ctx.round["cubes"][:, 0] = cubes
     ps = stages.ps_stage(ctx)
     selection = stages.selection_stage(ctx)
-    empty = ~np.isfinite(ctx.round["mean"][:]).all(axis=-1)
+    empty = ~np.isfinite(ctx.round["mean"][:, 0]).all(axis=-1)
     assert empty[3].all()
     assert not empty[[0, 1, 2, 4, 5, 6, 7]].any()
     assert ps.figures["empty_frames"] == 1
     assert selection.figures["empty_joints"] == 17
-    assert not ctx.round["selected"][3].any()
+    assert not ctx.round["selected"][3, 0].any()
 
 
 @pytest.mark.parametrize("how", ["truncated", "random"])

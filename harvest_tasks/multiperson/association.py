@@ -31,23 +31,7 @@ from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.camera import DEFAULT_UNDISTORT_ITERATIONS, CameraGroup
 from harvest_tasks.geometry.projection import undistort_pixels
 from harvest_tasks.geometry.triangulation import projection_matrices, triangulate_dlt, triangulate_ransac
-
-
-@dataclass(frozen=True)
-class AssociationConfig:
-    """Thresholds of the association. Distances are in world units (the defaults assume metres)."""
-
-    min_confidence: float = 0.1  # a 2D joint scored below this is missing
-    support_distance: float = 0.15  # median joint distance under which a 2D person fits a 3D one
-    inlier_distance: float = 0.08  # RANSAC threshold of the final triangulation, per joint
-    min_common_joints: int = 4  # joints a 2D person must share with a 3D one to be compared
-    min_joints: int = 6  # triangulated joints a 3D person needs to be kept
-    max_limb_length: float = 0.75  # no limb of a human body is longer
-    max_extent: float = 2.5  # no two joints of one body are further apart
-    duplicate_distance: float = 0.2  # a person closer than this to one already found is its double
-    # A joint no two views agree on is put on the ray of the view most confident of it, at the depth
-    # of a triangulated neighbour in the skeleton: an ear seen in profile, a wrist behind the body.
-    complete_from_one_view: bool = True
+from storage_schemas.configs import AssociationConfig
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ alone sees (its ray meets the limb's shell).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -22,15 +21,7 @@ from harvest_tasks.geometry.crops import Roi, heatmap_affine
 from harvest_tasks.multiperson.association import Person3D
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
-from storage_schemas.configs import FusionConfig, PSConfig
-
-
-@dataclass(frozen=True)
-class PersonPSConfig:
-    heatmap_size: int = 64  # heatmap pixels per side of a person's crop
-    heatmap_sigma: float = 1.5  # heatmap pixels: about 2 % of the crop, a 2D detector's spread
-    crop_margin: float = 0.25  # of the 2D joints' extent, on each side
-    cube_side: float = 2.2  # world units: a standing person with the arms up
+from storage_schemas.configs import FusionConfig, PersonPSConfig, PSConfig
 
 
 def person_limb_lengths(poses: np.ndarray, parents: Sequence[int]) -> np.ndarray:
@@ -50,19 +41,28 @@ def person_limb_lengths(poses: np.ndarray, parents: Sequence[int]) -> np.ndarray
     return lengths
 
 
-def person_heatmaps(person: Person3D, people2d: Sequence[np.ndarray],
-                    config: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """Heatmaps of the person's own 2D joints in its member views, blank in the others.
+def person_views2d(person: Person3D, people2d: Sequence[np.ndarray]) -> np.ndarray:
+    """(C, J, 3) the person's own 2D joints (x, y px, confidence) in each of its member views, NaN
+    in the others; people2d: per view the (P_v, J, 3) 2D people given to the association."""
+    views = np.full((len(people2d), len(person.joints), 3), np.nan)
+    for view, index in person.members.items():
+        views[view] = people2d[view][index]
+    return views
 
-    people2d: per view the (P_v, J, 3) 2D people given to the association -> heatmaps (C, J, S, S)
-    float32 and rois (C, 2, 3) image -> heatmap affines (identity for a blank view).
+
+def keypoint_heatmaps(views2d: np.ndarray, config: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Heatmaps of one person's own 2D joints, in a square crop around them per view.
+
+    views2d (C, J, 3): x, y image px and confidence per view, NaN (or confidence 0) where unseen ->
+    heatmaps (C, J, S, S) float32, blank in a view without a joint, and rois (C, 2, 3) image ->
+    heatmap affines (identity for a blank view).
     """
     size = config.heatmap_size
-    num_joints = len(person.joints)
-    heatmaps = np.zeros((len(people2d), num_joints, size, size), np.float32)
-    rois = np.tile(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), (len(people2d), 1, 1))
-    for view, index in person.members.items():
-        joints2d = np.asarray(people2d[view][index], dtype=np.float64)
+    num_views, num_joints = views2d.shape[:2]
+    heatmaps = np.zeros((num_views, num_joints, size, size), np.float32)
+    rois = np.tile(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), (num_views, 1, 1))
+    for view in range(num_views):
+        joints2d = np.asarray(views2d[view], dtype=np.float64)
         seen = np.isfinite(joints2d).all(-1) & (joints2d[:, 2] > 0)
         if not seen.any():
             continue
@@ -88,7 +88,7 @@ def refine_person(person: Person3D, people2d: Sequence[np.ndarray], cameras: lis
     people2d: the frame's 2D people per view, as given to the association; cameras: the rig's
     `fusion_cameras`; limb_lengths (J,) this person's, world units (`person_limb_lengths`).
     """
-    heatmaps, rois = person_heatmaps(person, people2d, config)
+    heatmaps, rois = keypoint_heatmaps(person_views2d(person, people2d), config)
     dtype = cameras[0].params.matrix.dtype
     return harvest_frame(torch.as_tensor(heatmaps, dtype=dtype), torch.as_tensor(rois, dtype=dtype), cameras,
                          torch.as_tensor(person_cube(person.joints, config.cube_side), dtype=dtype), parents,

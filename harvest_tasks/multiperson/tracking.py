@@ -17,12 +17,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from harvest_tasks.multiperson.association import pose_distances
-
-
-@dataclass(frozen=True)
-class TrackingConfig:
-    gate_distance: float = 0.5  # world units: mean joint distance beyond which a detection cannot continue a track
-    max_gap: int = 10  # frames a track may miss and still continue
+from storage_schemas.configs import TrackingConfig
 
 
 @dataclass(frozen=True)

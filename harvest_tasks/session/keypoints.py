@@ -27,7 +27,7 @@ from storage_schemas.skeleton import load_skeleton
 
 __all__ = [
     "KEYPOINT_LAYOUTS", "KeypointTrack", "layout_index", "to_coco17", "resolve_layout", "detect_layout",
-    "read_keypoint_frame", "read_keypoint_folder", "camera_pose_folder", "read_pose_folders",
+    "read_keypoint_frame", "read_keypoint_folder", "camera_pose_folder", "read_pose_folders", "write_pose_folders",
     "render_keypoint_heatmaps",
 ]
 
@@ -258,6 +258,25 @@ def read_pose_folders(pose_dir: str | Path, camera_names: list[str] | tuple[str,
                 f"{expected[0]}..{expected[-1]}")
     resolved = _folder_layout(layout, [(paths, frames) for _, paths, frames in read.values()], Path(pose_dir))
     return {camera: _track(folders[camera], *read[camera], resolved) for camera in camera_names}
+
+
+def write_pose_folders(pose_dir: str | Path, people: list[list[np.ndarray]], camera_names: list[str] | tuple[str, ...],
+                       first_frame: int = 0) -> Path:
+    """Write `pose_dir/<camera>/<camera>_<frame:06d>.json` as Pose2Sim names them: people[f][c] the
+    (P, K, 3) people of frame first_frame + f in camera c. An unknown joint (NaN) is written as
+    OpenPose writes one, 0, 0, 0; strict JSON has no NaN."""
+    pose_dir = Path(pose_dir)
+    for c, camera in enumerate(camera_names):
+        folder = pose_dir / camera
+        folder.mkdir(parents=True, exist_ok=True)
+        for f, frame_people in enumerate(people):
+            document = {"version": 1.3, "people": [
+                {"person_id": [-1], "pose_keypoints_2d": [
+                    round(float(v), 3) for v in np.where(np.isfinite(person).all(-1, keepdims=True), person, 0.0).reshape(-1)]}
+                for person in frame_people[c]
+            ]}
+            (folder / f"{camera}_{first_frame + f:06d}.json").write_text(json.dumps(document))
+    return pose_dir
 
 
 def render_keypoint_heatmaps(people: np.ndarray, roi: np.ndarray, size: int | tuple[int, int],

@@ -62,6 +62,8 @@ def infer_manifest(root: Path) -> SessionManifest:
         data["videos"] = _find_videos(root)
     if "heatmaps" not in data and (root / "heatmaps.zarr").exists():
         data["heatmaps"] = "heatmaps.zarr"
+    if "keypoints" not in data and "heatmaps" not in data and not data["videos"] and (root / "pose").is_dir():
+        data["keypoints"] = "pose"  # a Pose2Sim project without videos: its 2D keypoints
     if "groundtruth" not in data and (root / "groundtruth.npz").exists():
         data["groundtruth"] = "groundtruth.npz"
     try:
@@ -105,6 +107,33 @@ class Session:
             return None
         return zarr.open_group(str(self.root / self.manifest.heatmaps), mode="r")
 
+    @property
+    def evidence(self) -> str:
+        """What the views give: "heatmaps" (the session's heatmaps.zarr), "keypoints" (2D keypoint
+        JSON, several people per view) or "video" (the 2D model runs on the videos)."""
+        if self.manifest.heatmaps is not None:
+            return "heatmaps"
+        return "keypoints" if self.manifest.keypoints is not None else "video"
+
+    @cached_property
+    def keypoints(self) -> np.ndarray:
+        """(F, C, K, J, 3) float32: every recorded frame's 2D people per camera (K the most people in
+        one view), x, y image px and confidence of the skeleton's joints, NaN past a view's people."""
+        from harvest_tasks.session.keypoints import layout_index, read_pose_folders
+
+        folder = self.root / self.manifest.keypoints
+        try:
+            tracks = read_pose_folders(folder, self.camera_names, self.manifest.keypoint_layout)
+            index = layout_index(next(iter(tracks.values())).layout, self.skeleton.joint_names)
+        except HarvestError as err:
+            raise SessionError(str(err)) from None
+        most = max(track.keypoints.shape[1] for track in tracks.values())
+        frames = len(next(iter(tracks.values())).frame_numbers)
+        keypoints = np.full((frames, len(tracks), most, len(index), 3), np.nan, np.float32)
+        for c, track in enumerate(tracks.values()):
+            keypoints[:, c, : track.keypoints.shape[1]] = track.keypoints[:, :, index]
+        return keypoints
+
     @cached_property
     def external_joint_map(self) -> list[int]:
         """For each skeleton joint, its channel in the external heatmaps (matched by name)."""
@@ -124,6 +153,8 @@ class Session:
         """Frames available in the inputs (the shortest camera decides)."""
         if self.external_heatmaps is not None:
             return int(self.external_heatmaps["heatmaps"].shape[0])
+        if self.evidence == "keypoints":
+            return int(self.keypoints.shape[0])
         from harvest_tasks.heatmaps.video import VideoError, common_frame_count
 
         try:
@@ -141,11 +172,14 @@ class Session:
     def input_digest(self) -> str:
         """Content hash of everything the harvest reads: calibration, heatmaps or videos, manifest."""
         # an unset `cameras` stays out, so stores harvested before the field existed keep their keys
-        exclude = {"cameras"} if self.manifest.cameras is None else set()
+        optional = ("cameras", "keypoints", "keypoint_layout", "persons")
+        exclude = {name for name in optional if getattr(self.manifest, name) is None}
         digest = hashlib.sha256(self.manifest.model_dump_json(exclude=exclude).encode())
         file_digest(self.root / self.manifest.calibration, digest)
         if self.manifest.heatmaps is not None:
             file_digest(self.root / self.manifest.heatmaps, digest)
+        elif self.manifest.keypoints is not None:
+            file_digest(self.root / self.manifest.keypoints, digest)
         else:
             for camera in self.camera_names:
                 file_digest(self.root / self.manifest.videos[camera], digest)
@@ -232,6 +266,10 @@ def load_session(path: str | Path, frames: FrameRange | None = None) -> Session:
         if not (root / manifest.heatmaps).exists():
             raise SessionError(f"session {root}: heatmaps {manifest.heatmaps} does not exist")
         _check_external_heatmaps(session)
+    elif manifest.keypoints is not None:
+        if not (root / manifest.keypoints).is_dir():
+            raise SessionError(f"session {root}: keypoint folder {manifest.keypoints} does not exist")
+        session.keypoints  # every file parsed and checked before anything is written
     else:
         missing = [c for c in rig.names if c not in manifest.videos]
         if missing:

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 # use: a run that finds its session finished in the store needs the context only.
 _STAGE_FUNCTIONS = {
     "heatmaps": ("harvest_tasks.stages.heatmaps", "heatmaps_stage"),
+    "persons": ("harvest_tasks.stages.persons", "persons_stage"),
     "cubes": ("harvest_tasks.stages.cubes", "cubes_stage"),
     "limbs": ("harvest_tasks.stages.limbs", "limbs_stage"),
     "ps": ("harvest_tasks.stages.ps", "ps_stage"),
@@ -66,6 +67,6 @@ def run_all_stages(ctx: HarvestContext) -> list[StageResult]:
 
 __all__ = [
     "CHUNKED_STAGES", "STAGES", "STAGE_FUNCTIONS", "STAGE_VERSIONS", "HarvestContext", "HeatmapError", "Progress",
-    "StageResult", "cubes_stage", "heatmaps_stage", "limbs_stage", "ps_stage", "run_all_stages",
+    "StageResult", "cubes_stage", "heatmaps_stage", "limbs_stage", "persons_stage", "ps_stage", "run_all_stages",
     "selection_stage", "stage_functions",
 ]

@@ -35,11 +35,16 @@ from harvest_tasks.store.layout import (
 )
 from storage_schemas.configs import PipelineConfig
 
-STAGE_VERSIONS = {"heatmaps": 1, "cubes": 1, "limbs": 1, "ps": 1, "selection": 1}
+STAGE_VERSIONS = {"heatmaps": 2, "persons": 1, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
 STAGES = tuple(STAGE_VERSIONS)
 CHUNKED_STAGES = ("heatmaps", "ps")
+# Stages whose arrays have a person axis: their shapes are known once `persons` has found the people.
+PERSON_STAGES = ("persons", "cubes", "limbs", "ps", "selection")
 
 Progress = Callable[[str, int, int], None]
+# The columns of the round's `persons` table: the person's id and its first and last session frame
+# and the number of frames it is present in.
+PERSON_COLUMNS = ("id", "first_frame", "last_frame", "frames_present")
 
 
 class StageResult(BaseModel):
@@ -124,10 +129,11 @@ class HarvestContext:
         if self.precomputed_keys is not None:
             return dict(self.precomputed_keys)
         cfg = self.config
-        model_hash = self.heatmap_model.weights_sha256 if self.session.external_heatmaps is None else "external"
+        model_hash = self.heatmap_model.weights_sha256 if self.session.evidence == "video" else self.session.evidence
         keys = {"heatmaps": _key(self.session.input_digest(), cfg.heatmaps.digest(), model_hash, cfg.chunk_frames,
                                  STAGE_VERSIONS["heatmaps"], self.plan.start, self.plan.stop)}
-        keys["cubes"] = _key(keys["heatmaps"], cfg.cube.digest(), STAGE_VERSIONS["cubes"])
+        keys["persons"] = _key(keys["heatmaps"], cfg.persons.digest(), STAGE_VERSIONS["persons"])
+        keys["cubes"] = _key(keys["persons"], cfg.cube.digest(), STAGE_VERSIONS["cubes"])
         keys["limbs"] = _key(keys["cubes"], cfg.fusion.digest(), cfg.ps.digest(), cfg.limbs.digest(), STAGE_VERSIONS["limbs"])
         keys["ps"] = _key(keys["limbs"], cfg.fusion.digest(), cfg.ps.digest(), STAGE_VERSIONS["ps"])
         keys["selection"] = _key(keys["ps"], cfg.selection.digest(), STAGE_VERSIONS["selection"])
@@ -159,15 +165,29 @@ class HarvestContext:
             # The repaired chunks must run again: an orchestrator's cache keyed on the old
             # instance would answer them as done.
             self.group.update_attributes({"instance": uuid.uuid4().hex})
-        for stage in STAGES:
-            self.outputs(stage, replace=not done_flags(self.round, stage).any())
+        self.create_outputs(STAGES)
+
+    def create_outputs(self, stages: tuple[str, ...]) -> None:
+        """The output arrays of `stages`, replacing those of another shape where nothing of their
+        stage is done; the person stages' only once the people are known (num_persons)."""
+        for stage in stages:
+            if stage not in PERSON_STAGES or self.num_persons is not None:
+                self.outputs(stage, replace=not done_flags(self.round, stage).any())
+
+    @property
+    def num_persons(self) -> int | None:
+        """The round's people, once the persons stage is done (None before)."""
+        if "persons" not in self.round or not done_flags(self.round, "persons").all():
+            return None
+        return int(self.round["persons"].shape[0])
 
     def check_inputs(self) -> None:
         """The session's own heatmaps and ROIs of the heatmap chunks this run will compute (read
         only: nothing is written before they pass)."""
         source = self.session.external_heatmaps
-        if source is None:
+        if self.session.evidence == "video":
             self.check_video_sizes()
+        if source is None:
             return
         chunks = pending_chunks_read_only(self.store_uri, self.session.session_id, self.round_index, "heatmaps",
                                           self.record("heatmaps"), self.plan.num_chunks)
@@ -235,37 +255,48 @@ class HarvestContext:
                     update={"cached": True, "seconds": 0.0}) for stage in STAGES]
 
     def heatmap_size(self) -> tuple[int, int]:
+
         source = self.session.external_heatmaps
         if source is not None:
             return tuple(source["heatmaps"].shape[-2:])
         return (self.heatmap_model.heatmap_size,) * 2
 
-    def output_specs(self, stage: str) -> dict[str, ArraySpec]:
-        """The arrays `stage` writes, by name."""
+    def output_specs(self, stage: str, persons: int | None = None) -> dict[str, ArraySpec]:
+        """The arrays `stage` writes, by name; `persons` people (default: the round's, else 1),
+        on axis 1 of every per-person array (docs/formats.md, Store layout)."""
         frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
+        people = persons or self.num_persons or 1
         if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
+            if self.session.evidence == "keypoints":
+                views = self.session.keypoints.shape[2]
+                return {"keypoints2d": ArraySpec((frames, cameras, views, joints, 3), np.float32, np.nan)}
             return {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
                     "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
         window = min(self.config.ps.window, self.config.fusion.grid_size)
         return {
-            "cubes": {"peaks": ArraySpec((frames, cameras, joints, 3), np.float32),
-                      "triangulated": ArraySpec((frames, joints, 3), np.float32, np.nan),
-                      "triangulated_inliers": ArraySpec((frames, joints), np.int8),
-                      "cubes": ArraySpec((frames, 4), np.float64)},
-            "limbs": {"limb_lengths": ArraySpec((joints,), np.float64, np.nan, chunk_length=joints)},
-            "ps": {"marginals": ArraySpec((frames, joints, window, window, window), np.float16),
-                   "marginal_origin": ArraySpec((frames, joints, 3), np.int16),
-                   "marginal_mass": ArraySpec((frames, joints), np.float32),
-                   "mean": ArraySpec((frames, joints, 3), np.float32, np.nan),
-                   "cov": ArraySpec((frames, joints, 3, 3), np.float32, np.nan)},
-            "selection": {"selected": ArraySpec((frames, joints), bool)},
+            "persons": {"persons": ArraySpec((people, len(PERSON_COLUMNS)), np.int64, -1, chunk_length=people),
+                        "present": ArraySpec((frames, people), bool),
+                        "members": ArraySpec((frames, people, cameras), np.int16, -1),
+                        "person_joints": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
+                        "person_views": ArraySpec((frames, people, joints), np.int8)},
+            "cubes": {"peaks": ArraySpec((frames, people, cameras, joints, 3), np.float32, np.nan),
+                      "triangulated": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
+                      "triangulated_inliers": ArraySpec((frames, people, joints), np.int8),
+                      "cubes": ArraySpec((frames, people, 4), np.float64, np.nan)},
+            "limbs": {"limb_lengths": ArraySpec((people, joints), np.float64, np.nan, chunk_length=people)},
+            "ps": {"marginals": ArraySpec((frames, people, joints, window, window, window), np.float16),
+                   "marginal_origin": ArraySpec((frames, people, joints, 3), np.int16),
+                   "marginal_mass": ArraySpec((frames, people, joints), np.float32),
+                   "mean": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
+                   "cov": ArraySpec((frames, people, joints, 3, 3), np.float32, np.nan)},
+            "selection": {"selected": ArraySpec((frames, people, joints), bool)},
         }[stage]
 
-    def outputs(self, stage: str, replace: bool = False) -> dict[str, zarr.Array]:
+    def outputs(self, stage: str, replace: bool = False, persons: int | None = None) -> dict[str, zarr.Array]:
         """The output arrays of `stage`, created where missing (see require_array for `replace`)."""
         return {name: require_array(self.round, name, spec.shape, spec.dtype,
                                     spec.chunk_length or self.plan.chunk_frames, spec.fill_value, replace=replace)
-                for name, spec in self.output_specs(stage).items()}
+                for name, spec in self.output_specs(stage, persons).items()}
 
     def begin(self, stage: str, num_chunks: int) -> tuple[str, list[int]]:
         reset_stage(self.round, stage, self.record(stage), num_chunks)

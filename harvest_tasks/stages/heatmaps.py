@@ -1,5 +1,6 @@
-"""Stage `heatmaps`: the round's per-view joint heatmaps and ROIs, from the session's own
-heatmaps.zarr (joints mapped by name) or from the 2D model run on the videos."""
+"""Stage `heatmaps`: the round's per-view evidence. Joint heatmaps and ROIs from the session's own
+heatmaps.zarr (joints mapped by name) or from the 2D model run on the videos; or, for a keypoint
+session, every view's 2D people as its JSON gives them (`keypoints2d`)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
     started = time.perf_counter()
     key, pending = ctx.begin("heatmaps", ctx.plan.num_chunks)
     todo = sorted(c for c in pending if chunks is None or c in chunks)
+    if ctx.session.evidence == "keypoints":
+        return _keypoints_stage(ctx, key, todo, started)
     source = ctx.session.external_heatmaps
     if source is not None:
         write_chunk = _external_heatmap_writer(ctx, source)  # checked before the run's first write
@@ -40,6 +43,18 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
         rois[local] = block_rois
         mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
         ctx.progress("heatmaps", n + 1, len(todo))
+    return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
+
+
+def _keypoints_stage(ctx: HarvestContext, key: str, todo: list[int], started: float) -> StageResult:
+    """Each view's 2D people of the chunks `todo`, in the skeleton's joint order (read and checked
+    when the session was loaded)."""
+    keypoints2d = ctx.outputs("heatmaps")["keypoints2d"]
+    for n, chunk in enumerate(todo):
+        local = ctx.plan.chunk(chunk)
+        keypoints2d[local] = ctx.session.keypoints[ctx.plan.start + local.start:ctx.plan.start + local.stop]
+        mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+        ctx.progress("keypoints", n + 1, len(todo))
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
 
 

@@ -1,40 +1,60 @@
-"""Stage `ps`: unaries and exact pictorial-structures inference for every frame; marginal
-windows, means and covariances to the store."""
+"""Stage `ps`: unaries and exact pictorial-structures inference for every person in every frame
+it is present in; marginal windows, means and covariances to the store."""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import torch
 
 from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
-from harvest_tasks.ps.frame import harvest_frame
+from harvest_tasks.multiperson.person_ps import keypoint_heatmaps
+from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.layout import mark_done, read_array
 
 
-def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.ndarray, device: torch.device):
-    """Yield (local frame, FrameMarginals) for store-local frame indices, reading inputs once."""
+def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.ndarray,
+                   device: torch.device) -> Iterator[tuple[int, int, FrameMarginals]]:
+    """Yield (local frame, person, FrameMarginals) for the store-local frame indices `frames` and
+    every person present in each with a cube, reading the inputs once; limb_lengths (P, J).
+
+    The views' evidence: one subject's stored heatmaps, or (keypoint sessions) heatmaps drawn from
+    the person's own 2D joints alone, so no other person's joints can pull its PS.
+    """
     cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
-    heatmaps, rois, cubes = (read_array(ctx.round[name], frames) for name in ("heatmaps", "rois", "cubes"))
+    cubes, present = read_array(ctx.round["cubes"], frames), read_array(ctx.round["present"], frames)
+    keypoints = ctx.session.evidence == "keypoints"
+    if keypoints:
+        peaks = read_array(ctx.round["peaks"], frames)
+    else:
+        heatmaps, rois = read_array(ctx.round["heatmaps"], frames), read_array(ctx.round["rois"], frames)
     parents = ctx.session.skeleton.parents
     for i, f in enumerate(frames):
-        yield int(f), harvest_frame(
-            torch.as_tensor(heatmaps[i], device=device).float(),
-            torch.as_tensor(rois[i], dtype=torch.float32, device=device),
-            cameras, torch.as_tensor(cubes[i], dtype=torch.float32, device=device),
-            parents, limb_lengths, ctx.config.fusion, ctx.config.ps,
-        )
+        for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1)):
+            if keypoints:
+                views, view_rois = keypoint_heatmaps(peaks[i, person], ctx.config.persons.person_heatmaps)
+            else:
+                views, view_rois = heatmaps[i], rois[i]
+            yield int(f), int(person), harvest_frame(
+                torch.as_tensor(views, device=device).float(),
+                torch.as_tensor(view_rois, dtype=torch.float32, device=device),
+                cameras, torch.as_tensor(cubes[i, person], dtype=torch.float32, device=device),
+                parents, limb_lengths[person], ctx.config.fusion, ctx.config.ps,
+            )
 
 
 def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResult:
-    """Unaries and exact PS for every frame; marginal windows, means and covariances to the store.
+    """Unaries and exact PS for every person present in every frame; marginal windows, means and
+    covariances to the store (NaN and zero where a person is absent).
 
     A frame with no possible pose, or a joint without evidence, is stored empty (NaN mean and
-    covariance, zero marginal) and the rest go on; figures: the empty frames and joints found.
+    covariance, zero marginal) and the rest go on; figures: the empty frames (a present person's
+    frame without any joint) and joints found.
     """
     started = time.perf_counter()
     key, pending = ctx.begin("ps", ctx.plan.num_chunks)
@@ -45,10 +65,10 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
     empty_frames = empty_joints = 0
     for n, chunk in enumerate(todo):
         local = ctx.plan.chunk(chunk)
-        out = {name: np.empty((local.stop - local.start, *array.shape[1:]), array.dtype)
+        out = {name: np.full((local.stop - local.start, *array.shape[1:]), array.fill_value, array.dtype)
                for name, array in arrays.items()}
-        for f, frame in harvest_frames(ctx, np.arange(local.start, local.stop), limb_lengths, device):
-            i = f - local.start
+        for f, person, frame in harvest_frames(ctx, np.arange(local.start, local.stop), limb_lengths, device):
+            i = (f - local.start, person)
             out["marginals"][i], out["marginal_origin"][i] = frame.window, frame.window_origin
             out["marginal_mass"][i], out["mean"][i], out["cov"][i] = frame.window_mass, frame.mean, frame.covariance
             empty_joints += int(frame.empty.sum())
@@ -59,5 +79,3 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
         ctx.progress("ps", n + 1, len(todo))
     return ctx.result("ps", key, ctx.plan.num_chunks, len(todo), started, empty_frames=float(empty_frames),
                       empty_joints=float(empty_joints))
-
-

@@ -1,4 +1,4 @@
-"""Stage `selection`: per joint type, the configured fraction of most confident joints."""
+"""Stage `selection`: per person and joint type, the configured fraction of its most confident joints."""
 
 from __future__ import annotations
 
@@ -12,22 +12,30 @@ from harvest_tasks.store.layout import mark_done, read_array
 
 
 def selection_stage(ctx: HarvestContext) -> StageResult:
-    """Per joint type, the configured fraction of most confident joints over the session; an
+    """Per person and joint type, the configured fraction of its most confident joints over the
+    frames it is present in, so that every person gets annotations, not only the best seen one; an
     empty joint (no evidence, or no possible pose in its frame: NaN covariance) is never selected.
-    Figures: the selected fraction and the session's empty frames and joints."""
+    Figures: the selected fraction of the present persons' joints and their empty frames and joints."""
     started = time.perf_counter()
     key, pending = ctx.begin("selection", 1)
     cfg = ctx.config.selection
-    covariance = read_array(ctx.round["cov"]).astype(np.float64)
+    covariance = read_array(ctx.round["cov"]).astype(np.float64)  # (F, P, J, 3, 3)
+    present = read_array(ctx.round["present"])  # (F, P)
     valid = np.isfinite(covariance).all(axis=(-1, -2))
-    if pending:
-        heatmap_scores = read_array(ctx.round["peaks"])[..., 2].max(axis=1) if cfg.rule == "heatmap_max" else None
-        with np.errstate(invalid="ignore"):  # the determinants of empty joints' NaN covariances
-            selected = select(cfg.rule, cfg.fraction, covariance=covariance, heatmap_scores=heatmap_scores, valid=valid)
+    if pending:  # a view a person is not seen in has NaN scores: fmax passes them over
+        scores = np.fmax.reduce(read_array(ctx.round["peaks"])[..., 2], axis=2) if cfg.rule == "heatmap_max" else None
+        selected = np.zeros(valid.shape, bool)
+        for person in range(valid.shape[1]):
+            frames = present[:, person]
+            with np.errstate(invalid="ignore"):  # the determinants of empty joints' NaN covariances
+                selected[frames, person] = select(
+                    cfg.rule, cfg.fraction, covariance=covariance[frames, person],
+                    heatmap_scores=None if scores is None else scores[frames, person], valid=valid[frames, person])
         ctx.outputs("selection")["selected"][:] = selected
         mark_done(ctx.round, "selection", 1, 0)
     selected = read_array(ctx.round["selected"])
-    return ctx.result("selection", key, 1, int(bool(pending)), started, selected_fraction=float(selected.mean()),
-                      empty_frames=float((~valid).all(axis=1).sum()), empty_joints=float((~valid).sum()))
-
-
+    present_joints = np.broadcast_to(present[..., None], valid.shape)
+    return ctx.result("selection", key, 1, int(bool(pending)), started,
+                      selected_fraction=float(selected[present_joints].mean()),
+                      empty_frames=float(((~valid).all(axis=2) & present).sum()),
+                      empty_joints=float((~valid & present_joints).sum()))

@@ -1,6 +1,7 @@
-"""The one reader of a round: its small arrays (means, covariances, selection, peaks, ROIs, limb
-lengths) read once into a RoundData, with a handle on the group for per-frame heatmaps, and the
-check that a round has finished before anything is exported or reported from it."""
+"""The one reader of a round: one person's small arrays (means, covariances, selection, peaks,
+ROIs, limb lengths) read once into a RoundData, with a handle on the group for per-frame heatmaps,
+every person's (read_finished_persons), and the check that a round has finished before anything
+is exported or reported from it."""
 
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ LOG_DET_FLOOR = 1e-30
 
 @dataclass
 class RoundData:
-    """The small arrays of a round (read once) and a handle on the group for per-frame heatmaps."""
+    """One person's small arrays of a round (read once; the store's person axis taken out) and a
+    handle on the group for per-frame heatmaps."""
 
     session_id: str
     round_index: int
@@ -40,6 +42,9 @@ class RoundData:
     rois: np.ndarray | None  # (F, C, 2, 3) image -> heatmap affine
     limb_lengths: np.ndarray | None  # (J,) limb from each joint's parent
     group: zarr.Group | None = None
+    person_index: int = 0  # along the store's person axis
+    person_id: int = 0  # the track's id (the persons table)
+    present: np.ndarray | None = None  # (F,) bool: frames the person is in (None: all)
 
     @property
     def num_frames(self) -> int:
@@ -67,9 +72,10 @@ class RoundData:
         return read_array(self.group["heatmaps"], frame).astype(np.float32)
 
     @classmethod
-    def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None) -> "RoundData":
-        """From a round group; the session attributes (joints, cameras, skeleton) are read from the
-        parent group unless given."""
+    def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None,
+                   person: int = 0) -> "RoundData":
+        """Person `person` (an index along the person axis) of a round group; the session
+        attributes (joints, cameras, skeleton) are read from the parent group unless given."""
         if session_attrs is None:
             parent = group.path.rsplit("/", 1)[0] if "/" in group.path else ""
             session_attrs = dict(zarr.open_group(store=group.store, path=parent, mode="r").attrs)
@@ -77,8 +83,14 @@ class RoundData:
         if missing:
             raise StoreError(f"round {group.path} has no {', '.join(missing)}: run the ps and selection stages first")
 
-        def read(name: str, dtype=None) -> np.ndarray | None:
-            return np.asarray(read_array(group[name]), dtype=dtype) if name in group else None
+        def read(name: str, dtype=None, person_axis: bool = True) -> np.ndarray | None:
+            if name not in group:
+                return None
+            values = np.asarray(read_array(group[name]), dtype=dtype)
+            return values[:, person] if person_axis else values
+
+        table = read("persons", person_axis=False)
+        limb_lengths = read("limb_lengths", np.float64, person_axis=False)
 
         name = group.path.rsplit("/", 1)[-1]
         return cls(
@@ -92,10 +104,24 @@ class RoundData:
             cov=read("cov", np.float64),
             selected=read("selected", bool),
             peaks=read("peaks", np.float64),
-            rois=read("rois", np.float64),
-            limb_lengths=read("limb_lengths", np.float64),
+            rois=read("rois", np.float64, person_axis=False),
+            limb_lengths=None if limb_lengths is None else limb_lengths[person],
             group=group,
+            person_index=person,
+            person_id=int(table[person, 0]) if table is not None else person,
+            present=read("present", bool),
         )
+
+    @staticmethod
+    def num_persons(group: zarr.Group) -> int:
+        """People along the person axis of a round group."""
+        return int(group["mean"].shape[1])
+
+
+def read_subject(group: zarr.Group, name: str, frames=slice(None)) -> np.ndarray:
+    """Person 0's values of per-person array `name` (frames on axis 0, people on axis 1) for
+    store-local `frames`: the one subject of a heatmap or video session."""
+    return read_array(group[name], frames)[:, 0]
 
 
 def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> zarr.Group:
@@ -115,8 +141,18 @@ def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_in
     return group
 
 
-def read_finished_round(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> RoundData:
-    """The small arrays of a finished round (see finished_round_group). A chunk that cannot be
-    read back is a one-line ChunkError naming it: the next `harvest run` recomputes it."""
+def read_finished_round(store_uri: str | os.PathLike, session_id: str, round_index: int = 0,
+                        person: int = 0) -> RoundData:
+    """One person's small arrays of a finished round (see finished_round_group): the first, or
+    the only one of a single-subject session. A chunk that cannot be read back is a one-line
+    ChunkError naming it: the next `harvest run` recomputes it."""
     # from_group reads the session's attributes from the group's parent: no second open.
-    return RoundData.from_group(finished_round_group(store_uri, session_id, round_index))
+    return RoundData.from_group(finished_round_group(store_uri, session_id, round_index), person=person)
+
+
+def read_finished_persons(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> list[RoundData]:
+    """Every person's RoundData of a finished round, in the order of its persons table."""
+    group = finished_round_group(store_uri, session_id, round_index)
+    parent = group.path.rsplit("/", 1)[0] if "/" in group.path else ""
+    attrs = dict(zarr.open_group(store=group.store, path=parent, mode="r").attrs)
+    return [RoundData.from_group(group, attrs, person) for person in range(RoundData.num_persons(group))]

@@ -15,7 +15,6 @@ sees them and the 2D input is written as a detector would give it:
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,12 @@ import numpy as np
 from harvest_tasks.geometry.camera import CameraGroup, random_rig
 from harvest_tasks.geometry.crops import Roi, heatmap_affine
 from harvest_tasks.session.calibration import save_calibration_toml
-from harvest_tasks.session.keypoints import KEYPOINT_LAYOUTS, render_keypoint_heatmaps, resolve_layout
+from harvest_tasks.session.keypoints import (
+    KEYPOINT_LAYOUTS,
+    render_keypoint_heatmaps,
+    resolve_layout,
+    write_pose_folders,
+)
 from harvest_tasks.synthetic.scenes import body_frame_pose, write_heatmap_store
 from storage_schemas.skeleton import Skeleton, load_skeleton
 
@@ -286,19 +290,6 @@ def view_people(truth: np.ndarray, skeleton: Skeleton, rig: CameraGroup, names: 
     return people, visible
 
 
-def _write_keypoint_json(pose_dir: Path, people: list[list[np.ndarray]], camera_names: list[str]) -> None:
-    """pose/<camera>/<camera>_<frame:06d>.json, as Pose2Sim names them."""
-    for c, camera in enumerate(camera_names):
-        folder = pose_dir / camera
-        folder.mkdir(parents=True, exist_ok=True)
-        for f, frame_people in enumerate(people):
-            document = {"version": 1.3, "people": [
-                {"person_id": [-1], "pose_keypoints_2d": [round(float(v), 3) for v in person.reshape(-1)]}
-                for person in frame_people[c]
-            ]}
-            (folder / f"{camera}_{f:06d}.json").write_text(json.dumps(document))
-
-
 def full_frame_roi(size: tuple[int, int], heatmap_size: int) -> np.ndarray:
     """(2, 3) image -> heatmap affine of the whole image, letterboxed into a square heatmap (cell-centred)."""
     width, height = size
@@ -357,14 +348,14 @@ def make_multiperson_session(
     people, visible = view_people(truth, skeleton, rig, names, noise, rng)
     save_calibration_toml(rig, path / "calibration.toml")
     if form == "keypoints":
-        _write_keypoint_json(path / "pose", people, rig.names)
+        write_pose_folders(path / "pose", people, rig.names)
     else:
         heatmaps, rois = _bottom_up_heatmaps(people, rig, heatmap_size, heatmap_sigma)
         write_heatmap_store(path / "heatmaps.zarr", heatmaps, rois, list(skeleton.joint_names), rig.names)
     person_ids = np.arange(num_people, dtype=np.int64)
     np.savez(path / "groundtruth.npz", joints3d=truth.astype(np.float32), person_ids=person_ids,
              joint_names=np.array(skeleton.joint_names))
-    heatmaps_line = 'heatmaps = "heatmaps.zarr"\n' if form == "heatmaps" else ""
+    heatmaps_line = 'heatmaps = "heatmaps.zarr"\n' if form == "heatmaps" else 'keypoints = "pose"\n'
     (path / "session.toml").write_text(
         f'session_id = "{path.name}"\nfps = {fps}\ncalibration = "calibration.toml"\n{heatmaps_line}'
         'groundtruth = "groundtruth.npz"\nskeleton = "coco17"\n'

@@ -24,6 +24,7 @@ from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.products.report.figures import RoundData, RoundFigures, round_figures
 from harvest_tasks.ps.frame import harvest_frame
+from harvest_tasks.store.rounds import read_subject
 from storage_schemas.configs import PipelineConfig
 
 DEFAULT_MAX_FRAMES = 64
@@ -76,7 +77,7 @@ def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], confi
     cameras = fusion_cameras(rig.subset(others), device)
     frames = np.asarray(frames, dtype=int)
     heatmaps = data.group["heatmaps"].get_orthogonal_selection((frames, np.asarray(index)))
-    cubes = np.asarray(data.group["cubes"].get_orthogonal_selection((frames,)))
+    cubes = np.asarray(read_subject(data.group, "cubes", frames))
     rois = data.rois[frames][:, index]
     parents = data.skeleton.parents
     out = np.empty((len(frames), data.num_joints, 3))

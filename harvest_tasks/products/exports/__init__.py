@@ -2,8 +2,9 @@
 before writing anything, and writes its file or folder beside the target, then renames it in.
 
     npz            export_npz(round_group, joint_names, out)          means, covariances, selection
-    coco           export_coco(store_uri, session, out_dir)            one COCO-keypoints JSON per camera
-    trc            export_trc(store_uri, session_id, out, fps=...)     OpenSim / Pose2Sim markers, Y up
+    coco           export_coco(store_uri, session, out_dir)            one COCO-keypoints JSON per camera, every person
+    trc            export_trc_persons(store_uri, session_id, out, fps=...)   OpenSim / Pose2Sim markers, Y up,
+                                                                       a file per person (export_trc: one subject)
     training-set   export_training_set(store_uri, session, out)        crops + heatmap targets (zarr)
 
 The layouts are in docs/formats.md, Exports.
@@ -21,21 +22,21 @@ from harvest_tasks.products.exports._common import ExportError
 from harvest_tasks.products.exports.coco import coco_dataset, export_coco
 from harvest_tasks.products.exports.npz import export_npz
 from harvest_tasks.products.exports.training_set import export_training_set, open_training_set
-from harvest_tasks.products.exports.trc import export_trc, read_trc, trc_to_world, world_to_trc
+from harvest_tasks.products.exports.trc import export_trc, export_trc_persons, read_trc, trc_to_world, world_to_trc
 
 __all__ = [
     "EXPORT_FORMATS", "ExportError", "coco_dataset", "export_coco", "export_npz", "export_round", "export_training_set",
-    "export_trc", "open_training_set", "read_trc", "trc_to_world", "world_to_trc",
+    "export_trc", "export_trc_persons", "open_training_set", "read_trc", "trc_to_world", "world_to_trc",
 ]
 
 EXPORT_FORMATS = ("npz", "coco", "trc", "training-set")
 
 
 def export_round(fmt: str, store_uri: str | os.PathLike, session, out: str | os.PathLike, round_index: int = 0,
-                 **options) -> Path:
+                 **options) -> Path | list[Path]:
     """Export a finished round as `fmt`. `session`: a loaded Session (needed by coco and
     training-set, for the rig and the videos) or a session id (npz, trc with fps=...). Returns the
-    path written (the folder for coco)."""
+    path written (the folder for coco), or for trc of several people the list of their files."""
     from harvest_tasks.session.loading import Session
     from harvest_tasks.store.layout import open_session
     from harvest_tasks.store.rounds import finished_round_group
@@ -48,8 +49,9 @@ def export_round(fmt: str, store_uri: str | os.PathLike, session, out: str | os.
         joint_names = list(open_session(str(store_uri), session_id, mode="r").attrs["joint_names"])
         return export_npz(group, joint_names, out)
     if fmt == "trc":
-        return export_trc(store_uri, session_id, out, round_index,
-                          session=session if isinstance(session, Session) else None, **options)
+        paths = export_trc_persons(store_uri, session_id, out, round_index,
+                                   session=session if isinstance(session, Session) else None, **options)
+        return paths[0] if len(paths) == 1 else paths
     if not isinstance(session, Session):
         raise ExportError(f"{fmt} export needs the session directory (its calibration{' and videos' if fmt == 'training-set' else ''}), "
                           f"not just the session id {session_id!r}")

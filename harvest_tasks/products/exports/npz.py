@@ -12,7 +12,8 @@ from harvest_tasks.store.atomic import atomic_file
 
 
 def export_npz(round_group: zarr.Group, joint_names: list[str], out: str | Path) -> Path:
-    """npz with joints3d (F, J, 3) float32, cov (F, J, 3, 3), selected (F, J), joint_names (J,), frames (F,)."""
+    """npz with joints3d (F, P, J, 3) float32, NaN where a person is absent, cov (F, P, J, 3, 3),
+    selected (F, P, J), person_ids (P,), joint_names (J,), frames (F,); one subject is P = 1."""
     out = Path(out)
     start, stop = round_group.attrs["frame_start"], round_group.attrs["frame_stop"]
     with atomic_file(out) as temporary, open(temporary, "wb") as f:
@@ -21,6 +22,7 @@ def export_npz(round_group: zarr.Group, joint_names: list[str], out: str | Path)
             joints3d=np.asarray(round_group["mean"][:], dtype=np.float32),
             cov=np.asarray(round_group["cov"][:], dtype=np.float32),
             selected=np.asarray(round_group["selected"][:], dtype=bool),
+            person_ids=np.asarray(round_group["persons"][:, 0], dtype=np.int64),
             joint_names=np.array(joint_names),
             frames=np.arange(start, stop),
         )

@@ -23,7 +23,8 @@ Crop and heatmap: heatmap cell u covers normalised crop coordinate (u + offset) 
 integers in both) and `crop_affine` = (S / H) * rois with that shift. `heatmap_offset` is the
 round's model's (BlazePose 0, cell centres 0.5), 0.5 when the round's heatmaps were brought by the
 user. Targets are NaN where the mean is missing or behind the camera. Needs a session recorded as
-videos or image folders.
+videos or image folders, of one subject: the crops follow the one tracked subject of each view
+(`rois`), so a keypoint session (no video, no crops) and a round of several people are refused.
 """
 
 from __future__ import annotations
@@ -35,11 +36,18 @@ import numpy as np
 import zarr
 
 from harvest_tasks.geometry.crops import crop_affine
-from harvest_tasks.products.exports._common import ExportError, atomic_dir, check_session, has_video, local_target
+from harvest_tasks.products.exports._common import (
+    ExportError,
+    atomic_dir,
+    check_session,
+    has_video,
+    is_keypoint_session,
+    local_target,
+)
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.targets import project_to_heatmaps
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.store.rounds import RoundData, read_finished_round
 
 FORMAT_VERSION = 1
 DEFAULT_OFFSET = 0.5
@@ -79,10 +87,17 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
                         round_index: int = 0, input_size: int | None = None, heatmap_offset: float | None = None,
                         block_frames: int = 16, progress=None) -> Path:
     """Write the training-set store (see the module doc). Refuses an unfinished round and a
-    heatmap-only session before anything is written. progress(done_frames, total_frames)."""
+    heatmap-only or keypoint session and a round of several people before anything is written.
+    progress(done_frames, total_frames)."""
     out = local_target(out, "training-set")
     data = read_finished_round(str(store_uri), session.session_id, round_index)
     check_session(session, data)
+    if is_keypoint_session(session):
+        raise ExportError(f"the training set needs video crops; keypoint session {session.session_id} has none")
+    num_persons = RoundData.num_persons(data.group)
+    if num_persons > 1:
+        raise ExportError(f"session {session.session_id} round {round_index} has {num_persons} people: "
+                          "the training set's crops are of one subject")
     if not has_video(session):
         raise ExportError(f"session {session.session_id} has no video: a training set needs images")
     if data.rois is None or data.group is None or "heatmaps" not in data.group:

@@ -1,6 +1,13 @@
-"""OpenSim / Pose2Sim TRC marker file of a finished round.
+"""OpenSim / Pose2Sim TRC marker files of a finished round, one per person.
 
-    export_trc(store_uri, "walk", "walk.trc", fps=30)          # or session=..., for its fps
+    export_trc(store_uri, "walk", "walk.trc", fps=30)          # one subject; or session=..., for its fps
+    export_trc_persons(store_uri, "room", "room.trc", fps=30)  # [room_P0.trc, room_P1.trc, ...]
+
+One file per person, as Pose2Sim writes a multi-person trial: a round of one subject is `out`
+itself; with several people person <id> (its id in the round's persons table) is
+`<stem>_P<id><suffix>` beside `out` (Pose2Sim names its files `<trial>_P<n>_<first>-<last>.trc`;
+the frame range is in the header here). Every file spans the round's frames; the rows of the
+frames a person is absent in have every field empty, like an unselected joint.
 
 Layout (tab separated, as Pose2Sim's `make_trc` writes it)::
 
@@ -34,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from harvest_tasks.products.exports._common import ExportError, atomic_file, local_target
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.products.exports._common import ExportError, atomic_file, local_target, person_present
+from harvest_tasks.store.rounds import RoundData, read_finished_persons
 
 AXES = ("pose2sim", "world")
 # TRC (X, Y, Z) = world[PERMUTATION]
@@ -92,33 +99,73 @@ def trc_text(points: np.ndarray, marker_names: list[str], fps: float, frame_star
     return "\n".join(lines) + "\n"
 
 
-def export_trc(store_uri: str | os.PathLike, session_id: str, out: str | os.PathLike, round_index: int = 0,
-               fps: float | None = None, session=None, axes: str = "pose2sim", units: str = "m",
-               unselected: str = "empty", marker_names: str = "harvest") -> Path:
-    """Write the round's means as a TRC file (see the module doc); fps from `fps` or the session's
-    manifest. Refuses an unfinished round before anything is written."""
+def trc_person_path(out: Path, person_id: int) -> Path:
+    """Person `person_id`'s file of a round with several people: `<stem>_P<id><suffix>` beside `out`."""
+    return out.with_name(f"{out.stem}_P{person_id}{out.suffix}")
+
+
+def person_trc_text(data: RoundData, fps: float, file_name: str, axes: str = "pose2sim", units: str = "m",
+                    unselected: str = "empty", marker_names: str = "harvest") -> str:
+    """TRC text of one person's means: frames it is absent in and (unless `unselected="keep"`)
+    joints not selected are written as `unselected` ("empty" fields or the text "NaN")."""
+    points = data.mean.copy()
+    points[~person_present(data)] = np.nan
+    if unselected != "keep":
+        points[~data.selected] = np.nan
+    names = list(data.joint_names)
+    if marker_names == "pose2sim":
+        names = [pose2sim_marker_name(n) for n in names]
+    return trc_text(world_to_trc(points, axes), names, fps, data.frame_start, units, file_name,
+                    "NaN" if unselected == "nan" else "")
+
+
+def _trc_files(store_uri, session_id: str, out, round_index: int, fps: float | None, session, axes: str,
+               units: str, unselected: str, marker_names: str) -> list[tuple[Path, str]]:
+    """(path, text) of every person's TRC file, checked and made before anything is written."""
     if unselected not in ("empty", "nan", "keep"):
         raise ExportError(f"TRC unselected must be 'empty', 'nan' or 'keep', got {unselected!r}")
     if marker_names not in ("harvest", "pose2sim"):
         raise ExportError(f"TRC marker_names must be 'harvest' or 'pose2sim', got {marker_names!r}")
     world_to_trc(np.zeros(3), axes)  # validates axes
     out = local_target(out, "TRC")
-    data = read_finished_round(str(store_uri), session_id, round_index)
+    persons = read_finished_persons(str(store_uri), session_id, round_index)
     if fps is None and session is not None:
         fps = session.manifest.fps
     if fps is None or not fps > 0:
         raise ExportError(f"session {session_id} has no frame rate: set fps in its session.toml (TRC needs DataRate)")
-    points = data.mean.copy()
-    if unselected != "keep":
-        points[~data.selected] = np.nan
-    names = list(data.joint_names)
-    if marker_names == "pose2sim":
-        names = [pose2sim_marker_name(n) for n in names]
-    text = trc_text(world_to_trc(points, axes), names, float(fps), data.frame_start, units, out.name,
-                    "NaN" if unselected == "nan" else "")
-    with atomic_file(out) as temporary:
-        temporary.write_text(text)
-    return out
+    paths = [out] if len(persons) == 1 else [trc_person_path(out, data.person_id) for data in persons]
+    return [(path, person_trc_text(data, float(fps), path.name, axes, units, unselected, marker_names))
+            for path, data in zip(paths, persons)]
+
+
+def _write(files: list[tuple[Path, str]]) -> list[Path]:
+    for path, text in files:
+        with atomic_file(path) as temporary:
+            temporary.write_text(text)
+    return [path for path, _ in files]
+
+
+def export_trc_persons(store_uri: str | os.PathLike, session_id: str, out: str | os.PathLike, round_index: int = 0,
+                       fps: float | None = None, session=None, axes: str = "pose2sim", units: str = "m",
+                       unselected: str = "empty", marker_names: str = "harvest") -> list[Path]:
+    """Write every person's TRC file (see the module doc: `out` for one subject, `<stem>_P<id>`
+    otherwise) and return their paths in the order of the persons table; fps from `fps` or the
+    session's manifest. Refuses an unfinished round before anything is written."""
+    return _write(_trc_files(store_uri, session_id, out, round_index, fps, session, axes, units, unselected,
+                             marker_names))
+
+
+def export_trc(store_uri: str | os.PathLike, session_id: str, out: str | os.PathLike, round_index: int = 0,
+               fps: float | None = None, session=None, axes: str = "pose2sim", units: str = "m",
+               unselected: str = "empty", marker_names: str = "harvest") -> Path:
+    """Write a one-subject round's means as the TRC file `out` (see the module doc); fps from `fps`
+    or the session's manifest. Refuses an unfinished round, and a round of several people
+    (export_trc_persons writes those), before anything is written."""
+    files = _trc_files(store_uri, session_id, out, round_index, fps, session, axes, units, unselected, marker_names)
+    if len(files) > 1:
+        raise ExportError(f"session {session_id} round {round_index} has {len(files)} people: "
+                          "export_trc_persons writes one TRC per person")
+    return _write(files)[0]
 
 
 @dataclass

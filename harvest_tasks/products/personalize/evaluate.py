@@ -26,7 +26,7 @@ from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.evaluation import no_groundtruth
 from harvest_tasks.products.report.figures import RoundData
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.store.rounds import finished_round_group, read_subject
 from storage_schemas.configs import PipelineConfig
 
 __all__ = ["loco_errors", "reprojection_errors", "heldout_figures", "target_agreement", "round_crop_heatmaps",
@@ -47,9 +47,9 @@ def _stats(errors: np.ndarray, prefix: str) -> dict[str, float]:
 
 def reprojection_errors(session: Session, group, frames: np.ndarray) -> np.ndarray:
     """(F, C, J) pixel distance between the round's pose projected into each view and its peaks."""
-    sel = (np.asarray(frames),)
-    mean = np.asarray(group["mean"].get_orthogonal_selection(sel), np.float64)
-    peaks = np.asarray(group["peaks"].get_orthogonal_selection(sel), np.float64)
+    frames = np.asarray(frames)
+    mean = np.asarray(read_subject(group, "mean", frames), np.float64)
+    peaks = np.asarray(read_subject(group, "peaks", frames), np.float64)
     projected = np.moveaxis(session.rig.project(np.nan_to_num(mean)), 0, 1)  # (F, C, J, 2)
     error = np.linalg.norm(projected - peaks[..., :2], axis=-1)
     return np.where(np.isfinite(mean).all(-1)[:, None], error, np.nan)
@@ -85,7 +85,7 @@ def heldout_figures(session: Session, store_uri: str, round_index: int, frames: 
     figures: dict = {"round": round_index, "frames": int(len(frames)),
                      "model": group.attrs.get("heatmap_model")}
     reprojection = reprojection_errors(session, group, frames)
-    selected = np.asarray(group["selected"].get_orthogonal_selection((frames,)), bool)
+    selected = np.asarray(read_subject(group, "selected", frames), bool)
     figures.update(_stats(reprojection, "reprojection"))
     figures.update(_stats(np.where(selected[:, None], reprojection, np.nan), "reprojection_selected"))
     figures["selected_fraction"] = round(float(selected.mean()), 4)
@@ -164,8 +164,8 @@ def reference_joint_errors(group, reference_group, frames: np.ndarray) -> np.nda
             raise HarvestError(f"the reference round covers frames {reference_group.attrs.get('frame_start')}:"
                              f"{reference_group.attrs.get('frame_stop')}, the round {group.attrs.get('frame_start')}:"
                              f"{group.attrs.get('frame_stop')}: harvest both over the same frames")
-    sel = (np.asarray(frames, np.int64),)
-    return joint_errors(group["mean"].get_orthogonal_selection(sel), reference_group["mean"].get_orthogonal_selection(sel))
+    frames = np.asarray(frames, np.int64)
+    return joint_errors(read_subject(group, "mean", frames), read_subject(reference_group, "mean", frames))
 
 
 def unseen_camera_errors(model, reference_session: Session, reference_group, cameras: list[str],
@@ -179,7 +179,7 @@ def unseen_camera_errors(model, reference_session: Session, reference_group, cam
     scores = round_crop_heatmaps(model, reference_session, reference_group, frames, cameras)
     rois = np.asarray(reference_group["rois"].get_orthogonal_selection((frames, columns)), np.float64)
     peaks, _ = heatmap_peaks(scores, rois)
-    mean = np.asarray(reference_group["mean"].get_orthogonal_selection((frames,)), np.float64)
+    mean = np.asarray(read_subject(reference_group, "mean", frames), np.float64)
     projected = np.moveaxis(reference_session.rig.subset(cameras).project(np.nan_to_num(mean)), 0, 1)
     error = np.linalg.norm(peaks - projected, axis=-1)
     return np.where(np.isfinite(mean).all(-1)[:, None], error, np.nan)
@@ -192,7 +192,7 @@ def reference_figures(session: Session, group, reference_session: Session, refer
     0.05 and 0.1 world units (5 and 10 cm on metric rigs); and, given the round's `model`, the 2D
     error in the reference's cameras that the round's session left out (image px)."""
     errors = reference_joint_errors(group, reference_group, frames)
-    selected = np.asarray(reference_group["selected"].get_orthogonal_selection((np.asarray(frames, np.int64),)), bool)
+    selected = np.asarray(read_subject(reference_group, "selected", np.asarray(frames, np.int64)), bool)
     figures: dict = {}
     for name, e in (("reference_3d", errors), ("reference_3d_selected", np.where(selected, errors, np.nan))):
         e = e[np.isfinite(e)]

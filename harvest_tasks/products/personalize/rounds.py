@@ -98,9 +98,10 @@ def next_round_config(config: PipelineConfig, model_spec: str) -> PipelineConfig
 
 
 def check_personalizable(session: Session) -> None:
-    if session.external_heatmaps is not None:
+    if session.evidence != "video":
+        given = session.manifest.heatmaps or session.manifest.keypoints
         raise SessionError(
-            f"session {session.session_id} brings its own heatmaps ({session.manifest.heatmaps}) and no videos: "
+            f"session {session.session_id} brings its own {session.evidence} ({given}) and no videos: "
             "personalisation fine-tunes the 2D model on the video frames, so it needs videos/<camera>.mp4")
 
 

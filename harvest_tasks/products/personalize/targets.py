@@ -21,6 +21,7 @@ import zarr
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.selection.rules import select_most_confident
+from harvest_tasks.store.rounds import read_subject
 
 __all__ = ["ViewAnnotations", "gaussian_heatmaps", "project_to_heatmaps", "view_annotations"]
 
@@ -72,13 +73,13 @@ def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarr
     selection = (frames,)
     rois = np.asarray(round_group["rois"].get_orthogonal_selection(selection), np.float64)
     if arm in ("ps-sel", "ps"):
-        mean = np.asarray(round_group["mean"].get_orthogonal_selection(selection), np.float64)
+        mean = np.asarray(read_subject(round_group, "mean", frames), np.float64)
         uv, mask = project_to_heatmaps(rig, mean, rois)
         if arm == "ps-sel":
-            selected = np.asarray(round_group["selected"].get_orthogonal_selection(selection), bool)
+            selected = np.asarray(read_subject(round_group, "selected", frames), bool)
             mask &= selected[:, None]
     elif arm in ("hm", "hm-sel"):
-        peaks = np.asarray(round_group["peaks"].get_orthogonal_selection(selection), np.float64)
+        peaks = np.asarray(read_subject(round_group, "peaks", frames), np.float64)
         uv = apply_affine(rois[:, :, None], peaks[..., :2])
         scores = peaks[..., 2]
         mask = np.isfinite(uv).all(-1) & np.isfinite(scores)

@@ -1,6 +1,7 @@
-"""A self-contained HTML report of a round: summary tables, the pictures as base64 PNG and an
-interactive 3D viewer (plain JavaScript on a <canvas>, data embedded as JSON). Nothing is fetched
-from the network: no external scripts, styles, fonts or images."""
+"""A self-contained HTML report of a round: summary tables (per person when there are several),
+the pictures as base64 PNG and an interactive 3D viewer (plain JavaScript on a <canvas>, data
+embedded as JSON; several people each in the colour of their id). Nothing is fetched from the
+network: no external scripts, styles, fonts or images."""
 
 from __future__ import annotations
 
@@ -9,13 +10,13 @@ import html
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from harvest_tasks.products.report._io import write_bytes
-from harvest_tasks.products.report.figures import RoundData, RoundFigures
-from harvest_tasks.products.report.pictures import joint_side
+from harvest_tasks.products.report.figures import JointFigures, RoundData, RoundFigures, as_persons, present_frames
+from harvest_tasks.products.report.pictures import joint_side, person_hex
 
 DATA_ELEMENT_ID = "harvest-data"
 
@@ -38,14 +39,17 @@ _VIEWER_JS = r"""
   const slider = document.getElementById("frame"), label = document.getElementById("frame-label");
   const play = document.getElementById("play"), showCams = document.getElementById("cameras");
   const COLOURS = {l: "#ff8c00", r: "#288cff", c: "#3cdc5a"};
-  const F = D.joints.length, J = D.joint_names.length;
+  // Per frame, one skeleton per present person; one person's rounds carry joints/selected only.
+  const SKELETONS = D.skeletons || D.joints.map((pose, f) => [{person: 0, joints: pose, selected: D.selected[f]}]);
+  const PERSONS = D.persons || [{id: 0, colour: null}];
+  const F = SKELETONS.length, J = D.joint_names.length;
   let yaw = -0.7, pitch = 0.35, zoom = 1.0, frame = 0, timer = null;
 
   // Frame the view on every harvested joint of the session (and the cameras when shown).
   function bounds(withCameras) {
     const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
     const add = p => { if (p) for (let k = 0; k < 3; k++) { lo[k] = Math.min(lo[k], p[k]); hi[k] = Math.max(hi[k], p[k]); } };
-    D.joints.forEach(f => f.forEach(add));
+    SKELETONS.forEach(f => f.forEach(s => s.joints.forEach(add)));
     if (withCameras) D.cameras.forEach(c => add(c.center));
     if (!isFinite(lo[0])) return {centre: [0, 0, 0], radius: 1, floor: 0};
     const centre = lo.map((v, k) => (v + hi[k]) / 2);
@@ -97,20 +101,31 @@ _VIEWER_JS = r"""
         if (p) { g.fillRect(p[0] - 4, p[1] - 4, 8, 8); g.fillText(c.name, p[0] + 6, p[1] - 6); }
       });
     }
-    const pose = D.joints[frame], sel = D.selected[frame];
-    D.edges.forEach(e => {
-      if (pose[e[0]] && pose[e[1]]) line(pose[e[0]], pose[e[1]], COLOURS[D.side[e[1]]], 3);
+    let chosen = 0;
+    SKELETONS[frame].forEach(s => {
+      const pose = s.joints, sel = s.selected, person = PERSONS[s.person];
+      const colour = j => person.colour || COLOURS[D.side[j]];
+      D.edges.forEach(e => {
+        if (pose[e[0]] && pose[e[1]]) line(pose[e[0]], pose[e[1]], colour(e[1]), 3);
+      });
+      let top = null;
+      for (let j = 0; j < J; j++) {
+        if (!pose[j]) continue;
+        const p = project(pose[j]);
+        if (!p) continue;
+        if (!top || p[1] < top[1]) top = p;
+        g.beginPath(); g.arc(p[0], p[1], sel[j] ? 5 : 4, 0, 2 * Math.PI);
+        if (sel[j]) { g.fillStyle = colour(j); g.fill(); g.strokeStyle = "#fff"; g.lineWidth = 1.5; g.stroke(); }
+        else { g.strokeStyle = colour(j); g.lineWidth = 1.5; g.stroke(); }
+      }
+      if (PERSONS.length > 1 && top) {
+        g.fillStyle = person.colour; g.font = "12px sans-serif"; g.fillText("id " + person.id, top[0] + 6, top[1] - 8);
+      }
+      chosen += sel.reduce((a, b) => a + b, 0);
     });
-    for (let j = 0; j < J; j++) {
-      if (!pose[j]) continue;
-      const p = project(pose[j]);
-      if (!p) continue;
-      g.beginPath(); g.arc(p[0], p[1], sel[j] ? 5 : 4, 0, 2 * Math.PI);
-      if (sel[j]) { g.fillStyle = COLOURS[D.side[j]]; g.fill(); g.strokeStyle = "#fff"; g.lineWidth = 1.5; g.stroke(); }
-      else { g.strokeStyle = COLOURS[D.side[j]]; g.lineWidth = 1.5; g.stroke(); }
-    }
-    const chosen = sel.reduce((a, b) => a + b, 0);
-    label.textContent = "frame " + D.frames[frame] + "  (" + (frame + 1) + "/" + F + ", " + chosen + "/" + J + " joints selected)";
+    const people = SKELETONS[frame].length;
+    label.textContent = "frame " + D.frames[frame] + "  (" + (frame + 1) + "/" + F + ", " +
+      (PERSONS.length > 1 ? people + " persons, " + chosen + "/" + people * J : chosen + "/" + J) + " joints selected)";
   }
 
   function setFrame(f) { frame = ((f % F) + F) % F; slider.value = frame; draw(); }
@@ -152,32 +167,45 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def viewer_data(data: RoundData, rig=None, fps: float | None = None, max_frames: int = 3000,
+def _pose(points: np.ndarray) -> list:
+    """(J, 3) -> J x [x, y, z] or null (a joint without a pose)."""
+    return [[round(float(v), 4) for v in p] if np.isfinite(p).all() else None for p in points]
+
+
+def viewer_data(data: RoundData | Sequence[RoundData], rig=None, fps: float | None = None, max_frames: int = 3000,
                 start_frame: int | None = None) -> dict:
-    """The JSON the viewer embeds: joints (frames x J x [x, y, z] or null), selected (frames x J
-    0/1), session frame numbers, skeleton edges, joint sides, cameras. Long rounds are subsampled
-    to at most `max_frames` frames (evenly strided)."""
-    stride = max(1, math.ceil(data.num_frames / max_frames))
-    frames = np.arange(0, data.num_frames, stride)
-    joints = []
-    for f in frames:
-        pose = data.mean[f]
-        joints.append([[round(float(v), 4) for v in p] if np.isfinite(p).all() else None for p in pose])
+    """The JSON the viewer embeds: session frame numbers, skeleton edges, joint sides, cameras,
+    persons (id and "#rrggbb" colour; null colour for one person, whose joints go by side) and the
+    poses. One person: joints (frames x J x [x, y, z] or null) and selected (frames x J 0/1).
+    Several: skeletons, per frame one {person (index into persons), joints, selected} per present
+    person. Long rounds are subsampled to at most `max_frames` frames (evenly strided)."""
+    persons = as_persons(data)
+    first = persons[0]
+    stride = max(1, math.ceil(first.num_frames / max_frames))
+    frames = np.arange(0, first.num_frames, stride)
     cameras = [] if rig is None else [{"name": c.name, "center": [round(float(v), 4) for v in c.center]} for c in rig]
     start = 0 if start_frame is None else int(np.argmin(np.abs(frames - start_frame)))
-    return {
-        "session_id": data.session_id,
-        "round": data.round_index,
+    several = len(persons) > 1
+    payload = {
+        "session_id": first.session_id,
+        "round": first.round_index,
         "fps": float(fps or 30.0) / stride,
-        "frames": [int(data.frame_start + f) for f in frames],
+        "frames": [int(first.frame_start + f) for f in frames],
         "start_frame": start,
-        "joint_names": list(data.joint_names),
-        "side": [joint_side(n)[0] for n in data.joint_names],
-        "edges": [list(e) for e in data.edges],
-        "joints": joints,
-        "selected": data.selected[frames].astype(int).tolist(),
-        "cameras": cameras,
+        "joint_names": list(first.joint_names),
+        "side": [joint_side(n)[0] for n in first.joint_names],
+        "edges": [list(e) for e in first.edges],
+        "persons": [{"id": p.person_id, "colour": person_hex(p.person_id) if several else None} for p in persons],
     }
+    if several:
+        present = [present_frames(p) for p in persons]
+        payload["skeletons"] = [[{"person": k, "joints": _pose(p.mean[f]), "selected": p.selected[f].astype(int).tolist()}
+                                 for k, p in enumerate(persons) if present[k][f]] for f in frames]
+    else:
+        payload["joints"] = [_pose(first.mean[f]) for f in frames]
+        payload["selected"] = first.selected[frames].astype(int).tolist()
+    payload["cameras"] = cameras
+    return payload
 
 
 def _embed_json(value: dict) -> str:
@@ -185,9 +213,45 @@ def _embed_json(value: dict) -> str:
     return json.dumps(value, separators=(",", ":"), allow_nan=False).replace("<", "\\u003c")
 
 
-def report_html(data: RoundData, figures: RoundFigures, pictures: Mapping[str, bytes] | None = None,
-                rig=None, fps: float | None = None, max_frames: int = 3000, frame: int | None = None) -> str:
-    """The report as one HTML string (no network references)."""
+def _joints_table(joints: Sequence[JointFigures], groundtruth: bool) -> str:
+    header = ["joint", "selected %", "reprojection px", "mean log det cov"] + (["MPJPE all", "MPJPE selected"] if groundtruth else [])
+    rows = [[j.joint, f"{100 * j.selected_fraction:.1f}", _number(j.reprojection_px), _number(j.log_det_cov, 4)]
+            + ([_number(j.mpjpe_all), _number(j.mpjpe_selected)] if groundtruth else []) for j in joints]
+    return _table(header, rows)
+
+
+def _limbs_table(lengths: Mapping[str, float], stability: Mapping[str, float]) -> str:
+    rows = [[limb, _number(length), _number(stability.get(limb))] for limb, length in lengths.items()]
+    return _table(["limb", "length (world units)", "std / median (%)"], rows)
+
+
+def _person_sections(figures: RoundFigures, groundtruth: bool) -> list[str]:
+    """The persons table, then per person its joints and limbs."""
+    header = ["person", "colour", "first frame", "last frame", "frames present", "selected %",
+              "reprojection px (all / selected)", "limb-length variation %", "mean log det cov"]
+    header += ["MPJPE all / selected"] if groundtruth else []
+    rows = [[str(p.person_id), person_hex(p.person_id), str(p.first_frame), str(p.last_frame), str(p.frames_present),
+             f"{100 * p.selected_fraction:.1f}", f"{_number(p.reprojection_px)} / {_number(p.reprojection_px_selected)}",
+             _number(p.limb_stability_pct_median), _number(p.log_det_cov, 4)]
+            + ([f"{_number(p.mpjpe_all)} / {_number(p.mpjpe_selected)}"] if groundtruth else []) for p in figures.persons]
+    parts = ["<h2>Persons</h2>", _table(header, rows)]
+    for p in figures.persons:
+        parts += [f'<h2 id="person-{p.person_id}">Person {p.person_id}</h2>',
+                  f'<p class="note">frames {p.first_frame}–{p.last_frame} ({p.frames_present} present), '
+                  f"{p.empty_frames} without a pose</p>",
+                  "<h3>Joints</h3>", _joints_table(p.joints, groundtruth),
+                  "<h3>Limbs</h3>", _limbs_table(p.limb_lengths, p.limb_stability_pct)]
+    return parts
+
+
+def report_html(data: RoundData | Sequence[RoundData], figures: RoundFigures, pictures: Mapping[str, bytes] | None = None,
+                rig=None, fps: float | None = None, max_frames: int = 3000, frame: int | None = None,
+                notes: Sequence[str] = ()) -> str:
+    """The report as one HTML string (no network references): of one person (a RoundData) or of
+    every person of the round (persons table and a section per person). `notes`: lines shown
+    above the pictures (e.g. what the overlays are drawn on)."""
+    persons = as_persons(data)
+    several = len(persons) > 1
     f = figures
     title = f"Harvest report: {f.session_id} round {f.round_index}"
     gt = f.mpjpe_all is not None
@@ -199,32 +263,37 @@ def report_html(data: RoundData, figures: RoundFigures, pictures: Mapping[str, b
         ["median reprojection error (all / selected)", f"{_number(f.reprojection_px)} / {_number(f.reprojection_px_selected)} px"],
         ["median limb-length variation", f"{_number(f.limb_stability_pct_median)} %"],
     ]
+    if several:
+        summary.insert(1, ["persons (figures pool their present frames)", str(len(persons))])
     if gt:
         summary.append(["MPJPE all / selected (world units)", f"{_number(f.mpjpe_all)} / {_number(f.mpjpe_selected)}"])
     if f.total_seconds is not None:
         summary.append(["total stage time", f"{_number(f.total_seconds)} s"])
-    joint_header = ["joint", "selected %", "reprojection px", "mean log det cov"] + (["MPJPE all", "MPJPE selected"] if gt else [])
-    joint_rows = [[j.joint, f"{100 * j.selected_fraction:.1f}", _number(j.reprojection_px), _number(j.log_det_cov, 4)]
-                  + ([_number(j.mpjpe_all), _number(j.mpjpe_selected)] if gt else []) for j in f.joints]
-    limb_rows = [[limb, _number(length), _number(f.limb_stability_pct.get(limb))] for limb, length in f.limb_lengths.items()]
+    viewer_note = "Drag to orbit, wheel to zoom. Filled: selected (harvested) joints; hollow: not selected."
+    if several:
+        viewer_note += " Each person in the colour of its id."
     parts = [
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title><style>{_STYLE}</style></head><body>",
         f"<h1>{html.escape(title)}</h1>",
         "<h2>Summary</h2>", _table(["figure", "value"], summary),
         "<h2>3D viewer</h2>",
-        '<p class="note">Drag to orbit, wheel to zoom. Filled: selected (harvested) joints; hollow: not selected.</p>',
+        f'<p class="note">{html.escape(viewer_note)}</p>',
         '<canvas id="viewer" width="900" height="560"></canvas>',
         '<div class="controls"><button id="play" type="button">Play</button> '
         '<input id="frame" type="range" min="0" max="0" value="0" step="1"> <span id="frame-label"></span> '
         '<label><input id="cameras" type="checkbox"> cameras</label></div>',
-        "<h2>Joints</h2>", _table(joint_header, joint_rows),
-        "<h2>Limbs</h2>", _table(["limb", "length (world units)", "std / median (%)"], limb_rows),
     ]
+    if several:
+        parts += _person_sections(f, gt)
+    else:
+        parts += ["<h2>Joints</h2>", _joints_table(f.joints, gt),
+                  "<h2>Limbs</h2>", _limbs_table(f.limb_lengths, f.limb_stability_pct)]
     if f.stage_seconds:
         parts += ["<h2>Stages</h2>", _table(["stage", "seconds"], [[k, _number(v)] for k, v in f.stage_seconds.items()])]
     if pictures:
         parts.append('<h2>Pictures</h2><div class="pics">')
+        parts += [f'<p class="note">{html.escape(note)}</p>' for note in notes]
         overlays = {k: v for k, v in pictures.items() if k.startswith("overlay-")}
         others = {k: v for k, v in pictures.items() if k not in overlays}
         for group, cls in ((overlays, "grid"), (others, "")):
@@ -236,7 +305,7 @@ def report_html(data: RoundData, figures: RoundFigures, pictures: Mapping[str, b
                                  f"<figcaption>{html.escape(name)}</figcaption></figure>")
                 parts.append("</div>")
         parts.append("</div>")
-    data_json = _embed_json(viewer_data(data, rig, fps, max_frames, frame))
+    data_json = _embed_json(viewer_data(persons, rig, fps, max_frames, frame))
     parts += [f'<script type="application/json" id="{DATA_ELEMENT_ID}">{data_json}</script>',
               f"<script>{_VIEWER_JS}</script>", "</body></html>"]
     return "\n".join(parts)

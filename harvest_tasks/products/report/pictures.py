@@ -1,12 +1,15 @@
 """Report pictures of a round: reprojection overlays per view, a 3D skeleton plot of a frame and a
-per-joint selection/uncertainty plot over time. Each is rendered to PNG bytes (`*_png`) and written
-beside the store by `write_pictures` (local directory or fsspec URI)."""
+per-joint selection/uncertainty plot over time (one per person). Each is rendered to PNG bytes
+(`*_png`) and written beside the store by `write_pictures` (local directory or fsspec URI).
+
+One person is drawn with its joints coloured by side; several people each in the colour of their
+id (`person_color`) and labelled with it."""
 
 from __future__ import annotations
 
 import io
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
@@ -15,7 +18,7 @@ import numpy as np
 
 from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
-from harvest_tasks.products.report.figures import RoundData
+from harvest_tasks.products.report.figures import RoundData, as_persons, present_frames
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -24,6 +27,10 @@ if TYPE_CHECKING:
 LEFT_RGB, RIGHT_RGB, CENTRE_RGB = (255, 140, 0), (40, 140, 255), (60, 220, 90)
 PEAK_RGB = (255, 0, 255)
 CANVAS_GREY = 64
+# Matplotlib's tab10, indexed by person id (repeating after ten): a person keeps its colour in
+# every picture and in the viewer.
+PERSON_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+                  (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
 
 
 def joint_side(name: str) -> str:
@@ -34,6 +41,32 @@ def joint_colors(joint_names) -> np.ndarray:
     """(J, 3) uint8 RGB colour of each joint (left orange, right blue, centre green)."""
     table = {"left": LEFT_RGB, "right": RIGHT_RGB, "centre": CENTRE_RGB}
     return np.array([table[joint_side(n)] for n in joint_names], dtype=np.uint8)
+
+
+def person_color(person_id: int) -> tuple[int, int, int]:
+    """RGB colour of a person id (PERSON_PALETTE)."""
+    return PERSON_PALETTE[int(person_id) % len(PERSON_PALETTE)]
+
+
+def person_hex(person_id: int) -> str:
+    """"#rrggbb" of a person id."""
+    return "#{:02x}{:02x}{:02x}".format(*person_color(person_id))
+
+
+def skeleton_colors(persons: Sequence[RoundData]) -> list[np.ndarray]:
+    """(J, 3) uint8 RGB per person: by side for one person, the person's colour for several."""
+    if len(persons) == 1:
+        return [joint_colors(persons[0].joint_names)]
+    return [np.tile(np.array(person_color(p.person_id), np.uint8), (p.num_joints, 1)) for p in persons]
+
+
+def default_frame(persons: Sequence[RoundData]) -> int:
+    """The store frame pictures show: the one nearest the middle among those with the most people."""
+    persons = as_persons(persons)
+    num_frames = persons[0].num_frames
+    counts = np.sum([present_frames(p) for p in persons], axis=0)
+    candidates = np.flatnonzero(counts == counts.max())
+    return int(candidates[np.argmin(np.abs(candidates - num_frames // 2))])
 
 
 def encode_png(rgb: np.ndarray) -> bytes:
@@ -63,25 +96,11 @@ def _scale(size: tuple[int, int]) -> int:
     return max(2, round(min(size) / 160))
 
 
-def reprojection_overlay(data: RoundData, rig, frame: int, camera: int | str,
-                         background: np.ndarray | None = None, peaks: bool = True, label: bool = True) -> np.ndarray:
-    """(H, W, 3) RGB uint8 of one view at store frame `frame`: the harvested skeleton projected into
-    the image (bones from the skeleton tree; selected joints filled, unselected hollow) and the
-    view's heatmap peaks as small crosses. Background: the given RGB image (e.g. the video frame),
-    else the view's heatmaps warped back into the image, else a grey canvas of the camera's size."""
-    c = rig.index(camera) if isinstance(camera, str) else int(camera)
-    cam = rig[c]
-    width, height = cam.size
-    if background is not None:
-        image = np.ascontiguousarray(background[..., :3], dtype=np.uint8).copy()
-    else:
-        heatmaps = data.heatmaps(frame)
-        if heatmaps is not None and data.rois is not None:
-            image = heatmap_background(heatmaps[c], data.rois[frame, c], (width, height))
-        else:
-            image = np.full((height, width, 3), CANVAS_GREY, np.uint8)
-    r = _scale((width, height))
-    colors = [tuple(int(v) for v in rgb) for rgb in joint_colors(data.joint_names)]
+def _draw_person(image: np.ndarray, data: RoundData, cam, view: int, frame: int, colors: np.ndarray,
+                 peak_rgb: tuple[int, int, int], peaks: bool, label: str | None) -> None:
+    """Draw one person's projected skeleton, peaks and (if given) label into `image` in place."""
+    r = _scale(cam.size)
+    colors = [tuple(int(v) for v in rgb) for rgb in colors]
     means = data.mean[frame]
     finite = np.isfinite(means).all(-1)
     pixels, depth = cam.project_with_depth(np.where(finite[:, None], means, 0.0))
@@ -98,9 +117,9 @@ def reprojection_overlay(data: RoundData, rig, frame: int, camera: int | str,
             cv2.line(image, at(p), at(ch), colors[ch], max(1, r // 2 + 1), cv2.LINE_AA, shift)
     if peaks and data.peaks is not None:
         for j in range(data.num_joints):
-            x, y, _ = data.peaks[frame, c, j]
+            x, y, _ = data.peaks[frame, view, j]
             if np.isfinite(x) and np.isfinite(y):
-                cv2.drawMarker(image, (int(round(x)), int(round(y))), PEAK_RGB, cv2.MARKER_CROSS, 3 * r, max(1, r // 2))
+                cv2.drawMarker(image, (int(round(x)), int(round(y))), peak_rgb, cv2.MARKER_CROSS, 3 * r, max(1, r // 2))
     for j in range(data.num_joints):
         if not visible[j]:
             continue
@@ -108,8 +127,40 @@ def reprojection_overlay(data: RoundData, rig, frame: int, camera: int | str,
             cv2.circle(image, at(j), (r + 1) << shift, colors[j], -1, cv2.LINE_AA, shift)
         else:
             cv2.circle(image, at(j), (r + 1) << shift, colors[j], max(1, r // 2), cv2.LINE_AA, shift)
+    if label is not None and visible.any():
+        top = np.flatnonzero(visible)[np.argmin(pixels[visible, 1])]  # the highest joint in the image
+        x, y = int(round(pixels[top, 0])), int(round(pixels[top, 1])) - 3 * r
+        cv2.putText(image, label, (x, y), cv2.FONT_HERSHEY_SIMPLEX, r / 6, colors[top], max(1, r // 2), cv2.LINE_AA)
+
+
+def reprojection_overlay(data: RoundData | Sequence[RoundData], rig, frame: int, camera: int | str,
+                         background: np.ndarray | None = None, peaks: bool = True, label: bool = True) -> np.ndarray:
+    """(H, W, 3) RGB uint8 of one view at store frame `frame`: each present person's harvested
+    skeleton projected into the image (bones from the skeleton tree; selected joints filled,
+    unselected hollow) and the person's 2D peaks in the view as small crosses (magenta for one
+    person, the person's colour for several, each labelled with its id). Background: the given RGB
+    image (e.g. the video frame), else the view's heatmaps warped back into the image, else a grey
+    canvas of the camera's size (keypoint sessions have neither video nor heatmaps)."""
+    persons = as_persons(data)
+    c = rig.index(camera) if isinstance(camera, str) else int(camera)
+    cam = rig[c]
+    width, height = cam.size
+    if background is not None:
+        image = np.ascontiguousarray(background[..., :3], dtype=np.uint8).copy()
+    else:
+        heatmaps = persons[0].heatmaps(frame)
+        if heatmaps is not None and persons[0].rois is not None:
+            image = heatmap_background(heatmaps[c], persons[0].rois[frame, c], (width, height))
+        else:
+            image = np.full((height, width, 3), CANVAS_GREY, np.uint8)
+    several = len(persons) > 1
+    for person, colors in zip(persons, skeleton_colors(persons)):
+        if present_frames(person)[frame]:
+            _draw_person(image, person, cam, c, frame, colors, person_color(person.person_id) if several else PEAK_RGB,
+                         peaks, f"id {person.person_id}" if several else None)
     if label:
-        text = f"{cam.name}  frame {data.frame_start + frame}"
+        r = _scale((width, height))
+        text = f"{cam.name}  frame {persons[0].frame_start + frame}"
         cv2.putText(image, text, (2 * r, 5 * r), cv2.FONT_HERSHEY_SIMPLEX, r / 6, (255, 255, 255), max(1, r // 2), cv2.LINE_AA)
     return image
 
@@ -154,34 +205,47 @@ def _figure_png(fig: Figure, dpi: int = 100) -> bytes:
     return buffer.getvalue()
 
 
-def skeleton3d_png(data: RoundData, frame: int, rig=None, groundtruth: np.ndarray | None = None,
-                   size_px: int = 600) -> bytes:
-    """PNG of the harvested skeleton of store frame `frame` in 3D (Z up, equal axes): bones by side,
-    selected joints filled, unselected hollow; the cameras' positions as small markers if `rig` is
-    given; the (round-aligned) ground truth dashed if given."""
+def skeleton3d_png(data: RoundData | Sequence[RoundData], frame: int, rig=None,
+                   groundtruth: np.ndarray | Sequence[np.ndarray | None] | None = None, size_px: int = 600) -> bytes:
+    """PNG of the harvested skeletons of store frame `frame` in 3D (Z up, equal axes): bones by side
+    (one person) or in each person's colour with its id (several), selected joints filled,
+    unselected hollow; the cameras' positions as small markers if `rig` is given; the round-aligned
+    ground truth dashed if given ((F, J, 3) of one person, or one array or None per person)."""
     from matplotlib.lines import Line2D
 
+    persons = as_persons(data)
+    truths = [groundtruth] if isinstance(groundtruth, np.ndarray) else list(groundtruth or [None] * len(persons))
+    several = len(persons) > 1
     fig = _new_figure(figsize=(size_px / 100, size_px / 100))
     ax = fig.add_subplot(projection="3d")
-    means = data.mean[frame]
-    colors = joint_colors(data.joint_names) / 255.0
-    clouds = [means[np.isfinite(means).all(-1)]]
-    for p, c in data.edges:
-        segment = means[[p, c]]
-        if np.isfinite(segment).all():
-            ax.plot(segment[:, 0], segment[:, 1], segment[:, 2], color=colors[c], linewidth=2.5)
-    if groundtruth is not None:
-        gt = groundtruth[frame]
-        for p, c in data.edges:
-            segment = gt[[p, c]]
+    clouds = []
+    handles = []
+    for person, colors, truth in zip(persons, skeleton_colors(persons), truths):
+        if not present_frames(person)[frame]:
+            continue
+        means = person.mean[frame]
+        colors = colors / 255.0
+        finite = np.isfinite(means).all(-1)
+        clouds.append(means[finite])
+        for p, c in person.edges:
+            segment = means[[p, c]]
             if np.isfinite(segment).all():
-                ax.plot(segment[:, 0], segment[:, 1], segment[:, 2], color="0.4", linewidth=1, linestyle="--")
-    chosen = data.selected[frame] & np.isfinite(means).all(-1)
-    other = ~data.selected[frame] & np.isfinite(means).all(-1)
-    ax.scatter(*means[chosen].T, s=30, c=colors[chosen], depthshade=False)
-    ax.scatter(*means[other].T, s=30, facecolors="none", edgecolors=colors[other], depthshade=False)
-    handles = [Line2D([], [], marker="o", linestyle="", color="0.2", label="selected"),
-               Line2D([], [], marker="o", linestyle="", markerfacecolor="none", color="0.2", label="not selected")]
+                ax.plot(segment[:, 0], segment[:, 1], segment[:, 2], color=colors[c], linewidth=2.5)
+        if truth is not None:
+            for p, c in person.edges:
+                segment = truth[frame][[p, c]]
+                if np.isfinite(segment).all():
+                    ax.plot(segment[:, 0], segment[:, 1], segment[:, 2], color="0.4", linewidth=1, linestyle="--")
+        chosen = person.selected[frame] & finite
+        other = ~person.selected[frame] & finite
+        ax.scatter(*means[chosen].T, s=30, c=colors[chosen], depthshade=False)
+        ax.scatter(*means[other].T, s=30, facecolors="none", edgecolors=colors[other], depthshade=False)
+        if several and finite.any():
+            top = means[finite][np.argmax(means[finite, 2])]
+            ax.text(*top, f" id {person.person_id}", fontsize=8, color=colors[0])
+            handles.append(Line2D([], [], color=colors[0], linewidth=2.5, label=f"person {person.person_id}"))
+    handles += [Line2D([], [], marker="o", linestyle="", color="0.2", label="selected"),
+                Line2D([], [], marker="o", linestyle="", markerfacecolor="none", color="0.2", label="not selected")]
     if rig is not None:
         centres = np.array([cam.center for cam in rig])
         ax.scatter(*centres.T, marker="^", s=25, c="0.3", depthshade=False)
@@ -199,26 +263,35 @@ def skeleton3d_png(data: RoundData, frame: int, rig=None, groundtruth: np.ndarra
     ax.set_xlabel("X")
     ax.set_ylabel("Y")
     ax.set_zlabel("Z")
-    ax.set_title(f"{data.session_id} round {data.round_index} frame {data.frame_start + frame}")
-    if groundtruth is not None:
+    first = persons[0]
+    ax.set_title(f"{first.session_id} round {first.round_index} frame {first.frame_start + frame}")
+    if any(t is not None for t in truths):
         handles.append(Line2D([], [], linestyle="--", color="0.4", label="ground truth"))
     ax.legend(handles=handles, loc="upper left", fontsize=7)
     return _figure_png(fig)
 
 
-def uncertainty_png(data: RoundData, width_px: int = 900) -> bytes:
-    """PNG of log det(cov) per joint over time (top) and the harvested selection (bottom)."""
+def uncertainty_png(data: RoundData, width_px: int = 900, title: str = "") -> bytes:
+    """PNG of one person's log det(cov) per joint over time (top) and its harvested selection
+    (bottom; the selected share over the frames the person is present in). `title` prefixes the
+    plots' titles."""
     log_det = data.log_det_cov()
+    present = present_frames(data)
+    share = data.selected[present].mean() if present.any() else float("nan")
     fig = _new_figure(figsize=(width_px / 100, 0.17 * data.num_joints * 2 + 1.6))
     axes = fig.subplots(2, 1, sharex=True)
     extent = (data.frame_start - 0.5, data.frame_start + data.num_frames - 0.5, data.num_joints - 0.5, -0.5)
     image = axes[0].imshow(log_det.T, aspect="auto", interpolation="nearest", cmap="viridis", extent=extent)
     fig.colorbar(image, ax=axes[0], label="log det cov")
-    axes[0].set_title("uncertainty per joint (smaller is surer)")
-    selection = axes[1].imshow(data.selected.T.astype(float), aspect="auto", interpolation="nearest", cmap="Greens",
-                               vmin=0, vmax=1, extent=extent)
-    fig.colorbar(selection, ax=axes[1], ticks=[0, 1], label="selected")
-    axes[1].set_title(f"selected ({100 * data.selected.mean():.0f} % of joints)")
+    axes[0].set_title(f"{title}uncertainty per joint (smaller is surer)")
+    selection = np.where(present[:, None], data.selected, np.nan).T
+    absent = "" if present.all() else ", grey: absent"
+    if absent:  # frames without the person show the axes' face; not selected is near white
+        for ax in axes:
+            ax.set_facecolor("0.8")
+    image = axes[1].imshow(selection, aspect="auto", interpolation="nearest", cmap="Greens", vmin=0, vmax=1, extent=extent)
+    fig.colorbar(image, ax=axes[1], ticks=[0, 1], label="selected")
+    axes[1].set_title(f"{title}selected ({100 * share:.0f} % of joints{absent})")
     axes[1].set_xlabel("frame")
     for ax in axes:
         ax.set_yticks(range(data.num_joints), data.joint_names, fontsize=6)
@@ -226,22 +299,31 @@ def uncertainty_png(data: RoundData, width_px: int = 900) -> bytes:
     return _figure_png(fig)
 
 
-def render_pictures(data: RoundData, rig, frame: int | None = None, groundtruth: np.ndarray | None = None,
+def render_pictures(data: RoundData | Sequence[RoundData], rig, frame: int | None = None,
+                    groundtruth: np.ndarray | Sequence[np.ndarray | None] | None = None,
                     backgrounds: Mapping[str, np.ndarray] | None = None, show_cameras: bool = False) -> dict[str, bytes]:
-    """{file name: PNG bytes}: one overlay per view and the 3D skeleton of `frame` (default: the
-    middle frame; cameras drawn if `show_cameras`, which makes the body small), and the
-    uncertainty plot. `backgrounds`: RGB images per camera name (see `video_backgrounds`)."""
-    frame = data.num_frames // 2 if frame is None else int(frame)
-    if not 0 <= frame < data.num_frames:
-        raise ValueError(f"frame {frame} is outside the round's {data.num_frames} frames")
+    """{file name: PNG bytes}: one overlay per view and the 3D skeletons of `frame` (default:
+    default_frame; cameras drawn if `show_cameras`, which makes the bodies small), and the
+    uncertainty plot (`uncertainty.png` of one person, `uncertainty-person-<id>.png` of each of
+    several). `backgrounds`: RGB images per camera name (see `video_backgrounds`); `groundtruth`:
+    as skeleton3d_png."""
+    persons = as_persons(data)
+    first = persons[0]
+    frame = default_frame(persons) if frame is None else int(frame)
+    if not 0 <= frame < first.num_frames:
+        raise ValueError(f"frame {frame} is outside the round's {first.num_frames} frames")
     backgrounds = backgrounds or {}
-    tag = f"f{data.frame_start + frame:06d}"
+    tag = f"f{first.frame_start + frame:06d}"
     out = {}
     for cam in rig:
-        image = reprojection_overlay(data, rig, frame, cam.name, backgrounds.get(cam.name))
+        image = reprojection_overlay(persons, rig, frame, cam.name, backgrounds.get(cam.name))
         out[f"overlay-{safe_file_name('camera', cam.name)}-{tag}.png"] = encode_png(image)
-    out[f"skeleton3d-{tag}.png"] = skeleton3d_png(data, frame, rig if show_cameras else None, groundtruth)
-    out["uncertainty.png"] = uncertainty_png(data)
+    out[f"skeleton3d-{tag}.png"] = skeleton3d_png(persons, frame, rig if show_cameras else None, groundtruth)
+    if len(persons) == 1:
+        out["uncertainty.png"] = uncertainty_png(first)
+    else:
+        for person in persons:
+            out[f"uncertainty-person-{person.person_id}.png"] = uncertainty_png(person, title=f"person {person.person_id}: ")
     return out
 
 

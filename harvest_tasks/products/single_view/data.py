@@ -15,7 +15,7 @@ from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.store.rounds import finished_round_group, read_subject
 
 __all__ = ["SingleViewSet", "root_indices", "camera_targets", "single_view_samples", "latest_round"]
 
@@ -100,8 +100,8 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
                         session_index: int = 0, progress: Callable[[int, int], None] | None = None) -> SingleViewSet:
     """Samples of a session's harvested round (default: the latest finished) on store-local `frames`
     (default all); views without any selected joint are left out."""
-    if session.external_heatmaps is not None:
-        raise SessionError(f"session {session.session_id} has heatmaps but no videos: the single-view network "
+    if session.evidence != "video":
+        raise SessionError(f"session {session.session_id} has {session.evidence} but no videos: the single-view network "
                            "trains on the video frames, so it needs videos/<camera>.mp4")
     from harvest_tasks.heatmaps.registry import load_heatmap_model
     from harvest_tasks.heatmaps.video import open_frames
@@ -113,8 +113,8 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     spec = group.attrs.get("heatmap_model", "blazepose-full")
     geometry = load_heatmap_model(spec, "cpu")  # the crop geometry the round's ROIs were made with
     sel = (frames,)
-    mean = np.asarray(group["mean"].get_orthogonal_selection(sel), np.float64)
-    selected = np.asarray(group["selected"].get_orthogonal_selection(sel), bool)
+    mean = np.asarray(read_subject(group, "mean", frames), np.float64)
+    selected = np.asarray(read_subject(group, "selected", frames), bool)
     rois = np.asarray(group["rois"].get_orthogonal_selection(sel), np.float64)
     names = session.skeleton.joint_names
     xyz, ok = camera_targets(session, mean, rois, geometry.input_size, geometry.heatmap_size,

@@ -1,0 +1,88 @@
+"""`harvest bench shelf --data DIR`: every person on the Shelf test range (301 frames, 5 cameras),
+harvested by `harvest run` as a user runs it, scored against the ground truth.
+
+The session is built from the distribution's OpenPose BODY_25 candidates as a keypoint session
+(Pose2Sim's layout: pose/<camera>/<camera>_<frame>.json): per view and frame the candidates are
+grouped into 2D people by their part affinities, as OpenPose itself groups them, and written as
+its JSON. Harvest then finds the people across views, tracks them and solves each one's exact PS
+from its own 2D joints (docs/method.md, Several people). Nothing here reads the ground truth
+before the scoring, and nothing is fitted to it: the one setting the benchmark chooses is the PS
+grid (`GRID_SIZE` voxels over the 2.2 m cube), for speed. The scores follow the data's README:
+PCP per actor (1-3) and average, under the published protocol (each actor against the closest
+prediction) and one-to-one (each prediction to one actor, a missed actor scores zero), and MPJPE.
+
+    harvest bench shelf --data ../shared/data/shelf [--json]
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.bench_throughput import harvest_run
+from harvest_tasks.multiperson.paf_grouping import group_people
+from harvest_tasks.products.evaluation.shelf_scoring import coco17_to_shelf, score_shelf_protocols
+from harvest_tasks.session.calibration import save_calibration_toml
+from harvest_tasks.session.keypoints import write_pose_folders
+from harvest_tasks.session.shelf import BODY25_PAF_PAIRS, read_shelf
+from harvest_tasks.store.rounds import read_finished_persons
+
+GRID_SIZE = 32  # 6.9 cm voxels over a person's 2.2 m cube
+SESSION_ID = "shelf"
+
+
+def build_shelf_session(data: str | Path, root: str | Path) -> tuple[Path, list]:
+    """A keypoint session of the Shelf candidates in `root` (module doc) -> its path and the
+    ground truth (per frame, actor -> (14, 3) metres), which the session does not hold."""
+    shelf = read_shelf(data)
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    names = shelf.cameras.names
+    people = [[np.array(group_people(shelf.candidates[camera][f].joints, shelf.candidates[camera][f].pafs,
+                                     BODY25_PAF_PAIRS)).reshape(-1, 25, 3) for camera in names]
+              for f in range(len(shelf.groundtruth))]
+    write_pose_folders(root / "pose", people, names)
+    save_calibration_toml(shelf.cameras, root / "calibration.toml")
+    (root / "session.toml").write_text(
+        f'session_id = "{SESSION_ID}"\ncalibration = "calibration.toml"\nkeypoints = "pose"\n'
+        'keypoint_layout = "body_25"\nskeleton = "coco17"\n')
+    (root / "config.toml").write_text(f"[fusion]\ngrid_size = {GRID_SIZE}\n")
+    return root, shelf.groundtruth
+
+
+def _scores(poses: np.ndarray, groundtruth: list) -> dict:
+    """PCP and MPJPE of per-person poses (F, P, 17, 3) in coco17, NaN where a person is absent."""
+    predictions = [coco17_to_shelf(frame[np.isfinite(frame).all(-1).any(-1)]) for frame in poses]
+    return {protocol: {"actors": {str(actor + 1): round(pcp, 2) for actor, pcp in score.actor_pcp.items()},
+                       "average": round(score.average_pcp, 2), "mpjpe_mm": round(score.mpjpe_mm, 1)}
+            for protocol, score in score_shelf_protocols(predictions, groundtruth).items()}
+
+
+def bench_shelf(data: str | Path | None = None, work: str | Path | None = None) -> dict:
+    if data is None:
+        raise ValueError("the shelf benchmark needs --data DIR: the Shelf directory (calibration.json, detection/, gt.txt)")
+    with tempfile.TemporaryDirectory(prefix="harvest-shelf-", dir=work) as scratch:
+        started = time.perf_counter()
+        session, groundtruth = build_shelf_session(data, Path(scratch) / SESSION_ID)
+        build_s = time.perf_counter() - started
+        store = Path(scratch) / "store"
+        run = harvest_run(session, store, "--config", str(session / "config.toml"))
+        persons = read_finished_persons(store, SESSION_ID)
+    poses = np.stack([person.mean for person in persons], axis=1)  # (F, P, 17, 3)
+    num_frames = len(groundtruth)
+    return {
+        "benchmark": "shelf",
+        "input": "OpenPose BODY_25 candidates of the data, PAF-grouped per view, as a keypoint session",
+        "frames": num_frames,
+        "ps_grid": GRID_SIZE,
+        "pcp": _scores(poses, groundtruth),
+        "persons_tracked": len(persons),
+        "people_per_frame": round(float(np.isfinite(poses).all(-1).any(-1).sum(1).mean()), 2),
+        "harvest_run_wall_s": run["wall_s"],
+        "seconds_per_frame": round(run["wall_s"] / num_frames, 4),
+        "stage_s": run["stage_s"],
+        "session_build_s": round(build_s, 2),
+    }
