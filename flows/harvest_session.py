@@ -69,6 +69,7 @@ class HarvestRequest(BaseModel):
     frame_stop: int
     num_chunks: int
     sequential_heatmaps: bool = False
+    sequential_ps: bool = False
     parallel_tasks: int | None = None  # the flow's thread pool size; None: tasks run in other processes
     model_timeout_s: float = 3600.0
 
@@ -86,11 +87,15 @@ class HarvestRequest(BaseModel):
         return StageCall(stage=stage, key=self.stage_keys[stage], store_instance=self.store_instance,
                          round_index=self.round_index, chunk=chunk, frames=(first, stop - 1))
 
+    def sequential(self, stage: str) -> bool:
+        """Whether the chunks of `stage` run one after the other."""
+        return (stage == "heatmaps" and self.sequential_heatmaps) or (stage == "ps" and self.sequential_ps)
+
     def tasks_at_once(self, stage: str) -> int:
         """Tasks of `stage` running at the same time in one process."""
         if self.parallel_tasks is None or stage not in stages.CHUNKED_STAGES:
             return 1
-        if stage == "heatmaps" and self.sequential_heatmaps:
+        if self.sequential(stage):
             return 1
         return max(1, min(self.parallel_tasks, self.num_chunks))
 
@@ -127,7 +132,10 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
     return HarvestRequest(session_path=session_path, store_uri=store_uri, config=config, frames=frames,
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
-                          sequential_heatmaps=ctx.session.evidence == "video", parallel_tasks=parallel_tasks)
+                          sequential_heatmaps=ctx.session.evidence == "video",
+                          # Many small per-person solves: their Python overhead holds the GIL, so two
+                          # tasks in one process run slower than one task on both cores.
+                          sequential_ps=ctx.session.evidence == "keypoints", parallel_tasks=parallel_tasks)
 
 
 # The task's whole identity is its `call`; the request only says how to rebuild the context.
@@ -162,11 +170,13 @@ def merge_chunk_results(stage: str, results: list[stages.StageResult]) -> stages
 def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) -> stages.StageResult:
     calls = [request.call(stage, chunk) for chunk in range(request.num_chunks)]
     results: list[stages.StageResult] = []
-    if stage == "heatmaps" and request.sequential_heatmaps:
-        # The tracker carries the subject from one chunk to the next, so video chunks run in order.
-        model_task = run_stage.with_options(tags=[MODEL_TAG], timeout_seconds=request.model_timeout_s)
+    if request.sequential(stage):
+        # Video: the tracker carries the subject from one chunk to the next, so its chunks run in
+        # order; keypoint PS: see plan_session.
+        task = run_stage.with_options(tags=[MODEL_TAG], timeout_seconds=request.model_timeout_s) \
+            if stage == "heatmaps" else run_stage
         for call in calls:
-            results.append(_outcome(model_task(call, request, return_state=True)))
+            results.append(_outcome(task(call, request, return_state=True)))
             progress(stage, len(results), len(calls))
     else:
         for future in as_completed(run_stage.map(calls, unmapped(request))):

@@ -81,6 +81,7 @@ def test_tasks_at_once_follows_the_thread_pool_and_the_chunks():
     assert request(parallel_tasks=1).tasks_at_once("ps") == 1
     assert request(parallel_tasks=4).tasks_at_once("cubes") == 1  # one task for the stage
     assert request(parallel_tasks=4, sequential_heatmaps=True).tasks_at_once("heatmaps") == 1
+    assert request(parallel_tasks=4, sequential_ps=True).tasks_at_once("ps") == 1
     assert request(parallel_tasks=None).tasks_at_once("ps") == 1  # Dask: decided in the worker
 
 
