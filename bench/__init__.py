@@ -12,6 +12,7 @@ BENCHMARKS = {
     "single-view": ("bench.bench_single_view", "bench_single_view"),
     "throughput": ("bench.bench_throughput", "bench_throughput"),
     "shelf": ("bench.bench_shelf", "bench_shelf"),
+    "multiperson": ("bench.bench_multiperson", "bench_multiperson"),
 }
 
 
