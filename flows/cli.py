@@ -95,7 +95,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print("harvest: fetching the generic 2D model and the demo session (cached after the first time)",
               file=sys.stderr)
         pull_models()
-        session_path = build_demo_session(args.workdir, which=args.which)
+        which = "Demo_MultiPerson" if args.multi_person else args.which
+        session_path = build_demo_session(args.workdir, which=which)
         store = args.store or str(Path(args.workdir) / "store")
         with prefect_api(server), reporting_to(printer):
             from flows.harvest_session import harvest_session  # once the API is set (see _run_session)
@@ -104,6 +105,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     report = build_report(store, load_session(session_path), stage_results=results)
     figures = report.figures
     print(f"demo session {session_path.name}: harvested in {time.perf_counter() - printer.started:.1f} s")
+    for person in figures.persons if len(figures.persons) > 1 else []:
+        print(f"  person {person.person_id}: frames {person.first_frame}-{person.last_frame} ({person.frames_present} present), "
+              f"{100 * person.selected_fraction:.0f}% selected, reprojection {person.reprojection_px:.1f} px")
     print(f"  selected annotations: {100 * figures.selected_fraction:.0f}% of joints")
     print(f"  median reprojection error: {figures.reprojection_px:.1f} px (selected joints {figures.reprojection_px_selected:.1f} px)")
     print(f"  limb-length variation over time: {figures.limb_stability_pct_median:.1f}% (median over limbs)")
@@ -321,6 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--workdir", type=Path, default=Path("harvest-demo"))
     demo.add_argument("--store", default=None, help="defaults to WORKDIR/store")
     demo.add_argument("--which", choices=["Demo_SinglePerson", "Demo_MultiPerson"], default="Demo_SinglePerson")
+    demo.add_argument("--multi-person", action="store_true",
+                      help="harvest every person of Demo_MultiPerson (the same as --which Demo_MultiPerson)")
     demo.set_defaults(func=cmd_demo)
 
     models = sub.add_parser("models", help="the generic 2D model")

@@ -135,7 +135,7 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
                           sequential_heatmaps=ctx.session.evidence == "video",
                           # Many small per-person solves: their Python overhead holds the GIL, so two
                           # tasks in one process run slower than one task on both cores.
-                          sequential_ps=ctx.session.evidence == "keypoints", parallel_tasks=parallel_tasks)
+                          sequential_ps=ctx.session.multi_person, parallel_tasks=parallel_tasks)
 
 
 # The task's whole identity is its `call`; the request only says how to rebuild the context.

@@ -36,8 +36,9 @@ _CALIBRATION_SIZE = 4843
 
 class DemoInfo:
     def __init__(self, which: str, session_id: str, description: str, videos: dict[str, tuple[str, int]],
-                 cache_subdir: str):
+                 cache_subdir: str, persons: int | None = None):
         self.which, self.session_id, self.description = which, session_id, description
+        self.persons = persons  # session.toml's `persons`: at most this many people (None: one subject)
         self.cache_subdir = cache_subdir
         self.members: dict[str, WheelMember] = {
             cam: WheelMember(DEMO_REQUIREMENT, f"Pose2Sim/{which}/videos/{cam}.mp4", sha, size)
@@ -66,6 +67,7 @@ DEMOS: dict[str, DemoInfo] = {
             "cam04": ("1490149dc40e7301fa5ceae23862b044ba5c398a8b2a40df21ed894702728c09", 877_130),
         },
         "Demo_MultiPerson",
+        persons=3,
     ),
 }
 DEMO_FPS = 60
@@ -92,6 +94,7 @@ def _session_toml(info: DemoInfo) -> str:
         f'session_id = "{info.session_id}"',
         f"fps = {DEMO_FPS}",
         'calibration = "calibration/Calib.qca.txt"',
+        *([f"persons = {info.persons}"] if info.persons else []),
         "",
         "[videos]",
         *[f'{cam} = "videos/{cam}.mp4"' for cam in info.cameras],

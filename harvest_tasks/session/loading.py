@@ -24,6 +24,9 @@ from storage_schemas.manifest import FrameRange, SessionManifest
 from storage_schemas.skeleton import Skeleton, load_skeleton
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
+# Detections kept per view of a multi-person video beyond `persons`: bystanders and false detections
+# must not crowd out the people to find (the association drops what no other view confirms).
+VIDEO_EXTRA_DETECTIONS = 2
 
 
 class SessionError(HarvestError):
@@ -114,6 +117,19 @@ class Session:
         if self.manifest.heatmaps is not None:
             return "heatmaps"
         return "keypoints" if self.manifest.keypoints is not None else "video"
+
+    @property
+    def multi_person(self) -> bool:
+        """Whether the session's views hold several people to find: a keypoint session, or a video
+        session with `persons` of 2 or more (unset or 1: the one subject the tracker follows)."""
+        return self.evidence == "keypoints" or (self.evidence == "video" and (self.manifest.persons or 1) > 1)
+
+    @property
+    def max_view_people(self) -> int:
+        """The most 2D people one view of one frame can hold in the store (keypoints2d's K)."""
+        if self.evidence == "keypoints":
+            return int(self.keypoints.shape[2])
+        return int(self.manifest.persons or 1) + VIDEO_EXTRA_DETECTIONS
 
     @cached_property
     def keypoints(self) -> np.ndarray:

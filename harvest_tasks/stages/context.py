@@ -267,8 +267,8 @@ class HarvestContext:
         frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
         people = persons or self.num_persons or 1
         if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
-            if self.session.evidence == "keypoints":
-                views = self.session.keypoints.shape[2]
+            if self.session.multi_person:
+                views = self.session.max_view_people
                 return {"keypoints2d": ArraySpec((frames, cameras, views, joints, 3), np.float32, np.nan)}
             return {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
                     "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}

@@ -24,7 +24,7 @@ def cubes_stage(ctx: HarvestContext) -> StageResult:
     key, pending = ctx.begin("cubes", 1)
     if not pending:
         return ctx.result("cubes", key, 1, 0, started)
-    found = _keypoint_person_cubes(ctx) if ctx.session.evidence == "keypoints" else _subject_cubes(ctx)
+    found = _keypoint_person_cubes(ctx) if ctx.session.multi_person else _subject_cubes(ctx)
     outputs = ctx.outputs("cubes")
     for name, values in found.items():
         outputs[name][:] = values

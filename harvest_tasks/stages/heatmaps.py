@@ -23,16 +23,15 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
     todo = sorted(c for c in pending if chunks is None or c in chunks)
     if ctx.session.evidence == "keypoints":
         return _keypoints_stage(ctx, key, todo, started)
+    if ctx.session.multi_person:
+        return _video_people_stage(ctx, key, todo, started)
     source = ctx.session.external_heatmaps
     if source is not None:
         write_chunk = _external_heatmap_writer(ctx, source)  # checked before the run's first write
     else:
         model = ctx.heatmap_model
         write_chunk = _model_heatmap_writer(ctx, model)
-        if (ctx.round.attrs.get("heatmap_model"), ctx.round.attrs.get("heatmap_weights_sha256")) != (
-                model.model_id, model.weights_sha256):
-            ctx.round.update_attributes({"heatmap_model": model.model_id,
-                                         "heatmap_weights_sha256": model.weights_sha256})
+        _record_model(ctx, model)
     outputs = ctx.outputs("heatmaps")
     heatmaps, rois = outputs["heatmaps"], outputs["rois"]
     for n, chunk in enumerate(todo):
@@ -58,6 +57,56 @@ def _keypoints_stage(ctx: HarvestContext, key: str, todo: list[int], started: fl
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
 
 
+def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started: float) -> StageResult:
+    """Each view's 2D people of the chunks `todo` of a multi-person video: the detector's people and
+    the 2D model's peaks on each one's crop (harvest_tasks/heatmaps/people.py)."""
+    from harvest_tasks.heatmaps.inference import FramePrefetch
+    from harvest_tasks.heatmaps.people import frame_people
+    from harvest_tasks.heatmaps.tracking import TrackingParams, load_detector
+    from harvest_tasks.heatmaps.video import open_frames
+
+    session, model = ctx.session, ctx.heatmap_model
+    _record_model(ctx, model)
+    joints = _model_joints(session, model)
+    detector = load_detector(str(model.device))
+    keypoints2d = ctx.outputs("heatmaps")["keypoints2d"]
+    most = session.max_view_people
+    sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
+    try:
+        for n, chunk in enumerate(todo):
+            local = ctx.plan.chunk(chunk)
+            frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
+            block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
+            with FramePrefetch(sources, session.camera_names, frames, depth=2) as prefetch:
+                for i, frame in enumerate(frames):
+                    for view, people in enumerate(frame_people(prefetch.get(frame), detector, model, joints, most,
+                                                               TrackingParams().detection_score)):
+                        block[i, view, :len(people)] = people
+                    ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
+            keypoints2d[local] = block
+            mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+            ctx.progress("heatmaps", n + 1, len(todo))
+    finally:
+        for source in sources:
+            source.close()
+    return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
+
+
+def _record_model(ctx: HarvestContext, model) -> None:
+    """The 2D model that made the round's evidence, in the round's attributes."""
+    if (ctx.round.attrs.get("heatmap_model"), ctx.round.attrs.get("heatmap_weights_sha256")) != (
+            model.model_id, model.weights_sha256):
+        ctx.round.update_attributes({"heatmap_model": model.model_id, "heatmap_weights_sha256": model.weights_sha256})
+
+
+def _model_joints(session, model) -> list[int]:
+    """The model's channel of each skeleton joint."""
+    missing = [j for j in session.skeleton.joint_names if j not in model.joint_names]
+    if missing:
+        raise SessionError(f"heatmap model {model.model_id} has no channels for skeleton joints {missing}")
+    return [list(model.joint_names).index(j) for j in session.skeleton.joint_names]
+
+
 def _external_heatmap_writer(ctx: HarvestContext, source: zarr.Group):
     cameras, joints = ctx.session.external_camera_map, ctx.session.external_joint_map
 
@@ -73,10 +122,7 @@ def _model_heatmap_writer(ctx: HarvestContext, model):
     from harvest_tasks.heatmaps.video import open_frames
 
     session = ctx.session
-    missing = [j for j in session.skeleton.joint_names if j not in model.joint_names]
-    if missing:
-        raise SessionError(f"heatmap model {model.model_id} has no channels for skeleton joints {missing}")
-    joints = [list(model.joint_names).index(j) for j in session.skeleton.joint_names]
+    joints = _model_joints(session, model)
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
 

@@ -29,7 +29,7 @@ def limbs_stage(ctx: HarvestContext) -> StageResult:
         return ctx.result("limbs", key, 1, 0, started)
     skeleton = ctx.session.skeleton
     points = read_array(ctx.round["triangulated"]).astype(np.float64)  # (F, P, J, 3)
-    if ctx.session.evidence == "keypoints":
+    if ctx.session.multi_person:
         lengths = person_limb_lengths(points, skeleton.parents)
         frames_used = float(read_array(ctx.round["present"]).sum(axis=0).min())
     else:

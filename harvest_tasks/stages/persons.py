@@ -1,8 +1,9 @@
 """Stage `persons`: the people of the round and their identities over time.
 
-A keypoint session's 2D people are associated across views frame by frame and tracked
-(harvest_tasks/multiperson); session.toml's `persons = N` keeps the N longest tracks. A heatmap or
-video session follows one subject: one person, present in every frame. Writes the `persons`
+The 2D people of a keypoint session, or of a video session with `persons` of 2 or more, are
+associated across views frame by frame and tracked (harvest_tasks/multiperson); session.toml's
+`persons = N` keeps the N longest tracks. A heatmap session, or a video session of one subject,
+follows one subject: one person, present in every frame. Writes the `persons`
 table, each person's presence, its member 2D person per view and its triangulated joints, then
 creates the person stages' arrays, whose person axis is known from here on.
 """
@@ -25,7 +26,7 @@ def persons_stage(ctx: HarvestContext) -> StageResult:
     started = time.perf_counter()
     key, pending = ctx.begin("persons", 1)
     if pending:
-        found = _keypoint_people(ctx) if ctx.session.evidence == "keypoints" else _one_subject(ctx)
+        found = _keypoint_people(ctx) if ctx.session.multi_person else _one_subject(ctx)
         outputs = ctx.outputs("persons", replace=True, persons=len(found["persons"]))
         for name, values in found.items():
             outputs[name][:] = values
@@ -64,9 +65,9 @@ def _keypoint_people(ctx: HarvestContext) -> dict[str, np.ndarray]:
     if ctx.session.manifest.persons is not None:
         tracks = keep_longest(tracks, ctx.session.manifest.persons)
     if not tracks.persons:
-        raise SessionError(f"session {ctx.session.session_id}: no person found in any frame of the keypoints "
-                           f"{ctx.session.manifest.keypoints} (two views must agree on one: check the "
-                           "calibration's units and the keypoint layout)")
+        raise SessionError(f"session {ctx.session.session_id}: no person found in any frame of its "
+                           f"{ctx.session.evidence} (two views must agree on one: check the calibration's units"
+                           + (" and the keypoint layout)" if ctx.session.evidence == "keypoints" else ")"))
     return _person_arrays(found, tracks, keypoints2d.shape[1], num_joints, ctx.plan.start)
 
 

@@ -28,7 +28,7 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
     cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
     cubes, present = read_array(ctx.round["cubes"], frames), read_array(ctx.round["present"], frames)
-    keypoints = ctx.session.evidence == "keypoints"
+    keypoints = ctx.session.multi_person
     if keypoints:
         peaks = read_array(ctx.round["peaks"], frames)
     else:
