@@ -1,0 +1,72 @@
+"""Every person of a video frame, view by view: one 2D person per detection, its joints at the
+model's heatmap peaks on the detection's crop, mapped back to image pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from harvest_tasks.geometry.crops import Roi
+from harvest_tasks.heatmaps.people import frame_people
+from harvest_tasks.heatmaps.registry import HeatmapModel
+
+
+class _Brightness(nn.Module):
+    """Heatmaps of every joint = the crop's brightness pooled to 64 x 64: the peak is the bright spot."""
+
+    def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        return nn.functional.avg_pool2d(crops.mean(1, keepdim=True), 4).repeat(1, 17, 1, 1)
+
+
+class _Detection:
+    def __init__(self, centre):
+        self.centre = centre
+
+    def to_roi(self, width, height):
+        return Roi(self.centre[0] + 10.0, self.centre[1] - 6.0, 128.0, 0.0)  # the spot off the crop's centre
+
+
+class _Detector:
+    """Detects the given centres per image (the images are told apart by their first pixel)."""
+
+    def __init__(self, centres_per_view):
+        self.centres_per_view = centres_per_view
+        self.calls = []
+
+    def detect(self, image_rgb, min_score=0.5, max_detections=None):
+        view = int(image_rgb[0, 0, 0])
+        self.calls.append(max_detections)
+        return [_Detection(c) for c in self.centres_per_view[view]][:max_detections]
+
+
+def _image(view, spots):
+    image = np.zeros((480, 640, 3), np.uint8)
+    image[0, 0] = view
+    for x, y in spots:
+        image[y - 1:y + 2, x - 1:x + 2] = 255
+    return image
+
+
+def test_each_detection_is_one_person_at_its_heatmap_peak():
+    spots = [[(200, 150), (420, 300)], [(320, 240)], []]
+    images = [_image(view, view_spots) for view, view_spots in enumerate(spots)]
+    model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
+    detector = _Detector(spots)
+    people = frame_people(images, detector, model, joints=[5, 6], max_people=4)
+    assert [len(view) for view in people] == [2, 1, 0]
+    for view_people, view_spots in zip(people, spots):
+        assert view_people.shape[1:] == (2, 3)
+        for person, spot in zip(view_people, view_spots):
+            # 2 image px per heatmap px: the sub-pixel peak is within one heatmap pixel of the spot
+            np.testing.assert_allclose(person[:, :2], np.tile(spot, (2, 1)), atol=2.0)
+            assert (person[:, 2] > 0).all()
+    assert detector.calls == [4, 4, 4]
+
+
+def test_max_people_keeps_the_best_detections():
+    spots = [[(200, 150), (420, 300), (100, 400)]]
+    model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
+    (view,) = frame_people([_image(0, spots[0])], _Detector(spots), model, joints=[0], max_people=2)
+    assert len(view) == 2
+    np.testing.assert_allclose(view[:, 0, :2], np.array(spots[0][:2], float), atol=2.0)
