@@ -70,3 +70,19 @@ def test_max_people_keeps_the_best_detections():
     (view,) = frame_people([_image(0, spots[0])], _Detector(spots), model, joints=[0], max_people=2)
     assert len(view) == 2
     np.testing.assert_allclose(view[:, 0, :2], np.array(spots[0][:2], float), atol=2.0)
+
+
+def test_a_person_the_detector_missed_gets_a_crop_from_its_projection():
+    """The previous frame's person, projected, is cropped where no detection covers it; a person a
+    detection covers is not cropped twice."""
+    spots = [[(200, 150)]]
+    model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
+    image = _image(0, [(200, 150), (420, 300)])
+    square = np.array([[-30, -40], [30, -40], [-30, 40], [30, 40], [0, 0], [0, 20]], float)
+    expected = [np.stack([square + (200, 150), square + (420, 300)])]  # (P, J, 2): both people
+    (view,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=expected)
+    assert len(view) == 2  # the detection, then one crop for the missed person
+    np.testing.assert_allclose(view[:, 0, :2], [[200, 150], [420, 300]], atol=2.0)
+    behind = [np.full((1, 6, 2), np.nan)]  # a person behind the camera projects nowhere
+    (alone,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=behind)
+    assert len(alone) == 1

@@ -1,8 +1,9 @@
-"""Every person in one frame of a multi-camera video: per view, the detector's people, the 2D model
-on each one's crop and its heatmap peaks, one 2D person per detection. People are grouped per
+"""Every person in one frame of a multi-camera video: per view, the detector's people and the
+people of the previous frame projected from their 3D estimate where the detector missed them, the
+2D model on each one's crop, and its heatmap peaks, one 2D person per crop. People are grouped per
 view only, like the 2D keypoints a user brings; the `persons` stage associates them across views
-(docs/method.md, Several people). A one-subject video session follows its subject with the 3D
-tracker instead (tracking.py).
+and tracks them (docs/method.md, Several people). A one-subject video session follows its subject
+with the 3D tracker instead (tracking.py).
 """
 
 from __future__ import annotations
@@ -14,14 +15,48 @@ import numpy as np
 import torch
 
 from harvest_tasks.fusion.peaks import heatmap_peaks
-from harvest_tasks.geometry.crops import heatmap_affine
-from harvest_tasks.heatmaps.tracking import crop_images
+from harvest_tasks.geometry.crops import Roi, heatmap_affine
+from harvest_tasks.heatmaps.tracking import crop_images, roi_from_points
+
+CROP_MARGIN = 0.25  # of a projected person's extent on each side, as the one-subject tracker's crops
+MIN_PROJECTED_JOINTS = 6  # inside the image, for a projected person to get a crop
+
+
+def _covered(points: np.ndarray, rois: Sequence[Roi]) -> bool:
+    """Whether one of `rois` is centred inside the box of the image points (J, 2)."""
+    low, high = np.nanmin(points, axis=0), np.nanmax(points, axis=0)
+    return any(low[0] <= roi.x_center <= high[0] and low[1] <= roi.y_center <= high[1] for roi in rois)
+
+
+def projected_rois(expected: np.ndarray, size: tuple[int, int], found: Sequence[Roi], up_joints) -> list[Roi]:
+    """Crops for the expected people of one view that no crop in `found` covers.
+
+    expected (P, J, 2): people's joints projected into the view (NaN: behind it or unknown); size
+    (width, height); up_joints: (lower, upper) joint index lists whose means point up in a crop.
+    """
+    rois = []
+    width, height = size
+    for points in expected:
+        inside = np.isfinite(points).all(-1) & (points[:, 0] >= 0) & (points[:, 0] < width) \
+            & (points[:, 1] >= 0) & (points[:, 1] < height)
+        if inside.sum() < MIN_PROJECTED_JOINTS or _covered(points[inside], [*found, *rois]):
+            continue
+        up = None
+        if all(len(index) for index in up_joints) and np.isfinite(points[[*up_joints[0], *up_joints[1]]]).all():
+            up = tuple(points[list(index)].mean(axis=0) for index in up_joints)
+        roi = roi_from_points(points, CROP_MARGIN, up)
+        if roi is not None:
+            rois.append(roi)
+    return rois
 
 
 def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequence[int], max_people: int,
-                 min_score: float = 0.5) -> list[np.ndarray]:
+                 min_score: float = 0.5, expected: Sequence[np.ndarray] | None = None,
+                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ())) -> list[np.ndarray]:
     """Per view, the (K_v, J, 3) 2D people of one frame: x, y image pixels and the heatmap score of
-    the model's channels `joints` (in that order), at most `max_people` per view, best detection first.
+    the model's channels `joints` (in that order), at most `max_people` per view: the detections,
+    best first, then crops of the `expected` people (per view (P, J, 2) projections of the previous
+    frame's 3D people, in skeleton joint order) that no detection covers.
 
     images_bgr: one OpenCV BGR image per view; detector: a `BlazePoseDetector`; model: a
     `HeatmapModel`. All views' crops go through the model in one batch.
@@ -29,10 +64,12 @@ def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequ
     rois, owners = [], []
     for view, image in enumerate(images_bgr):
         height, width = image.shape[:2]
-        for detection in detector.detect(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), min_score=min_score,
-                                         max_detections=max_people):
-            rois.append(detection.to_roi(width, height))
-            owners.append(view)
+        found = [detection.to_roi(width, height) for detection in detector.detect(
+            cv2.cvtColor(image, cv2.COLOR_BGR2RGB), min_score=min_score, max_detections=max_people)]
+        if expected is not None and len(expected[view]):
+            found += projected_rois(expected[view], (width, height), found, up_joints)
+        rois += found[:max_people]
+        owners += [view] * len(found[:max_people])
     people = [np.zeros((0, len(joints), 3)) for _ in images_bgr]
     if not rois:
         return people
@@ -41,6 +78,6 @@ def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequ
     heatmaps = heatmaps.float().cpu().numpy()[:, list(joints)]
     affines = np.stack([heatmap_affine(roi, model.heatmap_size, model.heatmap_offset) for roi in rois])
     pixels, scores = heatmap_peaks(heatmaps, affines)
-    found = np.concatenate([pixels, scores[..., None]], axis=-1)
+    found_people = np.concatenate([pixels, scores[..., None]], axis=-1)
     owners = np.asarray(owners)
-    return [found[owners == view] for view in range(len(images_bgr))]
+    return [found_people[owners == view] for view in range(len(images_bgr))]

@@ -59,37 +59,64 @@ def _keypoints_stage(ctx: HarvestContext, key: str, todo: list[int], started: fl
 
 def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started: float) -> StageResult:
     """Each view's 2D people of the chunks `todo` of a multi-person video: the detector's people and
-    the 2D model's peaks on each one's crop (harvest_tasks/heatmaps/people.py)."""
+    the previous frame's people projected from 3D where it missed them, the 2D model's peaks on each
+    one's crop (harvest_tasks/heatmaps/people.py)."""
     from harvest_tasks.heatmaps.inference import FramePrefetch
     from harvest_tasks.heatmaps.people import frame_people
-    from harvest_tasks.heatmaps.tracking import TrackingParams, load_detector
+    from harvest_tasks.heatmaps.tracking import load_detector
     from harvest_tasks.heatmaps.video import open_frames
 
     session, model = ctx.session, ctx.heatmap_model
     _record_model(ctx, model)
     joints = _model_joints(session, model)
+    names = list(session.skeleton.joint_names)
+    up_joints = tuple([names.index(j) for j in pair if j in names]
+                      for pair in (("left_hip", "right_hip"), ("left_shoulder", "right_shoulder")))
     detector = load_detector(str(model.device))
     keypoints2d = ctx.outputs("heatmaps")["keypoints2d"]
     most = session.max_view_people
+    done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     try:
         for n, chunk in enumerate(todo):
             local = ctx.plan.chunk(chunk)
             frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
             block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
+            # The previous frame's people guide this one's crops; a chunk after a done one starts
+            # from its stored last frame, so a resumed run crops as an uninterrupted one.
+            expected = None
+            if chunk > 0 and done[chunk - 1]:
+                expected = _expected_people(ctx, read_array(keypoints2d, local.start - 1))
             with FramePrefetch(sources, session.camera_names, frames, depth=2) as prefetch:
                 for i, frame in enumerate(frames):
                     for view, people in enumerate(frame_people(prefetch.get(frame), detector, model, joints, most,
-                                                               TrackingParams().detection_score)):
+                                                               expected=expected, up_joints=up_joints)):
                         block[i, view, :len(people)] = people
+                    expected = _expected_people(ctx, block[i])
                     ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
             keypoints2d[local] = block
             mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+            done[chunk] = True
             ctx.progress("heatmaps", n + 1, len(todo))
     finally:
         for source in sources:
             source.close()
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
+
+
+def _expected_people(ctx: HarvestContext, views: np.ndarray) -> list[np.ndarray]:
+    """Per view (P, J, 2), the 3D people of one frame's stored 2D people (C, K, J, 3) projected into it."""
+    from harvest_tasks.multiperson.association import associate_frame
+
+    people2d = [view[~np.isnan(view).all(axis=(-1, -2))].astype(np.float64) for view in views]
+    found = associate_frame(people2d, ctx.session.rig, ctx.session.skeleton.edge_indices,
+                            ctx.config.persons.association)
+    if not found:
+        return [np.zeros((0, views.shape[2], 2)) for _ in views]
+    joints3d = np.stack([person.joints for person in found])  # (P, J, 3)
+    pixels, depth = ctx.session.rig.project_with_depth(np.nan_to_num(joints3d))
+    visible = (depth > 0) & np.isfinite(joints3d).all(-1)[None]
+    return list(np.where(visible[..., None], pixels, np.nan))
 
 
 def _record_model(ctx: HarvestContext, model) -> None:
