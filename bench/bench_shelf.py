@@ -53,7 +53,7 @@ def build_shelf_session(data: str | Path, root: str | Path) -> tuple[Path, list]
     return root, shelf.groundtruth
 
 
-def _scores(poses: np.ndarray, groundtruth: list) -> dict:
+def shelf_scores(poses: np.ndarray, groundtruth: list) -> dict:
     """PCP and MPJPE of per-person poses (F, P, 17, 3) in coco17, NaN where a person is absent."""
     predictions = [coco17_to_shelf(frame[np.isfinite(frame).all(-1).any(-1)]) for frame in poses]
     return {protocol: {"actors": {str(actor + 1): round(pcp, 2) for actor, pcp in score.actor_pcp.items()},
@@ -78,7 +78,7 @@ def bench_shelf(data: str | Path | None = None, work: str | Path | None = None) 
         "input": "OpenPose BODY_25 candidates of the data, PAF-grouped per view, as a keypoint session",
         "frames": num_frames,
         "ps_grid": GRID_SIZE,
-        "pcp": _scores(poses, groundtruth),
+        "pcp": shelf_scores(poses, groundtruth),
         "persons_tracked": len(persons),
         "people_per_frame": round(float(np.isfinite(poses).all(-1).any(-1).sum(1).mean()), 2),
         "harvest_run_wall_s": run["wall_s"],

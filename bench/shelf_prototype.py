@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench.bench_shelf import shelf_scores
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.multiperson.association import AssociationConfig, associate_frame
 from harvest_tasks.multiperson.paf_grouping import BODY25_TO_COCO17, group_people
 from harvest_tasks.multiperson.person_ps import person_limb_lengths, refine_person
 from harvest_tasks.multiperson.tracking import TrackingConfig, person_poses, smooth_poses, track_people
-from harvest_tasks.products.evaluation.shelf_scoring import coco17_to_shelf, score_shelf_protocols
 from harvest_tasks.session.shelf import BODY25_PAF_PAIRS, OpenPoseFrame, read_shelf
 from harvest_tasks.threads import use_threads
 from storage_schemas.configs import FusionConfig, PSConfig
@@ -39,14 +39,6 @@ def coco17_people(frame: OpenPoseFrame) -> np.ndarray:
     """One view's 2D people in one frame, (P, 17, 3) pixel x, y, score in coco17 order."""
     people = group_people(frame.joints, frame.pafs, BODY25_PAF_PAIRS)
     return np.stack([person[BODY25_TO_COCO17] for person in people]) if people else np.zeros((0, 17, 3))
-
-
-def _scores(poses: np.ndarray, groundtruth) -> dict:
-    """PCP under both protocols of per-person poses (F, P, 17, 3) in coco17, NaN where absent."""
-    predictions = [coco17_to_shelf(frame_poses[np.isfinite(frame_poses).all(-1).any(-1)]) for frame_poses in poses]
-    return {protocol: {"actors": {str(actor + 1): round(pcp, 2) for actor, pcp in score.actor_pcp.items()},
-                       "average": round(score.average_pcp, 2), "mpjpe_mm": round(score.mpjpe_mm, 1)}
-            for protocol, score in score_shelf_protocols(predictions, groundtruth).items()}
 
 
 def bench_shelf_prototype(data: Path, half_window: int = 1, refine: bool = False, grid_size: int = 32,
@@ -91,12 +83,12 @@ def bench_shelf_prototype(data: Path, half_window: int = 1, refine: bool = False
 
     figures = {}
     for name, poses in results.items():
-        figures[name] = _scores(poses, shelf.groundtruth)
+        figures[name] = shelf_scores(poses, shelf.groundtruth)
         if half_window > 0:
             started = time.perf_counter()
             smoothed = smooth_poses(poses, half_window)
             seconds["smoothing"] = time.perf_counter() - started
-            figures[f"{name}+smoothed"] = _scores(smoothed, shelf.groundtruth)
+            figures[f"{name}+smoothed"] = shelf_scores(smoothed, shelf.groundtruth)
     return {
         "benchmark": "shelf-prototype",
         "input": "OpenPose BODY_25 candidates, PAF-grouped per view; triangulated, and with --ps the exact PS on "

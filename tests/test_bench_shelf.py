@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.bench_shelf import _scores, build_shelf_session
+from bench.bench_shelf import build_shelf_session, shelf_scores
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
 from harvest_tasks.store.rounds import read_finished_persons
@@ -21,7 +21,7 @@ def test_shelf_keypoint_session_is_harvested_to_the_published_accuracy(shelf_dir
     ctx = HarvestContext(session, str(tmp_path / "store"), PipelineConfig(fusion=FusionConfig(grid_size=32)))
     run_all_stages(ctx)
     poses = np.stack([person.mean for person in read_finished_persons(ctx.store_uri, "shelf")], axis=1)
-    scores = _scores(poses, groundtruth[:30])
+    scores = shelf_scores(poses, groundtruth[:30])
     # Every actor found and each limb within half its length in nearly every frame (PCP, %).
     assert scores["one_to_one"]["average"] > 93.0
     assert scores["nearest"]["mpjpe_mm"] < 80.0

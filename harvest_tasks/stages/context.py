@@ -170,8 +170,9 @@ class HarvestContext:
     def create_outputs(self, stages: tuple[str, ...]) -> None:
         """The output arrays of `stages`, replacing those of another shape where nothing of their
         stage is done; the person stages' only once the people are known (num_persons)."""
+        people_known = self.num_persons is not None
         for stage in stages:
-            if stage not in PERSON_STAGES or self.num_persons is not None:
+            if stage not in PERSON_STAGES or people_known:
                 self.outputs(stage, replace=not done_flags(self.round, stage).any())
 
     @property
@@ -265,7 +266,6 @@ class HarvestContext:
         """The arrays `stage` writes, by name; `persons` people (default: the round's, else 1),
         on axis 1 of every per-person array (docs/formats.md, Store layout)."""
         frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
-        people = persons or self.num_persons or 1
         if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
             if self.session.multi_person:
                 views = self.session.max_view_people
@@ -273,6 +273,7 @@ class HarvestContext:
             return {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
                     "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
         window = min(self.config.ps.window, self.config.fusion.grid_size)
+        people = persons or self.num_persons or 1
         return {
             "persons": {"persons": ArraySpec((people, len(PERSON_COLUMNS)), np.int64, -1, chunk_length=people),
                         "present": ArraySpec((frames, people), bool),

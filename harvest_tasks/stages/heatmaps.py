@@ -106,11 +106,9 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
 
 def _expected_people(ctx: HarvestContext, views: np.ndarray) -> list[np.ndarray]:
     """Per view (P, J, 2), the 3D people of one frame's stored 2D people (C, K, J, 3) projected into it."""
-    from harvest_tasks.multiperson.association import associate_frame
+    from harvest_tasks.stages.persons import associate_stored_frame
 
-    people2d = [view[~np.isnan(view).all(axis=(-1, -2))].astype(np.float64) for view in views]
-    found = associate_frame(people2d, ctx.session.rig, ctx.session.skeleton.edge_indices,
-                            ctx.config.persons.association)
+    found = associate_stored_frame(ctx, views)
     if not found:
         return [np.zeros((0, views.shape[2], 2)) for _ in views]
     joints3d = np.stack([person.joints for person in found])  # (P, J, 3)

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from harvest_tasks.multiperson.association import associate_frame
+from harvest_tasks.multiperson.association import Person3D, associate_frame
 from harvest_tasks.multiperson.tracking import Tracks, keep_longest, track_people
 from harvest_tasks.session.loading import SessionError
 from harvest_tasks.stages.context import PERSON_STAGES, HarvestContext, StageResult
@@ -49,14 +49,10 @@ def _one_subject(ctx: HarvestContext) -> dict[str, np.ndarray]:
 
 def _keypoint_people(ctx: HarvestContext) -> dict[str, np.ndarray]:
     cfg = ctx.config.persons
-    keypoints2d = read_array(ctx.round["keypoints2d"]).astype(np.float64)  # (F, C, K, J, 3)
-    # A view's people come first along K, then rows all NaN.
-    people_per_view = (~np.isnan(keypoints2d).all(axis=(-1, -2))).sum(axis=-1)  # (F, C)
-    edges = ctx.session.skeleton.edge_indices
+    keypoints2d = read_array(ctx.round["keypoints2d"])  # (F, C, K, J, 3)
     found = []
     for f in range(ctx.plan.num_frames):
-        people2d = [keypoints2d[f, c, :people_per_view[f, c]] for c in range(keypoints2d.shape[1])]
-        found.append(associate_frame(people2d, ctx.session.rig, edges, cfg.association))
+        found.append(associate_stored_frame(ctx, keypoints2d[f]))
         if f % 25 == 24 or f == ctx.plan.num_frames - 1:
             ctx.progress("persons (association)", f + 1, ctx.plan.num_frames)
     num_joints = keypoints2d.shape[3]
@@ -69,6 +65,14 @@ def _keypoint_people(ctx: HarvestContext) -> dict[str, np.ndarray]:
                            f"{ctx.session.evidence} (two views must agree on one: check the calibration's units"
                            + (" and the keypoint layout)" if ctx.session.evidence == "keypoints" else ")"))
     return _person_arrays(found, tracks, keypoints2d.shape[1], num_joints, ctx.plan.start)
+
+
+def associate_stored_frame(ctx: HarvestContext, views: np.ndarray) -> list[Person3D]:
+    """The 3D people of one frame's stored 2D people `views` (C, K, J, 3) (`keypoints2d`: a view's
+    people come first along K, then rows all NaN)."""
+    people2d = [view[:int((~np.isnan(view).all(axis=(-1, -2))).sum())].astype(np.float64) for view in views]
+    return associate_frame(people2d, ctx.session.rig, ctx.session.skeleton.edge_indices,
+                           ctx.config.persons.association)
 
 
 def _person_arrays(found: list, tracks: Tracks, num_cameras: int, num_joints: int,

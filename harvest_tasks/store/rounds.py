@@ -6,7 +6,7 @@ is exported or reported from it."""
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,10 +41,10 @@ class RoundData:
     peaks: np.ndarray | None  # (F, C, J, 3): x, y image px, score
     rois: np.ndarray | None  # (F, C, 2, 3) image -> heatmap affine
     limb_lengths: np.ndarray | None  # (J,) limb from each joint's parent
+    present: np.ndarray  # (F,) bool: the frames the person is in
     group: zarr.Group | None = None
     person_index: int = 0  # along the store's person axis
     person_id: int = 0  # the track's id (the persons table)
-    present: np.ndarray | None = None  # (F,) bool: frames the person is in (None: all)
 
     @property
     def num_frames(self) -> int:
@@ -91,6 +91,8 @@ class RoundData:
 
         table = read("persons", person_axis=False)
         limb_lengths = read("limb_lengths", np.float64, person_axis=False)
+        mean = read("mean", np.float64)
+        present = read("present", bool)
 
         name = group.path.rsplit("/", 1)[-1]
         return cls(
@@ -100,7 +102,7 @@ class RoundData:
             joint_names=list(session_attrs["joint_names"]),
             camera_names=list(session_attrs["camera_names"]),
             skeleton=Skeleton.model_validate(session_attrs["skeleton"]),
-            mean=read("mean", np.float64),
+            mean=mean,
             cov=read("cov", np.float64),
             selected=read("selected", bool),
             peaks=read("peaks", np.float64),
@@ -109,13 +111,22 @@ class RoundData:
             group=group,
             person_index=person,
             person_id=int(table[person, 0]) if table is not None else person,
-            present=read("present", bool),
+            # a round without a persons stage (written by hand) is one subject in every frame
+            present=np.ones(len(mean), bool) if present is None else present,
         )
 
     @staticmethod
     def num_persons(group: zarr.Group) -> int:
         """People along the person axis of a round group."""
         return int(group["mean"].shape[1])
+
+
+def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
+    """The people of a round: one RoundData, or every person's (read_finished_persons)."""
+    persons = [data] if isinstance(data, RoundData) else list(data)
+    if not persons:
+        raise ValueError("a round without any person")
+    return persons
 
 
 def read_subject(group: zarr.Group, name: str, frames=slice(None)) -> np.ndarray:

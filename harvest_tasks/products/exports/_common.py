@@ -1,5 +1,5 @@
-"""What every export shares: reading a finished round, writing files and folders atomically, the
-frames a person is in, and projecting the harvested means into the views."""
+"""What every export shares: reading a finished round, writing files and folders atomically, and
+projecting the harvested means into the views."""
 
 from __future__ import annotations
 
@@ -61,16 +61,6 @@ def check_session(session: Session, data: RoundData) -> None:
 
 def has_video(session: Session) -> bool:
     return session.manifest.heatmaps is None and all(c in session.manifest.videos for c in session.camera_names)
-
-
-def is_keypoint_session(session: Session) -> bool:
-    """A session harvested from 2D keypoint files (session.toml `keypoints`): no videos, no heatmaps."""
-    return session.manifest.keypoints is not None
-
-
-def person_present(data: RoundData) -> np.ndarray:
-    """(F,) bool: the frames the person is in (every frame of a one-subject round)."""
-    return np.ones(data.num_frames, dtype=bool) if data.present is None else np.asarray(data.present, dtype=bool)
 
 
 def project_means(data: RoundData, rig) -> tuple[np.ndarray, np.ndarray]:

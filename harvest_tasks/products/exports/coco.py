@@ -50,11 +50,10 @@ from harvest_tasks.products.exports._common import (
     check_session,
     has_video,
     local_target,
-    person_present,
     project_means,
 )
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.rounds import RoundData, read_finished_persons
+from harvest_tasks.store.rounds import RoundData, as_persons, read_finished_persons
 
 MARKER = "harvest_export.json"
 IMAGE_MODES = (None, "full", "crops")
@@ -98,13 +97,12 @@ def coco_dataset(persons: RoundData | Sequence[RoundData], rig, camera: str, mar
     """The COCO-keypoints dict of one camera (see the module doc) for one person's RoundData or every
     person's (read_finished_persons). `crops`: keypoints and bbox in the coordinates of each
     annotation's bbox crop (integer-aligned), as `export_coco` writes them."""
-    persons = [persons] if isinstance(persons, RoundData) else list(persons)
+    persons = as_persons(persons)
     first = persons[0]
     c = rig.index(camera)
     width, height = rig[camera].size
     camera_folder = safe_file_name("camera", camera)
     projections = [_view_projection(data, rig, c) for data in persons]
-    present = [person_present(data) for data in persons]
     images, annotations = [], []
     for f in range(first.num_frames):
         frame = first.frame_start + f
@@ -114,7 +112,7 @@ def coco_dataset(persons: RoundData | Sequence[RoundData], rig, camera: str, mar
             images.append(image)
         for index, (data, (pixels, valid, inside)) in enumerate(zip(persons, projections)):
             bbox = _bbox(pixels[f], valid[f], (width, height), margin)
-            if not present[index][f] or not inside[f].any() or bbox is None:
+            if not data.present[f] or not inside[f].any() or bbox is None:
                 continue
             # ids unique over (frame, person), and the image's id for one subject
             annotation_id = frame * len(persons) + index + 1

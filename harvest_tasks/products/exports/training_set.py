@@ -41,7 +41,6 @@ from harvest_tasks.products.exports._common import (
     atomic_dir,
     check_session,
     has_video,
-    is_keypoint_session,
     local_target,
 )
 from harvest_tasks.products.personalize.crops import read_context_crops
@@ -92,7 +91,7 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
     out = local_target(out, "training-set")
     data = read_finished_round(str(store_uri), session.session_id, round_index)
     check_session(session, data)
-    if is_keypoint_session(session):
+    if session.evidence == "keypoints":
         raise ExportError(f"the training set needs video crops; keypoint session {session.session_id} has none")
     num_persons = RoundData.num_persons(data.group)
     if num_persons > 1:

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvest_tasks.products.exports._common import ExportError, atomic_file, local_target, person_present
+from harvest_tasks.products.exports._common import ExportError, atomic_file, local_target
 from harvest_tasks.store.rounds import RoundData, read_finished_persons
 
 AXES = ("pose2sim", "world")
@@ -109,7 +109,7 @@ def person_trc_text(data: RoundData, fps: float, file_name: str, axes: str = "po
     """TRC text of one person's means: frames it is absent in and (unless `unselected="keep"`)
     joints not selected are written as `unselected` ("empty" fields or the text "NaN")."""
     points = data.mean.copy()
-    points[~person_present(data)] = np.nan
+    points[~data.present] = np.nan
     if unselected != "keep":
         points[~data.selected] = np.nan
     names = list(data.joint_names)

@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from harvest_tasks.errors import HarvestError
-from harvest_tasks.store.rounds import RoundData
+from harvest_tasks.store.rounds import RoundData, as_persons
 
 
 def load_groundtruth_persons(path: str | os.PathLike, joint_names: Iterable[str]) -> np.ndarray:
@@ -78,19 +78,6 @@ def match_groundtruth(persons: Sequence[RoundData], groundtruth: np.ndarray) -> 
     for p, t in zip(*linear_sum_assignment(costs)):
         matched[p] = groundtruth[:, t]
     return matched
-
-
-def present_frames(data: RoundData) -> np.ndarray:
-    """(F,) bool: the frames the person is in (every frame when the round does not say)."""
-    return np.ones(data.num_frames, bool) if data.present is None else np.asarray(data.present, bool)
-
-
-def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
-    """The people of a round: one RoundData, or every person's (read_finished_persons)."""
-    persons = [data] if isinstance(data, RoundData) else list(data)
-    if not persons:
-        raise ValueError("a round without any person")
-    return persons
 
 
 def person_truths(persons: Sequence[RoundData],
@@ -224,7 +211,7 @@ class _Evidence:
 
     @classmethod
     def of(cls, data: RoundData, rig, truth: np.ndarray | None, min_score: float) -> "_Evidence":
-        present = present_frames(data)
+        present = data.present
         errors_3d = None if truth is None else np.linalg.norm(data.mean - truth, axis=-1)[present]
         return cls(errors=reprojection_errors(data, rig, min_score)[:, present], selected=data.selected[present],
                    log_det=data.log_det_cov()[present], empty=~np.isfinite(data.mean[present]).all(axis=-1),
@@ -275,7 +262,7 @@ def _limb_figures(data: RoundData) -> tuple[dict[str, float], dict[str, float]]:
 
 def _presence(data: RoundData) -> tuple[int, int, int]:
     """Session frames (first, last, count) the person is present in; (-1, -1, 0) for never."""
-    frames = np.flatnonzero(present_frames(data))
+    frames = np.flatnonzero(data.present)
     if not frames.size:
         return -1, -1, 0
     return data.frame_start + int(frames[0]), data.frame_start + int(frames[-1]), int(frames.size)

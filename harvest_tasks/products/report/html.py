@@ -15,8 +15,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from harvest_tasks.products.report._io import write_bytes
-from harvest_tasks.products.report.figures import JointFigures, RoundData, RoundFigures, as_persons, present_frames
+from harvest_tasks.products.report.figures import JointFigures, RoundData, RoundFigures
 from harvest_tasks.products.report.pictures import joint_side, person_hex
+from harvest_tasks.store.rounds import as_persons
 
 DATA_ELEMENT_ID = "harvest-data"
 
@@ -198,7 +199,7 @@ def viewer_data(data: RoundData | Sequence[RoundData], rig=None, fps: float | No
         "persons": [{"id": p.person_id, "colour": person_hex(p.person_id) if several else None} for p in persons],
     }
     if several:
-        present = [present_frames(p) for p in persons]
+        present = [p.present for p in persons]
         payload["skeletons"] = [[{"person": k, "joints": _pose(p.mean[f]), "selected": p.selected[f].astype(int).tolist()}
                                  for k, p in enumerate(persons) if present[k][f]] for f in frames]
     else:

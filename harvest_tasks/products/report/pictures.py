@@ -18,7 +18,8 @@ import numpy as np
 
 from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
-from harvest_tasks.products.report.figures import RoundData, as_persons, present_frames
+from harvest_tasks.products.report.figures import RoundData
+from harvest_tasks.store.rounds import as_persons
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -64,7 +65,7 @@ def default_frame(persons: Sequence[RoundData]) -> int:
     """The store frame pictures show: the one nearest the middle among those with the most people."""
     persons = as_persons(persons)
     num_frames = persons[0].num_frames
-    counts = np.sum([present_frames(p) for p in persons], axis=0)
+    counts = np.sum([p.present for p in persons], axis=0)
     candidates = np.flatnonzero(counts == counts.max())
     return int(candidates[np.argmin(np.abs(candidates - num_frames // 2))])
 
@@ -155,7 +156,7 @@ def reprojection_overlay(data: RoundData | Sequence[RoundData], rig, frame: int,
             image = np.full((height, width, 3), CANVAS_GREY, np.uint8)
     several = len(persons) > 1
     for person, colors in zip(persons, skeleton_colors(persons)):
-        if present_frames(person)[frame]:
+        if person.present[frame]:
             _draw_person(image, person, cam, c, frame, colors, person_color(person.person_id) if several else PEAK_RGB,
                          peaks, f"id {person.person_id}" if several else None)
     if label:
@@ -221,7 +222,7 @@ def skeleton3d_png(data: RoundData | Sequence[RoundData], frame: int, rig=None,
     clouds = []
     handles = []
     for person, colors, truth in zip(persons, skeleton_colors(persons), truths):
-        if not present_frames(person)[frame]:
+        if not person.present[frame]:
             continue
         means = person.mean[frame]
         colors = colors / 255.0
@@ -276,7 +277,7 @@ def uncertainty_png(data: RoundData, width_px: int = 900, title: str = "") -> by
     (bottom; the selected share over the frames the person is present in). `title` prefixes the
     plots' titles."""
     log_det = data.log_det_cov()
-    present = present_frames(data)
+    present = data.present
     share = data.selected[present].mean() if present.any() else float("nan")
     fig = _new_figure(figsize=(width_px / 100, 0.17 * data.num_joints * 2 + 1.6))
     axes = fig.subplots(2, 1, sharex=True)
