@@ -12,7 +12,7 @@ import zarr
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages.inputs import HeatmapError
-from harvest_tasks.store.layout import ChunkError, StoreError, open_session
+from harvest_tasks.store.layout import STORE_FORMAT_VERSION, ChunkError, StoreError, open_session
 from harvest_tasks.store.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session, write_heatmap_store
 from storage_schemas.configs import PipelineConfig
@@ -242,7 +242,7 @@ def test_session_group_cut_short_is_completed_by_the_next_run(finished, tmp_path
     store = tmp_path / "store"
     # A SIGKILL between two attribute writes of an older Harvest: the version only.
     group = zarr.open_group(str(store / "walk.zarr"), mode="w")
-    group.update_attributes({"harvest_store_version": 1, "session_id": "walk"})
+    group.update_attributes({"harvest_store_version": STORE_FORMAT_VERSION, "session_id": "walk"})
     ctx, results = run_all(session_path, store)
     attrs = open_session(store, "walk", mode="r").attrs
     assert attrs["camera_names"] == ctx.session.camera_names
@@ -254,7 +254,7 @@ def test_session_group_cut_short_is_completed_by_the_next_run(finished, tmp_path
 def test_partial_attributes_with_finished_chunks_are_refused(finished_copy):
     session_path, store = finished_copy
     group = zarr.open_group(str(store / "walk.zarr"), mode="a")
-    group.attrs.put({"harvest_store_version": 1, "session_id": "walk"})
+    group.attrs.put({"harvest_store_version": STORE_FORMAT_VERSION, "session_id": "walk"})
     with pytest.raises(StoreError, match="lacks the attributes"):
         run_all(session_path, store)
 
@@ -275,11 +275,16 @@ def _infinite_roi(heatmaps, rois):
     rois[9, 2, 0, 2] = np.inf
 
 
+def _roi_of_smaller_heatmaps(heatmaps, rois):
+    rois[9, 2] /= 8  # made for 4x4 heatmaps: the 32x32 ones' peaks land far outside the image
+
+
 @pytest.mark.parametrize(("edit", "message"), [
     (_nan_heatmap, "heatmaps of frame 9, camera {camera}, joint left_shoulder have NaN, infinite or negative"),
     (_negative_heatmap, "heatmaps of frame 9, camera {camera}, joint left_shoulder have NaN, infinite or negative"),
     (_singular_roi, "ROI of frame 9, camera {camera} is singular"),
     (_infinite_roi, "ROI of frame 9, camera {camera} has NaN or infinite values"),
+    (_roi_of_smaller_heatmaps, "heatmaps of frame 9, camera {camera}: the 32x32 heatmaps and their ROI disagree"),
 ])
 def test_bad_heatmaps_or_rois_write_nothing_and_the_corrected_rerun_succeeds(tmp_path, edit, message):
     synthetic = make_synthetic_session(tmp_path / "walk", num_frames=NUM_FRAMES, seed=5, heatmap_size=32)

@@ -53,21 +53,26 @@ def test_each_detection_is_one_person_at_its_heatmap_peak():
     images = [_image(view, view_spots) for view, view_spots in enumerate(spots)]
     model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
     detector = _Detector(spots)
-    people = frame_people(images, detector, model, joints=[5, 6], max_people=4)
-    assert [len(view) for view in people] == [2, 1, 0]
-    for view_people, view_spots in zip(people, spots):
+    found = frame_people(images, detector, model, joints=[5, 6], max_people=4)
+    assert [len(view) for view in found.points] == [2, 1, 0]
+    for view_people, maps, rois, view_spots in zip(found.points, found.heatmaps, found.rois, spots):
         assert view_people.shape[1:] == (2, 3)
-        for person, spot in zip(view_people, view_spots):
+        assert maps.shape == (len(view_spots), 2, 64, 64) and rois.shape == (len(view_spots), 2, 3)
+        for person, person_maps, roi, spot in zip(view_people, maps, rois, view_spots):
             # 2 image px per heatmap px: the sub-pixel peak is within one heatmap pixel of the spot
             np.testing.assert_allclose(person[:, :2], np.tile(spot, (2, 1)), atol=2.0)
             assert (person[:, 2] > 0).all()
+            # each crop's own heatmap and ROI: the spot maps onto the crop's brightest cell
+            cell = roi @ np.array([*spot, 1.0])
+            peak = np.unravel_index(np.argmax(person_maps[0]), person_maps[0].shape)[::-1]
+            np.testing.assert_allclose(peak, cell, atol=1.0)
     assert detector.calls == [4, 4, 4]
 
 
 def test_max_people_keeps_the_best_detections():
     spots = [[(200, 150), (420, 300), (100, 400)]]
     model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
-    (view,) = frame_people([_image(0, spots[0])], _Detector(spots), model, joints=[0], max_people=2)
+    (view,) = frame_people([_image(0, spots[0])], _Detector(spots), model, joints=[0], max_people=2).points
     assert len(view) == 2
     np.testing.assert_allclose(view[:, 0, :2], np.array(spots[0][:2], float), atol=2.0)
 
@@ -80,9 +85,9 @@ def test_a_person_the_detector_missed_gets_a_crop_from_its_projection():
     image = _image(0, [(200, 150), (420, 300)])
     square = np.array([[-30, -40], [30, -40], [-30, 40], [30, 40], [0, 0], [0, 20]], float)
     expected = [np.stack([square + (200, 150), square + (420, 300)])]  # (P, J, 2): both people
-    (view,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=expected)
+    (view,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=expected).points
     assert len(view) == 2  # the detection, then one crop for the missed person
     np.testing.assert_allclose(view[:, 0, :2], [[200, 150], [420, 300]], atol=2.0)
     behind = [np.full((1, 6, 2), np.nan)]  # a person behind the camera projects nowhere
-    (alone,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=behind)
+    (alone,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=behind).points
     assert len(alone) == 1

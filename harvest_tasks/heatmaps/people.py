@@ -1,6 +1,6 @@
 """Every person in one frame of a multi-camera video: per view, the detector's people and the
 people of the previous frame projected from their 3D estimate where the detector missed them, the
-2D model on each one's crop, and its heatmap peaks, one 2D person per crop. People are grouped per
+2D model on each one's crop, its heatmaps and their peaks, one 2D person per crop. People are grouped per
 view only, like the 2D keypoints a user brings; the `persons` stage associates them across views
 and tracks them (docs/method.md, Several people). A one-subject video session follows its subject
 with the 3D tracker instead (tracking.py).
@@ -9,6 +9,7 @@ with the 3D tracker instead (tracking.py).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -50,13 +51,22 @@ def projected_rois(expected: np.ndarray, size: tuple[int, int], found: Sequence[
     return rois
 
 
+@dataclass
+class ViewPeople:
+    """One frame's 2D people, per view: one crop each."""
+
+    points: list[np.ndarray]  # per view (K_v, J, 3): x, y image px and heatmap score at each joint's peak
+    heatmaps: list[np.ndarray]  # per view (K_v, J, H, W) float32: the 2D model's heatmaps of each crop
+    rois: list[np.ndarray]  # per view (K_v, 2, 3): each crop's image -> heatmap affine
+
+
 def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequence[int], max_people: int,
                  min_score: float = 0.5, expected: Sequence[np.ndarray] | None = None,
-                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ())) -> list[np.ndarray]:
-    """Per view, the (K_v, J, 3) 2D people of one frame: x, y image pixels and the heatmap score of
-    the model's channels `joints` (in that order), at most `max_people` per view: the detections,
-    best first, then crops of the `expected` people (per view (P, J, 2) projections of the previous
-    frame's 3D people, in skeleton joint order) that no detection covers.
+                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ())) -> ViewPeople:
+    """Per view, the 2D people of one frame, one crop each (the model's channels `joints`, in that
+    order), at most `max_people` per view: the detections, best first, then crops of the `expected`
+    people (per view (P, J, 2) projections of the previous frame's 3D people, in skeleton joint
+    order) that no detection covers.
 
     images_bgr: one OpenCV BGR image per view; detector: a `BlazePoseDetector`; model: a
     `HeatmapModel`. All views' crops go through the model in one batch.
@@ -70,9 +80,11 @@ def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequ
             found += projected_rois(expected[view], (width, height), found, up_joints)
         rois += found[:max_people]
         owners += [view] * len(found[:max_people])
-    people = [np.zeros((0, len(joints), 3)) for _ in images_bgr]
+    size = model.heatmap_size
     if not rois:
-        return people
+        return ViewPeople([np.zeros((0, len(joints), 3)) for _ in images_bgr],
+                          [np.zeros((0, len(joints), size, size), np.float32) for _ in images_bgr],
+                          [np.zeros((0, 2, 3)) for _ in images_bgr])
     crops = crop_images([images_bgr[v] for v in owners], rois, model.input_size, swap_red_blue=True)
     heatmaps = model.heatmaps(torch.from_numpy(crops).permute(0, 3, 1, 2).float().div_(255.0))
     heatmaps = heatmaps.float().cpu().numpy()[:, list(joints)]
@@ -80,4 +92,6 @@ def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequ
     pixels, scores = heatmap_peaks(heatmaps, affines)
     found_people = np.concatenate([pixels, scores[..., None]], axis=-1)
     owners = np.asarray(owners)
-    return [found_people[owners == view] for view in range(len(images_bgr))]
+    views = range(len(images_bgr))
+    return ViewPeople([found_people[owners == view] for view in views], [heatmaps[owners == view] for view in views],
+                      [affines[owners == view] for view in views])

@@ -38,7 +38,7 @@ class DemoInfo:
     def __init__(self, which: str, session_id: str, description: str, videos: dict[str, tuple[str, int]],
                  cache_subdir: str, persons: int | None = None):
         self.which, self.session_id, self.description = which, session_id, description
-        self.persons = persons  # session.toml's `persons`: at most this many people (None: one subject)
+        self.persons = persons  # session.toml's `persons`: at most this many people
         self.cache_subdir = cache_subdir
         self.members: dict[str, WheelMember] = {
             cam: WheelMember(DEMO_REQUIREMENT, f"Pose2Sim/{which}/videos/{cam}.mp4", sha, size)
@@ -57,6 +57,7 @@ DEMOS: dict[str, DemoInfo] = {
         "Demo_SinglePerson", "demo-single-person", "one person, 4 cameras, 100 frames at 60 fps",
         {cam: (m.sha256, m.size) for cam, m in DEMO_VIDEOS.items()},
         "",  # the same folder as pull_demo_video's
+        persons=1,  # the subject alone, followed by the 3D tracker: the bystander stays out
     ),
     "Demo_MultiPerson": DemoInfo(
         "Demo_MultiPerson", "demo-multi-person", "two people, 4 cameras, 100 frames at 60 fps",

@@ -27,6 +27,8 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
 # Detections kept per view of a multi-person video beyond `persons`: bystanders and false detections
 # must not crowd out the people to find (the association drops what no other view confirms).
 VIDEO_EXTRA_DETECTIONS = 2
+# People looked for per view of a video session that leaves `persons` unset (everyone found).
+VIDEO_DEFAULT_PERSONS = 4
 
 
 class SessionError(HarvestError):
@@ -121,15 +123,15 @@ class Session:
     @property
     def multi_person(self) -> bool:
         """Whether the session's views hold several people to find: a keypoint session, or a video
-        session with `persons` of 2 or more (unset or 1: the one subject the tracker follows)."""
-        return self.evidence == "keypoints" or (self.evidence == "video" and (self.manifest.persons or 1) > 1)
+        session unless `persons = 1` (the one subject the 3D tracker follows)."""
+        return self.evidence == "keypoints" or (self.evidence == "video" and self.manifest.persons != 1)
 
     @property
     def max_view_people(self) -> int:
         """The most 2D people one view of one frame can hold in the store (keypoints2d's K)."""
         if self.evidence == "keypoints":
             return int(self.keypoints.shape[2])
-        return int(self.manifest.persons or 1) + VIDEO_EXTRA_DETECTIONS
+        return int(self.manifest.persons or VIDEO_DEFAULT_PERSONS) + VIDEO_EXTRA_DETECTIONS
 
     @cached_property
     def keypoints(self) -> np.ndarray:

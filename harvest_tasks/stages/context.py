@@ -38,6 +38,8 @@ from storage_schemas.configs import PipelineConfig
 STAGE_VERSIONS = {"heatmaps": 2, "persons": 1, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
 STAGES = tuple(STAGE_VERSIONS)
 CHUNKED_STAGES = ("heatmaps", "ps")
+# What the heatmaps stage may write, by the session's evidence (output_specs("heatmaps")).
+EVIDENCE_ARRAYS = ("heatmaps", "rois", "keypoints2d", "crop_heatmaps", "crop_rois")
 # Stages whose arrays have a person axis: their shapes are known once `persons` has found the people.
 PERSON_STAGES = ("persons", "cubes", "limbs", "ps", "selection")
 
@@ -171,6 +173,11 @@ class HarvestContext:
         """The output arrays of `stages`, replacing those of another shape where nothing of their
         stage is done; the person stages' only once the people are known (num_persons)."""
         people_known = self.num_persons is not None
+        if "heatmaps" in stages and not done_flags(self.round, "heatmaps").any():
+            # Evidence of another layout (the session's `persons` changed) must not be read as this one's.
+            for name in set(EVIDENCE_ARRAYS) - set(self.output_specs("heatmaps")):
+                if name in self.round:
+                    del self.round[name]
         for stage in stages:
             if stage not in PERSON_STAGES or people_known:
                 self.outputs(stage, replace=not done_flags(self.round, stage).any())
@@ -194,7 +201,8 @@ class HarvestContext:
                                           self.record("heatmaps"), self.plan.num_chunks)
         check_external_heatmaps(source, str(self.session.manifest.heatmaps), self.plan, chunks,
                                 self.session.external_camera_map, self.session.camera_names,
-                                self.session.external_joint_map, self.session.skeleton.joint_names)
+                                self.session.external_joint_map, self.session.skeleton.joint_names,
+                                [camera.size for camera in self.session.rig])
 
     def check_video_sizes(self) -> None:
         """Warn (never fail) where a camera's video is not the size its calibration is for."""
@@ -269,7 +277,12 @@ class HarvestContext:
         if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
             if self.session.multi_person:
                 views = self.session.max_view_people
-                return {"keypoints2d": ArraySpec((frames, cameras, views, joints, 3), np.float32, np.nan)}
+                people2d = {"keypoints2d": ArraySpec((frames, cameras, views, joints, 3), np.float32, np.nan)}
+                if self.session.evidence == "keypoints":
+                    return people2d
+                return {**people2d,
+                        "crop_heatmaps": ArraySpec((frames, cameras, views, joints, *self.heatmap_size()), np.float16),
+                        "crop_rois": ArraySpec((frames, cameras, views, 2, 3), np.float64, np.nan)}
             return {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
                     "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
         window = min(self.config.ps.window, self.config.fusion.grid_size)

@@ -59,8 +59,8 @@ def _keypoints_stage(ctx: HarvestContext, key: str, todo: list[int], started: fl
 
 def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started: float) -> StageResult:
     """Each view's 2D people of the chunks `todo` of a multi-person video: the detector's people and
-    the previous frame's people projected from 3D where it missed them, the 2D model's peaks on each
-    one's crop (harvest_tasks/heatmaps/people.py)."""
+    the previous frame's people projected from 3D where it missed them, one crop each, its heatmaps,
+    ROI and peaks (harvest_tasks/heatmaps/people.py)."""
     from harvest_tasks.heatmaps.inference import FramePrefetch
     from harvest_tasks.heatmaps.people import frame_people
     from harvest_tasks.heatmaps.tracking import load_detector
@@ -73,8 +73,10 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
     up_joints = tuple([names.index(j) for j in pair if j in names]
                       for pair in (("left_hip", "right_hip"), ("left_shoulder", "right_shoulder")))
     detector = load_detector(str(model.device))
-    keypoints2d = ctx.outputs("heatmaps")["keypoints2d"]
+    outputs = ctx.outputs("heatmaps")
+    keypoints2d, crop_heatmaps, crop_rois = outputs["keypoints2d"], outputs["crop_heatmaps"], outputs["crop_rois"]
     most = session.max_view_people
+    floor = ctx.config.heatmaps.noise_floor
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     try:
@@ -82,6 +84,8 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
             local = ctx.plan.chunk(chunk)
             frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
             block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
+            block_heatmaps = np.zeros((len(frames), *crop_heatmaps.shape[1:]), np.float16)
+            block_rois = np.full((len(frames), *crop_rois.shape[1:]), np.nan)
             # The previous frame's people guide this one's crops; a chunk after a done one starts
             # from its stored last frame, so a resumed run crops as an uninterrupted one.
             expected = None
@@ -89,12 +93,17 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
                 expected = _expected_people(ctx, read_array(keypoints2d, local.start - 1))
             with FramePrefetch(sources, session.camera_names, frames, depth=2) as prefetch:
                 for i, frame in enumerate(frames):
-                    for view, people in enumerate(frame_people(prefetch.get(frame), detector, model, joints, most,
-                                                               expected=expected, up_joints=up_joints)):
+                    found = frame_people(prefetch.get(frame), detector, model, joints, most, expected=expected,
+                                         up_joints=up_joints)
+                    for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
+                        check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
+                                             session.skeleton.joint_names)
                         block[i, view, :len(people)] = people
+                        block_heatmaps[i, view, :len(people)] = np.where(maps < floor, 0, maps)
+                        block_rois[i, view, :len(people)] = rois
                     expected = _expected_people(ctx, block[i])
                     ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
-            keypoints2d[local] = block
+            crop_heatmaps[local], crop_rois[local], keypoints2d[local] = block_heatmaps, block_rois, block
             mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
             done[chunk] = True
             ctx.progress("heatmaps", n + 1, len(todo))

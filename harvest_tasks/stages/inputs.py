@@ -16,6 +16,11 @@ from harvest_tasks.store.layout import ChunkPlan, read_array
 # the heatmap can be located in the image. A person crop is a similarity, condition number 1.
 MAX_ROI_CONDITION = 1e6
 MIN_HEATMAP_SIDE = 2  # bilinear sampling needs two pixel centres per axis
+# A confident heatmap peak (at least this share of the block's largest value) that its ROI maps
+# farther outside the image than this share of the image's side: the ROI was made for heatmaps of
+# another size. A crop at the image's border, or a joint it predicts beyond the border, stays within.
+CONFIDENT_PEAK = 0.5
+PEAK_OUTSIDE_IMAGE = 0.5
 INPUT_HINT = "the session's heatmaps.zarr is damaged: restore it or write it again"
 
 
@@ -59,16 +64,42 @@ def check_rois(rois: np.ndarray, first_frame: int, camera_names: Sequence[str]) 
 
 def check_external_heatmaps(source: zarr.Group, where: str, plan: ChunkPlan, chunks: Iterable[int],
                             cameras: Sequence[int], camera_names: Sequence[str], joints: Sequence[int],
-                            joint_names: Sequence[str]) -> None:
+                            joint_names: Sequence[str], image_sizes: Sequence[tuple[int, int]]) -> None:
     """Every check of a session's own heatmaps and ROIs over the frames of `chunks` of `plan`,
     the channels of `cameras` and `joints` (their indices in the source): type and size first,
-    then the values chunk by chunk (an unreadable input chunk is named too)."""
+    then the values chunk by chunk (an unreadable input chunk is named too), then whether the ROIs
+    fit heatmaps of this size (the calibration's `image_sizes`, (width, height) per camera)."""
     check_heatmap_size(where, source["heatmaps"].shape)
     for chunk in chunks:
         local = plan.chunk(chunk)
         block, block_rois = read_external_chunk(source, plan, local, cameras, joints)
         check_heatmap_values(block, plan.start + local.start, camera_names, joint_names)
         check_rois(block_rois, plan.start + local.start, camera_names)
+        check_rois_fit_heatmaps(block, block_rois, image_sizes, plan.start + local.start, camera_names, joint_names)
+
+
+def check_rois_fit_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, image_sizes: Sequence[tuple[int, int]],
+                            first_frame: int, camera_names: Sequence[str], joint_names: Sequence[str]) -> None:
+    """heatmaps (F, C, J, H, W) and their rois (F, C, 2, 3) of session frames first_frame.., each
+    camera's image (width, height): every confident peak maps back into (or near) its image."""
+    num_frames, num_cameras, num_joints, height, width = heatmaps.shape
+    flat = heatmaps.reshape(num_frames, num_cameras, num_joints, -1)
+    best = flat.argmax(-1)
+    value = np.take_along_axis(flat, best[..., None], -1)[..., 0].astype(np.float64)
+    confident = value >= CONFIDENT_PEAK * value.max() if value.size and value.max() > 0 else np.zeros_like(value, bool)
+    cells = np.stack([best % width, best // width, np.ones_like(best)], -1).astype(np.float64)  # (F, C, J, 3)
+    square = np.concatenate([rois, np.broadcast_to([0.0, 0.0, 1.0], (*rois.shape[:2], 1, 3))], axis=-2)
+    pixels = np.einsum("fcij,fckj->fcki", np.linalg.inv(square)[..., :2, :], cells)  # (F, C, J, 2)
+    sizes = np.asarray(image_sizes, np.float64)[None, :, None]  # (1, C, 1, 2)
+    outside = confident & ((pixels < -PEAK_OUTSIDE_IMAGE * sizes) | (pixels > (1 + PEAK_OUTSIDE_IMAGE) * sizes)).any(-1)
+    if outside.any():
+        f, c, j = np.argwhere(outside)[0]
+        x, y = pixels[f, c, j]
+        raise HeatmapError(
+            f"heatmaps of frame {first_frame + f}, camera {camera_names[c]}: the {height}x{width} heatmaps and "
+            f"their ROI disagree: the peak of joint {joint_names[j]} maps to image pixel ({x:.0f}, {y:.0f}), "
+            f"far outside the {int(sizes[0, c, 0, 0])}x{int(sizes[0, c, 0, 1])} image: are the rois made for "
+            "heatmaps of another size?")
 
 
 def read_external_chunk(source: zarr.Group, plan: ChunkPlan, local: slice, cameras: Sequence[int],

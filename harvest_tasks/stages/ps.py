@@ -15,6 +15,7 @@ from harvest_tasks.multiperson.person_ps import keypoint_heatmaps
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.layout import mark_done, read_array
+from harvest_tasks.store.rounds import member_crops
 
 
 def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.ndarray,
@@ -22,24 +23,30 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
     """Yield (local frame, person, FrameMarginals) for the store-local frame indices `frames` and
     every person present in each with a cube, reading the inputs once; limb_lengths (P, J).
 
-    The views' evidence: one subject's stored heatmaps, or (keypoint sessions) heatmaps drawn from
-    the person's own 2D joints alone, so no other person's joints can pull its PS.
+    The views' evidence is the person's own alone, so no other person's joints can pull its PS:
+    one subject's stored heatmaps; a multi-person video's heatmaps of the person's own crop in each
+    view it is in; (keypoint sessions) heatmaps drawn from the person's own 2D joints.
     """
     cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
     cubes, present = read_array(ctx.round["cubes"], frames), read_array(ctx.round["present"], frames)
-    keypoints = ctx.session.multi_person
-    if keypoints:
-        peaks = read_array(ctx.round["peaks"], frames)
+    group = ctx.round
+    if "crop_heatmaps" in group:
+        crop_heatmaps, crop_rois = read_array(group["crop_heatmaps"], frames), read_array(group["crop_rois"], frames)
+        members = read_array(group["members"], frames)
+    elif "heatmaps" in group:
+        heatmaps, rois = read_array(group["heatmaps"], frames), read_array(group["rois"], frames)
     else:
-        heatmaps, rois = read_array(ctx.round["heatmaps"], frames), read_array(ctx.round["rois"], frames)
+        peaks = read_array(group["peaks"], frames)
     parents = ctx.session.skeleton.parents
     for i, f in enumerate(frames):
         for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1)):
-            if keypoints:
-                views, view_rois = keypoint_heatmaps(peaks[i, person], ctx.config.persons.person_heatmaps)
-            else:
+            if "crop_heatmaps" in group:
+                views, view_rois = member_crops(crop_heatmaps[i], crop_rois[i], members[i, person])
+            elif "heatmaps" in group:
                 views, view_rois = heatmaps[i], rois[i]
+            else:
+                views, view_rois = keypoint_heatmaps(peaks[i, person], ctx.config.persons.person_heatmaps)
             yield int(f), int(person), harvest_frame(
                 torch.as_tensor(views, device=device).float(),
                 torch.as_tensor(view_rois, dtype=torch.float32, device=device),

@@ -30,7 +30,7 @@ import zarr.storage
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.names import safe_file_name
 
-STORE_FORMAT_VERSION = 1
+STORE_FORMAT_VERSION = 2
 DEFAULT_STORE = "harvest-store"
 
 

@@ -19,7 +19,7 @@ from storage_schemas.skeleton import Skeleton
 
 # The round's big arrays, a heatmap or a marginal window per joint and frame: too big to decode
 # whole before every export.
-PER_PIXEL_ARRAYS = ("heatmaps", "marginals")
+PER_PIXEL_ARRAYS = ("heatmaps", "crop_heatmaps", "marginals")
 # det(cov) is clamped here before the log: a marginal on one voxel has a zero determinant.
 LOG_DET_FLOOR = 1e-30
 
@@ -66,10 +66,11 @@ class RoundData:
         return np.where(valid, np.log(np.maximum(det, LOG_DET_FLOOR)), np.nan)
 
     def heatmaps(self, frame: int) -> np.ndarray | None:
-        """(C, J, H, W) float32 heatmaps of store frame `frame`, or None if the round has none."""
-        if self.group is None or "heatmaps" not in self.group:
+        """(C, J, H, W) float32 heatmaps of the person in store frame `frame` (`person_heatmaps`),
+        or None if the round has none."""
+        if self.group is None:
             return None
-        return read_array(self.group["heatmaps"], frame).astype(np.float32)
+        return person_heatmaps(self.group, frame, self.person_index)
 
     @classmethod
     def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None,
@@ -106,7 +107,7 @@ class RoundData:
             cov=read("cov", np.float64),
             selected=read("selected", bool),
             peaks=read("peaks", np.float64),
-            rois=read("rois", np.float64, person_axis=False),
+            rois=person_rois(group, person),
             limb_lengths=None if limb_lengths is None else limb_lengths[person],
             group=group,
             person_index=person,
@@ -127,6 +128,47 @@ def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
     if not persons:
         raise ValueError("a round without any person")
     return persons
+
+
+def person_rois(group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
+    """(F, C, 2, 3) image -> heatmap affines of person `person`'s crop in each view, store-local
+    `frames`: a multi-person video round's `crop_rois` of the person's member crop (`members`), NaN
+    in a view the person is not in; a one-subject round's `rois` (also a bottom-up heatmap round's
+    full-frame ones); None for a round without crops (keypoint sessions)."""
+    if "crop_rois" in group:
+        crops = np.asarray(read_array(group["crop_rois"], frames), np.float64)  # (F, C, K, 2, 3)
+        members = read_array(group["members"], frames)[:, person]  # (F, C)
+        picked = np.take_along_axis(crops, np.maximum(members, 0)[:, :, None, None, None].astype(np.int64), axis=2)
+        return np.where((members >= 0)[:, :, None, None], picked[:, :, 0], np.nan)
+    if "rois" in group:
+        return np.asarray(read_array(group["rois"], frames), np.float64)
+    return None
+
+
+def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
+                 members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One person's own crops of one frame of a multi-person video round: crop_heatmaps
+    (C, K, J, H, W), crop_rois (C, K, 2, 3), members (C,) the person's crop per view (-1: not in
+    it) -> heatmaps (C, J, H, W) float32, zero in a view the person is not in, and rois (C, 2, 3),
+    the identity there (the heatmaps are blank: no say)."""
+    views = np.arange(len(members))
+    inside = members >= 0
+    picked = np.maximum(members, 0)
+    heatmaps = np.where(inside[:, None, None, None], crop_heatmaps[views, picked].astype(np.float32), np.float32(0))
+    rois = np.where(inside[:, None, None], crop_rois[views, picked], np.eye(2, 3))
+    return heatmaps, rois
+
+
+def person_heatmaps(group: zarr.Group, frame: int, person: int) -> np.ndarray | None:
+    """(C, J, H, W) float32 heatmaps of person `person` in store frame `frame`: a multi-person video
+    round's heatmaps of its own crop per view (`member_crops`); a one-subject round's `heatmaps`;
+    None for a round without heatmaps."""
+    if "crop_heatmaps" in group:
+        return member_crops(read_array(group["crop_heatmaps"], frame), read_array(group["crop_rois"], frame),
+                            read_array(group["members"], frame)[person])[0]
+    if "heatmaps" in group:
+        return read_array(group["heatmaps"], frame).astype(np.float32)
+    return None
 
 
 def read_subject(group: zarr.Group, name: str, frames=slice(None)) -> np.ndarray:
