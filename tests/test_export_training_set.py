@@ -67,14 +67,16 @@ def test_training_set_round_trip(video_session, tmp_path):
     assert group.attrs["heatmap_size"] == 64
     assert group.attrs["heatmap_offset"] == 0.5  # the user's own heatmaps: cell centres
     crops, targets, mask = group["crops"][:], group["targets"][:], group["mask"][:]
-    assert crops.shape == (NUM_FRAMES, len(cameras), 256, 256, 3)
+    assert crops.shape == (NUM_FRAMES, len(cameras), 1, 256, 256, 3)  # one subject: one person
     assert crops.dtype == np.uint8
-    assert targets.shape == (NUM_FRAMES, len(cameras), 17, 2)
+    assert targets.shape == (NUM_FRAMES, len(cameras), 1, 17, 2)
     assert targets.dtype == np.float32
-    assert mask.shape == (NUM_FRAMES, len(cameras), 17)
+    assert mask.shape == (NUM_FRAMES, len(cameras), 1, 17)
     assert mask.dtype == bool
     assert group["frames"][:].tolist() == list(range(NUM_FRAMES))
-    assert np.array_equal(group["rois"][:], data.rois)
+    assert group["person_ids"][:].tolist() == [0]
+    crops, targets, mask = crops[:, :, 0], targets[:, :, 0], mask[:, :, 0]
+    assert np.array_equal(group["rois"][:, :, 0], data.rois)
 
     # targets: the harvested means projected into each view, through the ROI affine
     pixels = np.moveaxis(session.rig.project(data.mean), 0, 1)  # (F, C, J, 2)
@@ -101,7 +103,7 @@ def test_training_set_round_trip(video_session, tmp_path):
                 checked += 1
     assert checked >= 0.8 * len(PAINTED) * NUM_FRAMES * len(cameras)
     # crop_affine maps image pixels to crop pixels consistently with the targets
-    affine = group["crop_affine"][:]
+    affine = group["crop_affine"][:, :, 0]
     assert np.allclose(apply_affine(affine[:, :, None], pixels), 4 * (expected + 0.5) - 0.5, atol=1e-6)
 
 

@@ -1,30 +1,36 @@
 """A training-set store of a finished round, for fine-tuning the 2D model on its own harvest
-(docs/method.md, Personalisation): the model's input crop of every frame and view, the selected
-joints projected into its heatmap, and a mask of the joints to train on.
+(docs/method.md, Personalisation): the model's input crop of every person in every frame and view,
+the person's selected joints projected into its heatmap, and a mask of the joints to train on.
 
     export_training_set(store_uri, session, "walk-train.zarr")
-    ts = open_training_set("walk-train.zarr"); ts["crops"][f, c]  # (S, S, 3) uint8 RGB
+    ts = open_training_set("walk-train.zarr"); ts["crops"][f, c, p]  # (S, S, 3) uint8 RGB
 
 Layout (zarr v3 group, local folder; written beside its target and swapped in whole)::
 
-    crops        (frame, camera, S, S, 3)  uint8    RGB model input crop (S = input_size, 256)
-    targets      (frame, camera, joint, 2) float32  u, v heatmap pixels (H = heatmap_size, 64) of
-                                                    the harvested mean projected into the view
-    mask         (frame, camera, joint)    bool     train on this joint: selected, in front of the
-                                                    camera, inside the heatmap
-    rois         (frame, camera, 2, 3)     float64  image pixel -> heatmap pixel affine (the store's)
-    crop_affine  (frame, camera, 2, 3)     float64  image pixel -> crop pixel affine
-    frames       (frame,)                  int64    session frame indices
+    crops        (frame, camera, person, S, S, 3)  uint8    RGB model input crop (S = input_size, 256)
+    targets      (frame, camera, person, joint, 2) float32  u, v heatmap pixels (H = heatmap_size, 64)
+                                                            of the person's harvested mean projected
+                                                            into its crop's heatmap
+    mask         (frame, camera, person, joint)    bool     train on this joint: selected, in front of
+                                                            the camera, inside the heatmap
+    rois         (frame, camera, person, 2, 3)     float64  image pixel -> heatmap pixel affine of the
+                                                            person's crop (the store's)
+    crop_affine  (frame, camera, person, 2, 3)     float64  image pixel -> crop pixel affine
+    frames       (frame,)                          int64    session frame indices
+    person_ids   (person,)                         int64    the round's track ids (its persons table)
     attrs: harvest_training_set (format version), session_id, round, source_store, joint_names,
            camera_names, skeleton, input_size, heatmap_size, heatmap_offset, heatmap_model
 
-Crop and heatmap: heatmap cell u covers normalised crop coordinate (u + offset) / H
-(harvest_tasks.heatmaps.registry), so crop pixel p = (S / H) (u + offset) - 0.5 (pixel centres at
-integers in both) and `crop_affine` = (S / H) * rois with that shift. `heatmap_offset` is the
-round's model's (BlazePose 0, cell centres 0.5), 0.5 when the round's heatmaps were brought by the
-user. Targets are NaN where the mean is missing or behind the camera. Needs a session recorded as
-videos or image folders, of one subject: the crops follow the one tracked subject of each view
-(`rois`), so a keypoint session (no video, no crops) and a round of several people are refused.
+Each person's crop is its own (`person_rois`: a one-subject round's tracked crop, a multi-person
+video round's crop of the person's 2D detection); a one-subject round has one person. Where a
+person is absent or not in a view, its rois, crop_affine and targets there are NaN, its mask False
+and its crop 0 (never read). Crop and heatmap: heatmap cell u covers normalised crop coordinate
+(u + offset) / H (harvest_tasks.heatmaps.registry), so crop pixel p = (S / H) (u + offset) - 0.5
+(pixel centres at integers in both) and `crop_affine` = (S / H) * rois with that shift.
+`heatmap_offset` is the round's model's (BlazePose 0, cell centres 0.5), 0.5 when the round's
+heatmaps were brought by the user. Targets are also NaN where the mean is missing or behind the
+camera. Needs a session recorded as videos or image folders: a keypoint session (no video, no
+crops) is refused.
 """
 
 from __future__ import annotations
@@ -44,11 +50,12 @@ from harvest_tasks.products.exports._common import (
     local_target,
 )
 from harvest_tasks.products.personalize.crops import read_context_crops
-from harvest_tasks.products.personalize.targets import project_to_heatmaps
+from harvest_tasks.products.personalize.targets import every_person_rois, person_rows, project_to_heatmaps
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.rounds import RoundData, read_finished_round
+from harvest_tasks.store.layout import read_array
+from harvest_tasks.store.rounds import read_finished_round
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 DEFAULT_OFFSET = 0.5
 
 
@@ -82,57 +89,72 @@ def _check_target(out: Path) -> None:
         raise ExportError(f"{out} exists and is not a Harvest training set: choose a new path")
 
 
+def person_targets(session: Session, group, rois: np.ndarray, heatmap_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every person's selected mean projected into its crops' heatmaps, rois (F, P, C, 2, 3) ->
+    targets (F, P, C, J, 2) heatmap pixels, NaN where not seen, and mask (F, P, C, J)."""
+    mean = np.asarray(read_array(group["mean"]), np.float64)  # (F, P, J, 3)
+    rows = mean.shape[:2]
+    targets, valid = project_to_heatmaps(session.rig, mean.reshape(-1, *mean.shape[2:]),
+                                         rois.reshape(-1, *rois.shape[2:]))  # one row per (frame, person)
+    targets, valid = targets.reshape(*rows, *targets.shape[1:]), valid.reshape(*rows, *valid.shape[1:])
+    inside = valid & (targets >= -0.5).all(-1) & (targets <= heatmap_size - 0.5).all(-1)
+    return targets, inside & np.asarray(read_array(group["selected"]), bool)[:, :, None]
+
+
 def export_training_set(store_uri: str | os.PathLike, session: Session, out: str | os.PathLike,
                         round_index: int = 0, input_size: int | None = None, heatmap_offset: float | None = None,
                         block_frames: int = 16, progress=None) -> Path:
     """Write the training-set store (see the module doc). Refuses an unfinished round and a
-    heatmap-only or keypoint session and a round of several people before anything is written.
-    progress(done_frames, total_frames)."""
+    heatmap-only or keypoint session before anything is written. progress(done_frames, total_frames)."""
     out = local_target(out, "training-set")
     data = read_finished_round(str(store_uri), session.session_id, round_index)
     check_session(session, data)
     if session.evidence == "keypoints":
         raise ExportError(f"the training set needs video crops; keypoint session {session.session_id} has none")
-    num_persons = RoundData.num_persons(data.group)
-    if num_persons > 1:
-        raise ExportError(f"session {session.session_id} round {round_index} has {num_persons} people: "
-                          "the training set's crops are of one subject")
     if not has_video(session):
         raise ExportError(f"session {session.session_id} has no video: a training set needs images")
-    if data.rois is None or data.group is None or "heatmaps" not in data.group:
+    group = data.group
+    heatmaps = next((group[name] for name in ("heatmaps", "crop_heatmaps") if name in group), None)
+    if data.rois is None or heatmaps is None:
         raise ExportError(f"session {session.session_id} round {round_index} has no heatmaps/rois")
     _check_target(out)
-    heatmap_size = int(data.group["heatmaps"].shape[-1])
+    heatmap_size = int(heatmaps.shape[-1])
     size = int(input_size or 4 * heatmap_size)
-    model_id = data.group.attrs.get("heatmap_model")
+    model_id = group.attrs.get("heatmap_model")
     offset = float(model_heatmap_offset(model_id) if heatmap_offset is None else heatmap_offset)
-    rois = np.asarray(data.rois, dtype=np.float64)  # (F, C, 2, 3)
-    affines = crop_affine(rois, size, heatmap_size, offset)
-    targets, valid = project_to_heatmaps(session.rig, data.mean, rois)  # (F, C, J, 2), (F, C, J)
-    inside = valid & (targets >= -0.5).all(-1) & (targets <= heatmap_size - 0.5).all(-1)
-    mask = inside & data.selected[:, None, :]
+    num_frames = data.num_frames
+    rois = every_person_rois(group, np.arange(num_frames))  # (F, P, C, 2, 3)
+    present = np.zeros(rois.shape[:2], bool)
+    rows, persons = person_rows(group, np.arange(num_frames))
+    present[rows, persons] = True
+    rois[~present] = np.nan
+    targets, mask = person_targets(session, group, rois, heatmap_size)
+    # frame, camera, person: a frame's views are read once for all its people
+    rois, targets, mask = (np.swapaxes(a, 1, 2) for a in (rois, targets, mask))
     targets = targets.astype(np.float32)
-    num_frames, num_cameras = rois.shape[:2]
+    affines = crop_affine(rois, size, heatmap_size, offset)
+    num_cameras, num_persons = rois.shape[1:3]
     frames = np.arange(data.frame_start, data.frame_start + num_frames, dtype=np.int64)
+    table = read_array(group["persons"]) if "persons" in group else None
+    person_ids = np.arange(num_persons, dtype=np.int64) if table is None else np.asarray(table[:, 0], np.int64)
 
     from harvest_tasks.heatmaps.video import open_frames
 
     with atomic_dir(out) as root:
-        group = zarr.open_group(str(root), mode="w")
-        group.attrs.update({
+        written = zarr.open_group(str(root), mode="w")
+        written.attrs.update({
             "harvest_training_set": FORMAT_VERSION, "session_id": session.session_id, "round": round_index,
             "source_store": str(store_uri), "joint_names": list(data.joint_names),
             "camera_names": list(data.camera_names), "skeleton": data.skeleton.model_dump(mode="json"),
             "input_size": size, "heatmap_size": heatmap_size, "heatmap_offset": offset,
             "heatmap_model": model_id,
         })
-        crops = group.create_array("crops", shape=(num_frames, num_cameras, size, size, 3), dtype=np.uint8,
-                                   chunks=(1, 1, size, size, 3))
-        group.create_array("targets", data=targets, chunks=(block_frames, *targets.shape[1:]))
-        group.create_array("mask", data=mask, chunks=(block_frames, *mask.shape[1:]))
-        group.create_array("rois", data=rois, chunks=(block_frames, *rois.shape[1:]))
-        group.create_array("crop_affine", data=affines, chunks=(block_frames, *affines.shape[1:]))
-        group.create_array("frames", data=frames)
+        crops = written.create_array("crops", shape=(num_frames, num_cameras, num_persons, size, size, 3),
+                                     dtype=np.uint8, chunks=(1, 1, 1, size, size, 3))
+        for name, values in (("targets", targets), ("mask", mask), ("rois", rois), ("crop_affine", affines)):
+            written.create_array(name, data=values, chunks=(block_frames, *values.shape[1:]))
+        written.create_array("frames", data=frames)
+        written.create_array("person_ids", data=person_ids)
         sources = [open_frames(session.root / session.manifest.videos[c]) for c in data.camera_names]
         try:
             for start in range(0, num_frames, block_frames):
@@ -148,11 +170,15 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
 
 
 def open_training_set(path: str | os.PathLike) -> zarr.Group:
-    """A training-set store, read-only; refuses anything else with a one-line error."""
+    """A training-set store, read-only; refuses anything else, and another format, with a one-line error."""
     try:
         group = zarr.open_group(str(path), mode="r")
     except FileNotFoundError:
         raise ExportError(f"no training set at {path}") from None
-    if group.attrs.get("harvest_training_set") != FORMAT_VERSION:
+    version = group.attrs.get("harvest_training_set")
+    if version is None:
         raise ExportError(f"{path} is not a Harvest training set (format {FORMAT_VERSION})")
+    if version != FORMAT_VERSION:
+        raise ExportError(f"{path} is a training set of format {version}, this Harvest reads format {FORMAT_VERSION} "
+                          "(a person axis): export it again")
     return group

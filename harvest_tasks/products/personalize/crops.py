@@ -25,24 +25,31 @@ def context_size(input_size: int, context: float) -> int:
 
 def read_context_crops(sources: Sequence, frames: Sequence[int], crop_affines: np.ndarray, input_size: int,
                        context: float = 2.0, batch_frames: int = 8, progress=None) -> np.ndarray:
-    """RGB context crops (F, C, Sc, Sc, 3) uint8 of session `frames` from one frame source per camera.
+    """RGB context crops (F, C, ..., Sc, Sc, 3) uint8 of session `frames` from one frame source per camera.
 
-    crop_affines (F, C, 2, 3): image -> crop index affines; the context crop of a view is centred on
-    its crop, Sc = `context_size(input_size, context)`, so context index = crop index + (Sc - S) / 2.
+    crop_affines (F, C, ..., 2, 3): image -> crop index affines, any number of crops per view (one
+    per person); the context crop is centred on its crop, Sc = `context_size(input_size, context)`,
+    so context index = crop index + (Sc - S) / 2. A NaN affine (the person is not in that view)
+    leaves its crop 0, and a view none of whose affines is finite is not read.
     """
     frames = [int(f) for f in frames]
+    crop_affines = np.asarray(crop_affines, np.float64)
     size = context_size(input_size, context)
     shift = (size - input_size) / 2.0
-    out = np.empty((len(frames), len(sources), size, size, 3), np.uint8)
+    per_view = crop_affines.shape[2:-2]
+    finite = np.isfinite(crop_affines).all((-1, -2))  # (F, C, ...)
+    out = np.zeros((len(frames), len(sources), *per_view, size, size, 3), np.uint8)
     for start in range(0, len(frames), batch_frames):
-        block = frames[start:start + batch_frames]
+        stop = min(start + batch_frames, len(frames))
         for c, source in enumerate(sources):
-            images = source.read(block, channels="bgr")
-            for n, image in enumerate(images):
-                m = crop_affines[start + n, c].copy()
-                m[:, 2] += shift
-                crop = warp(image, m, size)
-                out[start + n, c] = cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
+            wanted = [n for n in range(start, stop) if finite[n, c].any()]
+            for n, image in zip(wanted, source.read([frames[n] for n in wanted], channels="bgr")):
+                for index in np.ndindex(per_view):
+                    if not finite[(n, c, *index)]:
+                        continue
+                    m = crop_affines[(n, c, *index)].copy()
+                    m[:, 2] += shift
+                    out[(n, c, *index)] = cv2.cvtColor(warp(image, m, size), cv2.COLOR_BGR2RGB)
         if progress is not None:
-            progress(min(start + batch_frames, len(frames)), len(frames))
+            progress(stop, len(frames))
     return out

@@ -100,10 +100,10 @@ def heldout_figures(session: Session, store_uri: str, round_index: int, frames: 
 
 
 def round_crop_heatmaps(model, session: Session, group, frames: np.ndarray, cameras: list[str] | None = None,
-                        batch_size: int = 16) -> np.ndarray:
+                        batch_size: int = 16, rois: np.ndarray | None = None) -> np.ndarray:
     """(F, C, J, H, W) heatmap scores of `model` on the crops of a round's stored ROIs (store-local
     `frames`; `cameras` of the session that harvested the round, all by default), joints in the
-    session skeleton's order."""
+    session skeleton's order; or on the crops of `rois` (F, C, 2, 3) (a person's, NaN: a zero crop)."""
     from harvest_tasks.geometry.crops import crop_affine
     from harvest_tasks.heatmaps.video import open_frames
     from harvest_tasks.products.personalize.crops import read_context_crops
@@ -111,7 +111,8 @@ def round_crop_heatmaps(model, session: Session, group, frames: np.ndarray, came
     frames = np.asarray(frames, np.int64)
     cameras = list(session.camera_names if cameras is None else cameras)
     columns = [session.camera_names.index(c) for c in cameras]
-    rois = np.asarray(group["rois"].get_orthogonal_selection((frames, columns)), np.float64)
+    if rois is None:
+        rois = np.asarray(group["rois"].get_orthogonal_selection((frames, columns)), np.float64)
     affines = crop_affine(rois, model.input_size, model.heatmap_size, model.heatmap_offset)
     start = int(group.attrs.get("frame_start", session.frames.start))
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in cameras]
@@ -134,14 +135,15 @@ def target_agreement(model, session: Session, group, frames: np.ndarray, arm: st
                      batch_size: int = 16) -> dict:
     """How well a heatmap model reproduces a round's targets on its crops: masked heatmap MSE and the
     distance (heatmap pixels) from each masked joint's heatmap peak to its target. Every model is
-    run on the same crops (the round's ROIs) against the same targets, so two models compare directly."""
+    run on the same crops (every person's, the round's ROIs) against the same targets, so two models
+    compare directly."""
     from harvest_tasks.fusion.peaks import heatmap_peaks
     from harvest_tasks.products.personalize.finetune import masked_heatmap_loss
     from harvest_tasks.products.personalize.targets import gaussian_heatmaps, view_annotations
 
     frames = np.asarray(frames, np.int64)
     ann = view_annotations(group, session.rig, frames, arm, model.heatmap_size)
-    scores = round_crop_heatmaps(model, session, group, frames, batch_size=batch_size)
+    scores = round_crop_heatmaps(model, session, group, ann.frames, batch_size=batch_size, rois=ann.rois)
     scores = scores.reshape(-1, *scores.shape[2:])
     uv = ann.uv.reshape(-1, *ann.uv.shape[2:])
     mask = ann.mask.reshape(-1, ann.mask.shape[-1])

@@ -8,11 +8,11 @@ Files (beside the session's zarr store, like the report)::
     <store>/<session_id>.models/round-<k+1>-<key>.json   key, arm, config, frames, figures, model spec
     <store>/<session_id>.models/round-<k+1>.json         the latest of those records
 
-The key hashes round k's annotations (means, selection, peaks, ROIs), the stage keys that produced
-them, the split and the `PersonalizeConfig`: rerunning with the same inputs reuses the checkpoint.
-For a local store the next round's model spec names the checkpoint in the store; for s3:// or
-memory:// stores the checkpoint is written there and a copy cached locally
-(`$HARVEST_CACHE/personalized/`), which the spec names (the registry reads local files only).
+The key hashes round k's annotations of every person (means, selection, peaks, crops, presence),
+the stage keys that produced them, the split and the `PersonalizeConfig`: rerunning with the same
+inputs reuses the checkpoint. For a local store the next round's model spec names the checkpoint
+in the store; for s3:// or memory:// stores the checkpoint is written there and a copy cached
+locally (`$HARVEST_CACHE/personalized/`), which the spec names (the registry reads local files only).
 """
 
 from __future__ import annotations
@@ -105,9 +105,13 @@ def check_personalizable(session: Session) -> None:
             "personalisation fine-tunes the 2D model on the video frames, so it needs videos/<camera>.mp4")
 
 
+# Every person's annotations and crops, and who is where (the arrays a round has of these).
+ANNOTATION_ARRAYS = ("mean", "selected", "peaks", "rois", "present", "members", "crop_rois")
+
+
 def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, base_sha: str, lr: float) -> str:
     digest = hashlib.sha256()
-    for name in ("mean", "selected", "peaks", "rois"):
+    for name in (n for n in ANNOTATION_ARRAYS if n in group):
         digest.update(name.encode())
         digest.update(np.ascontiguousarray(np.asarray(group[name][:])).tobytes())
     for stage in ("heatmaps", "selection"):
@@ -184,9 +188,8 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
                                         "model_spec": spec_with_checkpoint(base_spec, local), "reused": True})
 
     started = time.perf_counter()
-    frames = frame_start + annotations.frames
-    rois = np.asarray(group["rois"].get_orthogonal_selection((annotations.frames,)), np.float64)
-    affines = crop_affine(rois, model.input_size, model.heatmap_size, model.heatmap_offset)
+    frames = frame_start + annotations.frames  # a frame once per person in it: its crops are the person's
+    affines = crop_affine(annotations.rois, model.input_size, model.heatmap_size, model.heatmap_offset)
     from harvest_tasks.heatmaps.video import open_frames
 
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
@@ -215,7 +218,7 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
     result = PersonalizeResult(
         session_id=sid, source_round=round_index, round_index=round_index + 1, arm=pconfig.arm, key=key,
         checkpoint=ckpt_uri, model_spec=spec_with_checkpoint(base_spec, local), base_model=base_spec,
-        weights_sha256=sha, annotations=annotations.count, train_frames=[int(f) for f in frames],
+        weights_sha256=sha, annotations=annotations.count, train_frames=[int(frame_start + f) for f in train],
         heldout_frames=[int(frame_start + f) for f in heldout], reused=False,
         figures={**figures, "total_seconds": round(time.perf_counter() - started, 2), "views": len(data)},
     )

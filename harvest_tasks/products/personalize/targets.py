@@ -9,6 +9,10 @@
 
 In every arm a joint that is behind the camera or projects outside the heatmap is masked.
 Targets are Gaussians with std `sigma` heatmap pixels centred on those points (peak 1).
+
+Every person of the round is annotated: one row per (frame, person) where the person is present,
+in the heatmaps of that person's own crops (`person_rois`); a view the person is not in has no
+target. A one-subject round has one row per frame.
 """
 
 from __future__ import annotations
@@ -18,12 +22,16 @@ from dataclasses import dataclass
 import numpy as np
 import zarr
 
+from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.products.personalize.config import ARMS
 from harvest_tasks.selection.rules import select_most_confident
-from harvest_tasks.store.rounds import read_subject
+from harvest_tasks.store.layout import read_array
+from harvest_tasks.store.rounds import RoundData, person_rois
 
-__all__ = ["ViewAnnotations", "gaussian_heatmaps", "project_to_heatmaps", "view_annotations"]
+__all__ = ["ViewAnnotations", "every_person_rois", "gaussian_heatmaps", "person_rows", "project_to_heatmaps",
+           "view_annotations"]
 
 
 def gaussian_heatmaps(points: np.ndarray, size: int, sigma: float = 1.0) -> np.ndarray:
@@ -53,13 +61,38 @@ def project_to_heatmaps(rig: CameraGroup, points: np.ndarray, rois: np.ndarray) 
     return np.where(ok[..., None], uv, np.nan), ok
 
 
+def person_rows(round_group: zarr.Group, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (frame, person) pairs of store-local `frames` where the person is present, frame by frame:
+    (N,) indices into `frames` and (N,) indices along the person axis. A round without `present`
+    (written by hand) is one subject in every frame."""
+    frames = np.asarray(frames, np.int64)
+    if "present" in round_group:
+        present = np.asarray(read_array(round_group["present"], frames), bool)
+    else:
+        present = np.ones((len(frames), RoundData.num_persons(round_group)), bool)
+    return np.nonzero(present)
+
+
+def every_person_rois(round_group: zarr.Group, frames: np.ndarray) -> np.ndarray:
+    """(F, P, C, 2, 3) image -> heatmap affines of each person's crops (`person_rois`) on store-local
+    `frames`, NaN in a view the person is not in; a round without crops (keypoints) is refused."""
+    frames = np.asarray(frames, np.int64)
+    rois = [person_rois(round_group, p, frames) for p in range(RoundData.num_persons(round_group))]
+    if rois[0] is None:
+        raise HarvestError(f"round {round_group.path} has no crops (rois): it was harvested from keypoints")
+    return np.stack(rois, axis=1)
+
+
 @dataclass
 class ViewAnnotations:
-    """Per (frame, view, joint): heatmap (u, v) of the target and whether it counts."""
+    """Per row (a present person in a frame, module doc), view and joint: heatmap (u, v) of the
+    target in that person's crop and whether it counts."""
 
-    frames: np.ndarray  # (F,) store-local frame indices
-    uv: np.ndarray  # (F, C, J, 2) heatmap pixels of the round's ROIs
-    mask: np.ndarray  # (F, C, J) bool
+    frames: np.ndarray  # (N,) store-local frame of each row
+    persons: np.ndarray  # (N,) index along the round's person axis
+    rois: np.ndarray  # (N, C, 2, 3) image -> heatmap affines of the person's crops (NaN: not in the view)
+    uv: np.ndarray  # (N, C, J, 2) heatmap pixels of those crops
+    mask: np.ndarray  # (N, C, J) bool
 
     @property
     def count(self) -> int:
@@ -68,27 +101,31 @@ class ViewAnnotations:
 
 def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarray, arm: str,
                      heatmap_size: int, hm_fraction: float = 0.7) -> ViewAnnotations:
-    """The targets of one arm (module doc) for store-local `frames` of a harvested round."""
+    """The targets of one arm (module doc) for every present person on store-local `frames` of a
+    harvested round."""
+    if arm not in ARMS:
+        raise ValueError(f"unknown personalisation arm {arm!r}; choose from {', '.join(ARMS)}")
     frames = np.asarray(frames, dtype=np.int64)
-    selection = (frames,)
-    rois = np.asarray(round_group["rois"].get_orthogonal_selection(selection), np.float64)
+    rows, persons = person_rows(round_group, frames)
+    rois = every_person_rois(round_group, frames)[rows, persons]
+
+    def of_rows(name: str, dtype) -> np.ndarray:
+        return np.asarray(read_array(round_group[name], frames), dtype)[rows, persons]
+
     if arm in ("ps-sel", "ps"):
-        mean = np.asarray(read_subject(round_group, "mean", frames), np.float64)
-        uv, mask = project_to_heatmaps(rig, mean, rois)
+        uv, mask = project_to_heatmaps(rig, of_rows("mean", np.float64), rois)
         if arm == "ps-sel":
-            selected = np.asarray(read_subject(round_group, "selected", frames), bool)
-            mask &= selected[:, None]
-    elif arm in ("hm", "hm-sel"):
-        peaks = np.asarray(read_subject(round_group, "peaks", frames), np.float64)
+            mask &= of_rows("selected", bool)[:, None]
+    else:
+        peaks = of_rows("peaks", np.float64)  # (N, C, J, 3)
         uv = apply_affine(rois[:, :, None], peaks[..., :2])
         scores = peaks[..., 2]
         mask = np.isfinite(uv).all(-1) & np.isfinite(scores)
         if arm == "hm-sel":
-            num_frames, num_cameras, num_joints = scores.shape
+            num_rows, num_cameras, num_joints = scores.shape
             flat = select_most_confident(-scores.reshape(-1, num_joints), hm_fraction, mask.reshape(-1, num_joints))
-            mask &= flat.reshape(num_frames, num_cameras, num_joints)
-    else:
-        raise ValueError(f"unknown personalisation arm {arm!r}; choose from ps-sel, ps, hm-sel, hm")
+            mask &= flat.reshape(num_rows, num_cameras, num_joints)
     inside = (uv >= -0.5).all(-1) & (uv <= heatmap_size - 0.5).all(-1)
     mask &= inside
-    return ViewAnnotations(frames=frames, uv=np.where(mask[..., None], uv, np.nan), mask=mask)
+    return ViewAnnotations(frames=frames[rows], persons=persons, rois=rois,
+                           uv=np.where(mask[..., None], uv, np.nan), mask=mask)

@@ -1,7 +1,8 @@
-"""Training samples for the single-view 3D ConvNet from harvested rounds: each view of each frame
-is a crop (the 2D model's crop, rebuilt from the stored ROI) with targets x, y = the harvested 3D
-joints projected into the crop, z = their camera-frame depth minus the root's (mid-hip); only the
-selected joints count (the others are masked)."""
+"""Training samples for the single-view 3D ConvNet from harvested rounds: each view of each present
+person in each frame is a crop (the 2D model's crop of that person, rebuilt from its stored ROI)
+with targets x, y = the person's harvested 3D joints projected into the crop, z = their
+camera-frame depth minus the root's (mid-hip); only the selected joints count (the others are
+masked)."""
 
 from __future__ import annotations
 
@@ -14,8 +15,10 @@ from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.products.personalize.crops import read_context_crops
+from harvest_tasks.products.personalize.targets import every_person_rois, person_rows
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.store.rounds import finished_round_group, read_subject
+from harvest_tasks.store.layout import read_array
+from harvest_tasks.store.rounds import finished_round_group
 
 __all__ = ["SingleViewSet", "root_indices", "camera_targets", "single_view_samples", "latest_round"]
 
@@ -99,7 +102,8 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
                         frames: np.ndarray | None = None, input_size: int = 256, context: float = 1.5,
                         session_index: int = 0, progress: Callable[[int, int], None] | None = None) -> SingleViewSet:
     """Samples of a session's harvested round (default: the latest finished) on store-local `frames`
-    (default all); views without any selected joint are left out."""
+    (default all), every present person's views in its own crops (one row per frame and person,
+    `person_rows`); views without any selected joint are left out."""
     if session.evidence != "video":
         raise SessionError(f"session {session.session_id} has {session.evidence} but no videos: the single-view network "
                            "trains on the video frames, so it needs videos/<camera>.mp4")
@@ -112,10 +116,10 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     frames = np.arange(num_frames) if frames is None else np.asarray(frames, np.int64)
     spec = group.attrs.get("heatmap_model", "blazepose-full")
     geometry = load_heatmap_model(spec, "cpu")  # the crop geometry the round's ROIs were made with
-    sel = (frames,)
-    mean = np.asarray(read_subject(group, "mean", frames), np.float64)
-    selected = np.asarray(read_subject(group, "selected", frames), bool)
-    rois = np.asarray(group["rois"].get_orthogonal_selection(sel), np.float64)
+    rows, persons = person_rows(group, frames)
+    mean = np.asarray(read_array(group["mean"], frames), np.float64)[rows, persons]
+    selected = np.asarray(read_array(group["selected"], frames), bool)[rows, persons]
+    rois = every_person_rois(group, frames)[rows, persons]
     names = session.skeleton.joint_names
     xyz, ok = camera_targets(session, mean, rois, geometry.input_size, geometry.heatmap_size,
                              geometry.heatmap_offset, root_indices(names))
@@ -124,10 +128,10 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
         if input_size == geometry.input_size else None
     if affines is None:
         raise HarvestError(f"input_size {input_size} differs from the round's crops ({geometry.input_size})")
-    start = int(group.attrs.get("frame_start", session.frames.start))
+    row_frames = int(group.attrs.get("frame_start", session.frames.start)) + frames[rows]  # session frames
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     try:
-        contexts = read_context_crops(sources, start + frames, affines, input_size, context, progress=progress)
+        contexts = read_context_crops(sources, row_frames, affines, input_size, context, progress=progress)
     finally:
         for s in sources:
             s.close()
@@ -136,5 +140,5 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     flat = lambda a: a.reshape(-1, *a.shape[2:])[keep]  # noqa: E731
     return SingleViewSet(
         contexts=flat(contexts), xyz=flat(np.nan_to_num(xyz)), mask=flat(mask),
-        frames=np.repeat(start + frames, num_cameras)[keep], cameras=np.tile(np.arange(num_cameras), len(frames))[keep],
+        frames=np.repeat(row_frames, num_cameras)[keep], cameras=np.tile(np.arange(num_cameras), len(rows))[keep],
         sessions=np.full(int(keep.sum()), session_index), input_size=input_size, joint_names=tuple(names))
