@@ -126,9 +126,53 @@ class PersonPSConfig(StageConfig):
     cube_side: float = Field(2.2, gt=0, le=10, description="world units: a standing person with the arms up")
 
 
-class PersonsConfig(StageConfig):
-    """Finding every person of a keypoint session: association, tracking, per-person PS inputs."""
+# Generic adult limb lengths (metres, joint centres), widened to cover small and tall adults and
+# the spread of 2D detectors' joint placement; limbs named by their joint names without side.
+HUMAN_LIMB_RANGES: dict[str, tuple[float, float]] = {
+    "hip-hip": (0.10, 0.45),
+    "hip-knee": (0.25, 0.60),
+    "knee-ankle": (0.25, 0.60),
+    "hip-shoulder": (0.30, 0.75),
+    "shoulder-elbow": (0.18, 0.45),
+    "elbow-wrist": (0.15, 0.40),
+    "shoulder-nose": (0.10, 0.45),
+    "nose-eye": (0.01, 0.12),
+    "eye-ear": (0.02, 0.18),
+}
 
+
+class BottomUpConfig(StageConfig):
+    """Grouping full-frame bottom-up heatmaps into people (harvest_tasks/multiperson/bottom_up.py).
+    Distances are in world units (the defaults assume metres) unless they say heatmap cells."""
+
+    min_score: float = Field(0.1, ge=0, le=1, description="a heatmap peak below this is no candidate")
+    nms_radius: int = Field(1, ge=1, description="heatmap cells: a candidate is the maximum of its (2r+1)^2 window")
+    match_distance: float = Field(0.08, gt=0, description="a candidate within this of a 3D joint (at the joint's "
+                                  "depth) sees it; as the association's inlier_distance (1 px at 5 m, focal 400: 1.25 cm)")
+    limb_ranges: dict[str, tuple[float, float]] = Field(
+        default_factory=lambda: dict(HUMAN_LIMB_RANGES),
+        description="'a-b' (joint names without left_/right_) -> shortest and longest plausible limb")
+    default_limb_range: tuple[float, float] = Field((0.0, 0.75), description="a limb limb_ranges does not name")
+    limb_tolerance: float = Field(0.08, ge=0, description="a 3D joint's error: limb ranges widen by this at each end")
+    min_joints: int = Field(4, ge=1, description="3D joints an assembled person needs to be kept")
+    max_people: int = Field(32, ge=1, description="most people per frame (those with the most joints): bounds K")
+    min_view_joints: int = Field(1, ge=1, description="joints a person needs in a view to be a 2D person there")
+    mask_radius: float = Field(4.0, gt=0, description="heatmap cells around a person's own joint its masked map keeps")
+
+    @field_validator("limb_ranges")
+    @classmethod
+    def _ranges_ordered(cls, ranges: dict[str, tuple[float, float]]) -> dict[str, tuple[float, float]]:
+        for name, (low, high) in ranges.items():
+            if not 0 <= low < high:
+                raise ValueError(f"limb_ranges {name!r}: needs 0 <= shortest < longest, got ({low}, {high})")
+        return ranges
+
+
+class PersonsConfig(StageConfig):
+    """Finding every person: bottom-up heatmaps grouped into 2D people, association, tracking,
+    per-person PS inputs."""
+
+    bottom_up: BottomUpConfig = BottomUpConfig()
     association: AssociationConfig = AssociationConfig()
     tracking: TrackingConfig = TrackingConfig()
     person_heatmaps: PersonPSConfig = PersonPSConfig()

@@ -17,36 +17,41 @@ def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...j->...i", affine[..., :2], points) + affine[..., 2]
 
 
+def subpixel_offsets(maps: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Sub-pixel offsets of integer peaks: maps (N, H, W), the peak of map n at column u[n], row v[n]
+    -> (N, 2) offsets (du, dv) in [-0.5, 0.5], each from a 1D parabola through the peak and its two
+    neighbours on that axis (0 at a border or where the values do not curve down)."""
+    height, width = maps.shape[-2:]
+    rows = np.arange(len(maps))
+    centre = maps[rows, v, u]
+
+    def parabola_offset(minus: np.ndarray, plus: np.ndarray) -> np.ndarray:
+        curvature = minus - 2 * centre + plus
+        with np.errstate(divide="ignore", invalid="ignore"):
+            offset = np.where(curvature < 0, 0.5 * (minus - plus) / curvature, 0.0)
+        return np.clip(offset, -0.5, 0.5)
+
+    uc, vc = np.clip(u, 1, width - 2), np.clip(v, 1, height - 2)
+    du = np.where((u > 0) & (u < width - 1), parabola_offset(maps[rows, v, uc - 1], maps[rows, v, uc + 1]), 0.0)
+    dv = np.where((v > 0) & (v < height - 1), parabola_offset(maps[rows, vc - 1, u], maps[rows, vc + 1, u]), 0.0)
+    return np.stack([du, dv], axis=-1).astype(np.float32)
+
+
 def heatmap_peaks(heatmaps: np.ndarray, rois: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel argmax of every heatmap, mapped back to image pixels.
 
     heatmaps (..., J, H, W), rois (..., 2, 3) image->heatmap affines.
     Returns pixels (..., J, 2) as (x, y) and scores (..., J), the heatmap value at the argmax.
-    The peak is refined by a 1D parabola through the argmax and its neighbours on each axis,
-    which removes most of the half-pixel quantisation of a 64-pixel heatmap.
+    The peak is refined by a 1D parabola through the argmax and its neighbours on each axis
+    (`subpixel_offsets`), which removes most of the half-pixel quantisation of a 64-pixel heatmap.
     """
     heatmaps = np.asarray(heatmaps, dtype=np.float32)
     *lead, height, width = heatmaps.shape
     flat = heatmaps.reshape(-1, height, width)
     index = flat.reshape(len(flat), -1).argmax(axis=1)
     v, u = np.divmod(index, width)
-    rows = np.arange(len(flat))
-    scores = flat[rows, v, u]
-
-    def parabola_offset(minus: np.ndarray, centre: np.ndarray, plus: np.ndarray) -> np.ndarray:
-        curvature = minus - 2 * centre + plus
-        with np.errstate(divide="ignore", invalid="ignore"):
-            offset = np.where(curvature < 0, 0.5 * (minus - plus) / curvature, 0.0)
-        return np.clip(offset, -0.5, 0.5)
-
-    inner_u = (u > 0) & (u < width - 1)
-    inner_v = (v > 0) & (v < height - 1)
-    du = np.zeros(len(flat), np.float32)
-    dv = np.zeros(len(flat), np.float32)
-    uc, vc = np.clip(u, 1, width - 2), np.clip(v, 1, height - 2)
-    du[inner_u] = parabola_offset(flat[rows, v, uc - 1], scores, flat[rows, v, uc + 1])[inner_u]
-    dv[inner_v] = parabola_offset(flat[rows, vc - 1, u], scores, flat[rows, vc + 1, u])[inner_v]
-    heatmap_uv = np.stack([u + du, v + dv], axis=-1).reshape(*lead, 2).astype(np.float64)
+    scores = flat[np.arange(len(flat)), v, u]
+    heatmap_uv = (np.stack([u, v], axis=-1) + subpixel_offsets(flat, u, v)).reshape(*lead, 2).astype(np.float64)
     image_from_heatmap = invert_affine(np.asarray(rois, dtype=np.float64))
     pixels = apply_affine(image_from_heatmap[..., None, :, :], heatmap_uv)
     return pixels, scores.reshape(lead)

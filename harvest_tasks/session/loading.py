@@ -27,8 +27,9 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
 # Detections kept per view of a multi-person video beyond `persons`: bystanders and false detections
 # must not crowd out the people to find (the association drops what no other view confirms).
 VIDEO_EXTRA_DETECTIONS = 2
-# People looked for per view of a video session that leaves `persons` unset (everyone found).
-VIDEO_DEFAULT_PERSONS = 4
+# People looked for per view of a video or bottom-up heatmaps session that leaves `persons` unset
+# (everyone found): with VIDEO_EXTRA_DETECTIONS, the 2D people kept per view.
+DEFAULT_PERSONS = 4
 
 
 class SessionError(HarvestError):
@@ -122,16 +123,37 @@ class Session:
 
     @property
     def multi_person(self) -> bool:
-        """Whether the session's views hold several people to find: a keypoint session, or a video
-        session unless `persons = 1` (the one subject the 3D tracker follows)."""
-        return self.evidence == "keypoints" or (self.evidence == "video" and self.manifest.persons != 1)
+        """Whether the session's views hold several people to find: a keypoint session; a video
+        session or one of full-frame (bottom-up) heatmaps, unless `persons = 1` (the one subject the
+        3D tracker, or the heatmaps' single peaks, follow)."""
+        if self.evidence == "keypoints":
+            return True
+        return self.manifest.persons != 1 and (self.evidence == "video" or self.bottom_up)
+
+    @cached_property
+    def bottom_up(self) -> bool:
+        """Whether the session's own heatmaps are full-frame, as bottom-up models give them (one map
+        holds every person's peaks): the first frame's ROI of every camera maps its whole image into
+        the heatmap (letterboxed). Crop heatmaps map a part of the image only."""
+        if self.evidence != "heatmaps":
+            return False
+        source = self.external_heatmaps
+        rois = np.asarray(source["rois"][0], np.float64)[self.external_camera_map]  # (C, 2, 3)
+        height, width = source["heatmaps"].shape[-2:]
+        for camera, roi in zip(self.rig, rois):
+            x, y = camera.size
+            corners = roi @ np.array([[-0.5, -0.5, 1], [x - 0.5, -0.5, 1], [-0.5, y - 0.5, 1], [x - 0.5, y - 0.5, 1]]).T
+            if not (np.isfinite(corners).all() and (corners[0] >= -1).all() and (corners[0] <= width).all()
+                    and (corners[1] >= -1).all() and (corners[1] <= height).all()):
+                return False
+        return True
 
     @property
     def max_view_people(self) -> int:
         """The most 2D people one view of one frame can hold in the store (keypoints2d's K)."""
         if self.evidence == "keypoints":
             return int(self.keypoints.shape[2])
-        return int(self.manifest.persons or VIDEO_DEFAULT_PERSONS) + VIDEO_EXTRA_DETECTIONS
+        return int(self.manifest.persons or DEFAULT_PERSONS) + VIDEO_EXTRA_DETECTIONS
 
     @cached_property
     def keypoints(self) -> np.ndarray:

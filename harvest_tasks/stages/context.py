@@ -132,6 +132,8 @@ class HarvestContext:
             return dict(self.precomputed_keys)
         cfg = self.config
         model_hash = self.heatmap_model.weights_sha256 if self.session.evidence == "video" else self.session.evidence
+        if self.session.multi_person and self.session.evidence == "heatmaps":  # the stage groups them too
+            model_hash = f"bottom-up {cfg.persons.bottom_up.digest()}"
         keys = {"heatmaps": _key(self.session.input_digest(), cfg.heatmaps.digest(), model_hash, cfg.chunk_frames,
                                  STAGE_VERSIONS["heatmaps"], self.plan.start, self.plan.stop)}
         keys["persons"] = _key(keys["heatmaps"], cfg.persons.digest(), STAGE_VERSIONS["persons"])
@@ -275,16 +277,19 @@ class HarvestContext:
         on axis 1 of every per-person array (docs/formats.md, Store layout)."""
         frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
         if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
-            if self.session.multi_person:
-                views = self.session.max_view_people
-                people2d = {"keypoints2d": ArraySpec((frames, cameras, views, joints, 3), np.float32, np.nan)}
-                if self.session.evidence == "keypoints":
-                    return people2d
-                return {**people2d,
-                        "crop_heatmaps": ArraySpec((frames, cameras, views, joints, *self.heatmap_size()), np.float16),
-                        "crop_rois": ArraySpec((frames, cameras, views, 2, 3), np.float64, np.nan)}
-            return {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
-                    "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
+            views = {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
+                     "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
+            if not self.session.multi_person:
+                return views
+            most = self.session.max_view_people
+            people2d = {"keypoints2d": ArraySpec((frames, cameras, most, joints, 3), np.float32, np.nan)}
+            if self.session.evidence == "keypoints":
+                return people2d
+            if self.session.evidence == "heatmaps":  # bottom-up: every person's peaks in one map per view
+                return {**views, **people2d}
+            return {**people2d,
+                    "crop_heatmaps": ArraySpec((frames, cameras, most, joints, *self.heatmap_size()), np.float16),
+                    "crop_rois": ArraySpec((frames, cameras, most, 2, 3), np.float64, np.nan)}
         window = min(self.config.ps.window, self.config.fusion.grid_size)
         people = persons or self.num_persons or 1
         return {

@@ -1,6 +1,8 @@
 """Stage `heatmaps`: the round's per-view evidence. Joint heatmaps and ROIs from the session's own
-heatmaps.zarr (joints mapped by name) or from the 2D model run on the videos; or, for a keypoint
-session, every view's 2D people as its JSON gives them (`keypoints2d`)."""
+heatmaps.zarr (joints mapped by name; full-frame bottom-up ones also grouped into each view's 2D
+people, `keypoints2d`) or from the 2D model run on the videos (several people: one crop per 2D
+person, `crop_heatmaps`, `crop_rois`, `keypoints2d`); or, for a keypoint session, every view's 2D
+people as its JSON gives them (`keypoints2d`)."""
 
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
     todo = sorted(c for c in pending if chunks is None or c in chunks)
     if ctx.session.evidence == "keypoints":
         return _keypoints_stage(ctx, key, todo, started)
-    if ctx.session.multi_person:
+    if ctx.session.multi_person and ctx.session.evidence == "video":
         return _video_people_stage(ctx, key, todo, started)
     source = ctx.session.external_heatmaps
     if source is not None:
@@ -37,12 +39,32 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
     for n, chunk in enumerate(todo):
         local = ctx.plan.chunk(chunk)
         block, block_rois = write_chunk(local, heatmaps, rois)
+        if "keypoints2d" in outputs:
+            outputs["keypoints2d"][local] = _bottom_up_block(ctx, block, block_rois, outputs["keypoints2d"].shape[2])
         block = np.where(block < ctx.config.heatmaps.noise_floor, 0, block).astype(np.float16)
         heatmaps[local] = block
         rois[local] = block_rois
         mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
         ctx.progress("heatmaps", n + 1, len(todo))
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
+
+
+def _bottom_up_block(ctx: HarvestContext, heatmaps: np.ndarray, rois: np.ndarray, most: int) -> np.ndarray:
+    """(F, C, K, J, 3) each view's 2D people of full-frame bottom-up heatmaps (F, C, J, H, W) and
+    their rois (F, C, 2, 3), grouped by the rig's geometry (harvest_tasks/multiperson/bottom_up.py);
+    at most `most` per view, those with the most joints."""
+    from harvest_tasks.multiperson.bottom_up import bottom_up_people, joint_candidates
+
+    cfg = ctx.config.persons.bottom_up
+    session = ctx.session
+    people2d = np.full((*heatmaps.shape[:2], most, heatmaps.shape[2], 3), np.nan, np.float32)
+    for f in range(len(heatmaps)):
+        candidates = [joint_candidates(heatmaps[f, c].astype(np.float32), rois[f, c], cfg.min_score, cfg.nms_radius)
+                      for c in range(heatmaps.shape[1])]
+        for view, people in enumerate(bottom_up_people(candidates, session.rig, session.skeleton, cfg)):
+            order = np.argsort(-np.isfinite(people[..., 0]).sum(-1), kind="stable")[:most]
+            people2d[f, view, :len(order)] = people[order]
+    return people2d
 
 
 def _keypoints_stage(ctx: HarvestContext, key: str, todo: list[int], started: float) -> StageResult:

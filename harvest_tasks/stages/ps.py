@@ -11,6 +11,7 @@ import torch
 
 from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
+from harvest_tasks.multiperson.bottom_up import person_masked_heatmaps
 from harvest_tasks.multiperson.person_ps import keypoint_heatmaps
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.stages.context import HarvestContext, StageResult
@@ -25,25 +26,36 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
 
     The views' evidence is the person's own alone, so no other person's joints can pull its PS:
     one subject's stored heatmaps; a multi-person video's heatmaps of the person's own crop in each
-    view it is in; (keypoint sessions) heatmaps drawn from the person's own 2D joints.
+    view it is in; full-frame bottom-up heatmaps cut to the cells nearer the person's own joints
+    than anyone else's; (keypoint sessions) heatmaps drawn from the person's own 2D joints.
     """
     cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
     cubes, present = read_array(ctx.round["cubes"], frames), read_array(ctx.round["present"], frames)
     group = ctx.round
-    if "crop_heatmaps" in group:
+    evidence = "crops" if "crop_heatmaps" in group else "bottom-up" if "keypoints2d" in group and "heatmaps" in group \
+        else "subject" if "heatmaps" in group else "keypoints"
+    if evidence == "crops":
         crop_heatmaps, crop_rois = read_array(group["crop_heatmaps"], frames), read_array(group["crop_rois"], frames)
-        members = read_array(group["members"], frames)
-    elif "heatmaps" in group:
+    if evidence in ("bottom-up", "subject"):
         heatmaps, rois = read_array(group["heatmaps"], frames), read_array(group["rois"], frames)
-    else:
+    if evidence in ("bottom-up", "keypoints"):
         peaks = read_array(group["peaks"], frames)
+    if evidence in ("crops", "bottom-up"):
+        members = read_array(group["members"], frames)
+    if evidence == "bottom-up":
+        keypoints2d = read_array(group["keypoints2d"], frames)
     parents = ctx.session.skeleton.parents
     for i, f in enumerate(frames):
         for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1)):
-            if "crop_heatmaps" in group:
+            if evidence == "crops":
                 views, view_rois = member_crops(crop_heatmaps[i], crop_rois[i], members[i, person])
-            elif "heatmaps" in group:
+            elif evidence == "bottom-up":
+                views = person_masked_heatmaps(heatmaps[i], rois[i], peaks[i, person],
+                                               other_people(keypoints2d[i], members[i, person]),
+                                               ctx.config.persons.bottom_up)
+                view_rois = rois[i]
+            elif evidence == "subject":
                 views, view_rois = heatmaps[i], rois[i]
             else:
                 views, view_rois = keypoint_heatmaps(peaks[i, person], ctx.config.persons.person_heatmaps)
@@ -53,6 +65,15 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
                 cameras, torch.as_tensor(cubes[i, person], dtype=torch.float32, device=device),
                 parents, limb_lengths[person], ctx.config.fusion, ctx.config.ps,
             )
+
+
+def other_people(people2d: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """(C, K, J, 3) a frame's stored 2D people `people2d` (keypoints2d) without one person's own,
+    members (C,) (its row per view, -1: none): those rows NaN."""
+    others = np.array(people2d, dtype=np.float64)
+    views = np.flatnonzero(members >= 0)
+    others[views, members[views]] = np.nan
+    return others
 
 
 def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResult:
