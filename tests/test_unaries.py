@@ -53,6 +53,19 @@ def test_points_behind_camera_get_the_floor():
     assert (values == -9.0).all()
 
 
+def test_a_cube_around_a_camera_has_finite_coarse_unaries_equal_to_dense():
+    """Voxels behind a camera (a person standing behind one, seen by the others) project to NaN in
+    it; the view has no say there, in the coarse guide as in the dense unaries."""
+    rig, _, heatmaps, rois, _ = synthetic_frame()
+    cameras = fusion_cameras(rig, torch.device("cpu"), torch.float64)
+    cube = torch.tensor([*rig.cameras[0].center, 2.0], dtype=torch.float64)  # the camera inside the cube
+    coarse = coarse_log_unaries(heatmaps, rois, cameras, cube, 16, -9.0, stride=1)
+    dense = log_unaries(heatmaps, rois, cameras, cube, 16, -9.0)
+    assert torch.isfinite(coarse).all()
+    # the coarse guide samples log-heatmaps, the dense unaries take logs of samples: close, not equal
+    assert (coarse - dense).abs().median() < 0.2
+
+
 def test_clean_heatmaps_peak_at_the_true_joint():
     clean = synthetic.DetectorFailures(jitter_px=0, outlier=0, swap=0, miss=0, second_peak=0, noise_floor=0)
     rig, truth, heatmaps, rois, cube = synthetic_frame(failures=clean)

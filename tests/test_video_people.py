@@ -20,10 +20,12 @@ class _Brightness(nn.Module):
 
 
 class _Detection:
-    def __init__(self, centre):
-        self.centre = centre
+    def __init__(self, centre, side_px=None):
+        self.centre, self.side_px, self.score = centre, side_px, 0.9
 
     def to_roi(self, width, height):
+        if self.side_px is not None:  # a tile's person, in that tile's pixels
+            return Roi(float(self.centre[0]), float(self.centre[1]), float(self.side_px), 0.0)
         return Roi(self.centre[0] + 10.0, self.centre[1] - 6.0, 128.0, 0.0)  # the spot off the crop's centre
 
 
@@ -91,3 +93,39 @@ def test_a_person_the_detector_missed_gets_a_crop_from_its_projection():
     behind = [np.full((1, 6, 2), np.nan)]  # a person behind the camera projects nowhere
     (alone,) = frame_people([image], _Detector(spots), model, joints=[0], max_people=4, expected=behind).points
     assert len(alone) == 1
+
+
+class _TileDetector:
+    """Sees a person centred at each given image point in every tile that holds it (the detections
+    are in the tile's normalised coordinates, as BlazePoseDetector's), one image after another."""
+
+    def __init__(self, image_size, people):
+        self.image_size, self.people, self.tiles = image_size, people, []
+
+    def detect_many(self, tiles, min_score=0.5, iou_threshold=0.3, max_detections=None):
+        from harvest_tasks.heatmaps.people import SEARCH_TILE
+
+        width, height = self.image_size
+        side = int(round(SEARCH_TILE * min(width, height)))
+        found = []
+        for tile in tiles:
+            x0, y0 = int(tile[0, 0, 0]), int(tile[0, 0, 1])  # the test writes each tile's corner into it
+            self.tiles.append((x0, y0))
+            found.append([_Detection((x - x0, y - y0), side_px=size) for x, y, size in self.people
+                          if x0 <= x < x0 + side and y0 <= y < y0 + side])
+        return found
+
+
+def test_tiles_find_a_person_too_small_for_the_whole_image_once():
+    from harvest_tasks.heatmaps.people import tile_detections
+
+    width, height = 600, 1000
+    image = np.zeros((height, width, 3), np.float64)
+    ys, xs = np.mgrid[0:height, 0:width]
+    image[..., 0], image[..., 1] = xs, ys  # each tile's first pixel tells its corner
+    main = Roi(300.0, 600.0, 800.0, 0.0)
+    # the small person far off, and a tile's view of part of the main person about its centre
+    detector = _TileDetector((width, height), [(80, 150, 200), (310, 580, 700)])
+    found = tile_detections(image, detector, 0.5, [main])
+    assert len(detector.tiles) > 1 and len(found) == 1
+    np.testing.assert_allclose([found[0].x_center, found[0].y_center], [80, 150], atol=1e-6)

@@ -139,7 +139,8 @@ def coarse_log_unaries(
     values = torch.full((num_joints, len(points)), num_views * log_floor, dtype=heatmaps.dtype, device=device)
     for v in range(num_views):
         uv, visible = heatmap_coordinates(points, rois[v], cameras[v])
-        values += _sample(log_maps[v], uv, "bilinear") * visible
+        # A point behind the camera projects to NaN: masked by where, not by a product (NaN * 0 is NaN).
+        values += torch.where(visible[None], _sample(log_maps[v], uv, "bilinear"), 0)
     return values.reshape(num_joints, cells, cells, cells)
 
 

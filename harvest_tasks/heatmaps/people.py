@@ -21,6 +21,11 @@ from harvest_tasks.heatmaps.tracking import crop_images, roi_from_points
 
 CROP_MARGIN = 0.25  # of a projected person's extent on each side, as the one-subject tracker's crops
 MIN_PROJECTED_JOINTS = 6  # inside the image, for a projected person to get a crop
+# The detector sees the whole image at 224 px: a person far from the camera is a few pixels tall
+# to it. Overlapping tiles of this share of the image's shorter side, searched on some frames,
+# find them; once associated in 3D, the projected crops follow them in between.
+SEARCH_TILE = 0.6
+SAME_PERSON = 0.25
 
 
 def _covered(points: np.ndarray, rois: Sequence[Roi]) -> bool:
@@ -60,13 +65,46 @@ class ViewPeople:
     rois: list[np.ndarray]  # per view (K_v, 2, 3): each crop's image -> heatmap affine
 
 
+def _same_person(roi: Roi, others: Sequence[Roi]) -> bool:
+    """Whether `roi` is centred within SAME_PERSON of the larger side from one of `others`' centres.
+    The detector's box is the whole body it infers, also from a tile that shows part of it, so a
+    person seen whole and in a tile gets two boxes about one centre; a person beside it does not."""
+    return any(np.hypot(roi.x_center - other.x_center, roi.y_center - other.y_center)
+               < SAME_PERSON * max(roi.side, other.side) for other in others)
+
+
+def tile_detections(image_rgb: np.ndarray, detector, min_score: float, found: Sequence[Roi]) -> list[Roi]:
+    """People the whole-image detections `found` miss: the detector on overlapping square tiles
+    (SEARCH_TILE of the shorter side, half a tile apart), best first, none about the centre of
+    another or of one of `found` (`_same_person`)."""
+    height, width = image_rgb.shape[:2]
+    side = int(round(SEARCH_TILE * min(width, height)))
+    step = side / 2
+    starts = [np.linspace(0, extent - side, int(np.ceil((extent - side) / step)) + 1).round().astype(int)
+              for extent in (width, height)]
+    corners = [(x0, y0) for y0 in starts[1] for x0 in starts[0]]
+    tiles = [np.ascontiguousarray(image_rgb[y0:y0 + side, x0:x0 + side]) for x0, y0 in corners]
+    candidates = []
+    for (x0, y0), detections in zip(corners, detector.detect_many(tiles, min_score=min_score)):
+        for detection in detections:
+            roi = detection.to_roi(side, side)
+            candidates.append((float(detection.score), Roi(roi.x_center + x0, roi.y_center + y0, roi.side,
+                                                           roi.rotation)))
+    kept: list[Roi] = []
+    for _, roi in sorted(candidates, key=lambda c: -c[0]):
+        if not _same_person(roi, [*found, *kept]):
+            kept.append(roi)
+    return kept
+
+
 def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequence[int], max_people: int,
                  min_score: float = 0.5, expected: Sequence[np.ndarray] | None = None,
-                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ())) -> ViewPeople:
+                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ()), search: bool = False) -> ViewPeople:
     """Per view, the 2D people of one frame, one crop each (the model's channels `joints`, in that
     order), at most `max_people` per view: the detections, best first, then crops of the `expected`
     people (per view (P, J, 2) projections of the previous frame's 3D people, in skeleton joint
-    order) that no detection covers.
+    order) that no detection covers; with `search`, then people only the detector on tiles of the
+    image finds (`tile_detections`).
 
     images_bgr: one OpenCV BGR image per view; detector: a `BlazePoseDetector`; model: a
     `HeatmapModel`. All views' crops go through the model in one batch.
@@ -74,10 +112,13 @@ def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequ
     rois, owners = [], []
     for view, image in enumerate(images_bgr):
         height, width = image.shape[:2]
+        image_rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
         found = [detection.to_roi(width, height) for detection in detector.detect(
-            cv2.cvtColor(image, cv2.COLOR_BGR2RGB), min_score=min_score, max_detections=max_people)]
+            image_rgb, min_score=min_score, max_detections=max_people)]
         if expected is not None and len(expected[view]):
             found += projected_rois(expected[view], (width, height), found, up_joints)
+        if search and len(found) < max_people:
+            found += tile_detections(image_rgb, detector, min_score, found)
         rois += found[:max_people]
         owners += [view] * len(found[:max_people])
     size = model.heatmap_size

@@ -13,8 +13,16 @@ import zarr
 
 from harvest_tasks.session.loading import SessionError
 from harvest_tasks.stages.context import HarvestContext, StageResult
-from harvest_tasks.stages.inputs import check_heatmap_values, check_rois, read_external_chunk
+from harvest_tasks.stages.inputs import (
+    check_heatmap_values,
+    check_rois,
+    read_external_chunk,
+)
 from harvest_tasks.store.layout import done_flags, mark_done, read_array
+
+# Frames (session frame indices divisible by this) on which the detector also searches tiles of
+# each image for people too small for it whole (heatmaps/people.py, tile_detections).
+SEARCH_EVERY = 25
 
 
 def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResult:
@@ -116,7 +124,7 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
             with FramePrefetch(sources, session.camera_names, frames, depth=2) as prefetch:
                 for i, frame in enumerate(frames):
                     found = frame_people(prefetch.get(frame), detector, model, joints, most, expected=expected,
-                                         up_joints=up_joints)
+                                         up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
                     for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
                         check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
                                              session.skeleton.joint_names)

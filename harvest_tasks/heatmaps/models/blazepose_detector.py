@@ -238,10 +238,20 @@ class BlazePoseDetector(TFLiteModule):
         ``min_score`` 0.5 is MediaPipe Pose's default ``min_detection_confidence``
         (the bare ``pose_detection_cpu`` graph decodes at 0.2).
         """
-        x, pad = self.preprocess(image_rgb)
+        return self.detect_many([image_rgb], min_score, iou_threshold, max_detections)[0]
+
+    @torch.no_grad()
+    def detect_many(self, images_rgb: Sequence[np.ndarray], min_score: float = 0.5, iou_threshold: float = 0.3,
+                    max_detections: int | None = None) -> list[list[PoseDetection]]:
+        """`detect` of several RGB images, through the network in one batch."""
+        if not len(images_rgb):
+            return []
+        inputs, pads = zip(*(self.preprocess(image) for image in images_rgb))
         p = next(self.parameters())
-        out = self(x.to(p.device, p.dtype))
-        dets = decode_detections(out["raw_boxes"][0], out["score_logits"][0], self.anchors.cpu().numpy(),
-                                 min_score=min_score)
-        dets = weighted_nms(dets, iou_threshold, max_detections)
-        return [_remove_letterbox(d, pad) for d in dets]
+        out = self(torch.cat(inputs).to(p.device, p.dtype))
+        anchors = self.anchors.cpu().numpy()
+        found = []
+        for index, pad in enumerate(pads):
+            dets = decode_detections(out["raw_boxes"][index], out["score_logits"][index], anchors, min_score=min_score)
+            found.append([_remove_letterbox(d, pad) for d in weighted_nms(dets, iou_threshold, max_detections)])
+        return found
