@@ -7,7 +7,9 @@ Scenes (harvest_tasks/synthetic/multiperson.py): `num_people` walking in a ring 
 of them passing 0.5 m apart, one entering late and leaving early, 15 % of the 2D joints dropped and
 15 % of the people occluded in a view, false 2D people. Each true person is matched to the track
 nearest to it; figures: tracks found, MPJPE and its 95th percentile, PCK at 10 cm, and the share of
-a person's frames with a joint the association could not triangulate.
+a person's frames with a joint the association could not triangulate. The same scenes are also
+written as full-frame bottom-up heatmaps (one map holds every person's peaks) and harvested
+through the bottom-up grouping (harvest_tasks/multiperson/bottom_up.py).
 
     harvest bench multiperson [--json]
 """
@@ -51,14 +53,18 @@ def bench_multiperson(num_frames: int = 40, num_people: int = 4, seeds: tuple[in
         for seed in seeds:
             scene = make_multiperson_session(Path(scratch) / f"scene{seed}", num_frames=num_frames,
                                              num_people=num_people, seed=seed, noise=NOISE)
-            for complete in (True, False):
+            bottom_up = make_multiperson_session(Path(scratch) / f"bottom-up{seed}", num_frames=num_frames,
+                                                 num_people=num_people, seed=seed, noise=NOISE, form="heatmaps")
+            for name, path, complete in (("keypoints", scene.path, True), ("keypoints", scene.path, False),
+                                         ("bottom-up heatmaps", bottom_up.path, True)):
                 config = PipelineConfig(fusion=FusionConfig(grid_size=32), persons=PersonsConfig(
                     association=AssociationConfig(complete_from_one_view=complete)))
-                ctx = HarvestContext(load_session(scene.path), str(Path(scratch) / f"store{seed}{complete}"), config)
+                store = Path(scratch) / f"store-{seed}-{name}-{complete}"
+                ctx = HarvestContext(load_session(path), str(store), config)
                 run_all_stages(ctx)
                 persons = read_finished_persons(ctx.store_uri, ctx.session.session_id)
                 poses = np.stack([person.mean for person in persons], axis=1)
-                figures[f"seed {seed}, complete_from_one_view={complete}"] = score_persons(
+                figures[f"seed {seed}, {name}, complete_from_one_view={complete}"] = score_persons(
                     scene.truth, poses, ctx.round["person_joints"][:].astype(np.float64))
     return {"benchmark": "multiperson", "frames": num_frames, "people": num_people, "ps_grid": 32,
             "noise": {"drop": NOISE.drop, "occlusion": NOISE.occlusion, "pixel_noise": NOISE.pixel_noise},
