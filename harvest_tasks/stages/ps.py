@@ -17,6 +17,37 @@ from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.layout import mark_done, read_array
 from harvest_tasks.store.rounds import member_crops
+from storage_schemas.configs import PersonsConfig
+
+# What the PS of each kind of round reads (round_evidence), frame by frame.
+PS_INPUTS = {"subject": ("heatmaps", "rois"), "crops": ("crop_heatmaps", "crop_rois", "members"),
+             "bottom-up": ("heatmaps", "rois", "peaks", "members", "keypoints2d"), "keypoints": ("peaks",)}
+
+
+def round_evidence(group) -> str:
+    """The 2D evidence a round holds (docs/formats.md, Store layout): "subject" (one subject's
+    heatmaps), "crops" (a video of several people), "bottom-up" (full-frame heatmaps grouped into
+    2D people) or "keypoints" (2D keypoints only)."""
+    if "crop_heatmaps" in group:
+        return "crops"
+    if "heatmaps" in group:
+        return "bottom-up" if "keypoints2d" in group else "subject"
+    return "keypoints"
+
+
+def person_views(evidence: str, arrays: dict[str, np.ndarray], i: int, person: int,
+                 config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Heatmaps (C, J, H, W) and rois (C, 2, 3) of one person's own evidence in row `i` of the
+    `arrays` (PS_INPUTS[evidence], read for a block of frames)."""
+    if evidence == "subject":
+        return arrays["heatmaps"][i], arrays["rois"][i]
+    if evidence == "crops":
+        return member_crops(arrays["crop_heatmaps"][i], arrays["crop_rois"][i], arrays["members"][i, person])
+    if evidence == "bottom-up":
+        others = other_people(arrays["keypoints2d"][i], arrays["members"][i, person])
+        return person_masked_heatmaps(arrays["heatmaps"][i], arrays["rois"][i], arrays["peaks"][i, person], others,
+                                      config.bottom_up), arrays["rois"][i]
+    return keypoint_heatmaps(arrays["peaks"][i, person], config.person_heatmaps)
 
 
 def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.ndarray,
@@ -31,34 +62,14 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
     """
     cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
-    cubes, present = read_array(ctx.round["cubes"], frames), read_array(ctx.round["present"], frames)
     group = ctx.round
-    evidence = "crops" if "crop_heatmaps" in group else "bottom-up" if "keypoints2d" in group and "heatmaps" in group \
-        else "subject" if "heatmaps" in group else "keypoints"
-    if evidence == "crops":
-        crop_heatmaps, crop_rois = read_array(group["crop_heatmaps"], frames), read_array(group["crop_rois"], frames)
-    if evidence in ("bottom-up", "subject"):
-        heatmaps, rois = read_array(group["heatmaps"], frames), read_array(group["rois"], frames)
-    if evidence in ("bottom-up", "keypoints"):
-        peaks = read_array(group["peaks"], frames)
-    if evidence in ("crops", "bottom-up"):
-        members = read_array(group["members"], frames)
-    if evidence == "bottom-up":
-        keypoints2d = read_array(group["keypoints2d"], frames)
+    cubes, present = read_array(group["cubes"], frames), read_array(group["present"], frames)
+    evidence = round_evidence(group)
+    arrays = {name: read_array(group[name], frames) for name in PS_INPUTS[evidence]}
     parents = ctx.session.skeleton.parents
     for i, f in enumerate(frames):
         for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1)):
-            if evidence == "crops":
-                views, view_rois = member_crops(crop_heatmaps[i], crop_rois[i], members[i, person])
-            elif evidence == "bottom-up":
-                views = person_masked_heatmaps(heatmaps[i], rois[i], peaks[i, person],
-                                               other_people(keypoints2d[i], members[i, person]),
-                                               ctx.config.persons.bottom_up)
-                view_rois = rois[i]
-            elif evidence == "subject":
-                views, view_rois = heatmaps[i], rois[i]
-            else:
-                views, view_rois = keypoint_heatmaps(peaks[i, person], ctx.config.persons.person_heatmaps)
+            views, view_rois = person_views(evidence, arrays, i, person, ctx.config.persons)
             yield int(f), int(person), harvest_frame(
                 torch.as_tensor(views, device=device).float(),
                 torch.as_tensor(view_rois, dtype=torch.float32, device=device),
