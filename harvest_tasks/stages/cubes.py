@@ -1,8 +1,9 @@
 """Stage `cubes`: each person's 2D joints per view, triangulated joints and cube per frame.
 
-One subject (heatmap and video sessions): heatmap peaks, their robust triangulation and one cube
-per frame, smoothed in time. Keypoint sessions: each person's own 2D joints in its member views,
-its joints as the association triangulated them and a cube around them where it is present.
+One subject (`persons = 1`, a heatmaps.zarr of person crops): heatmap peaks, their robust
+triangulation and one cube per frame, smoothed in time. Several people: each person's own 2D
+joints in its member views, its joints as the association triangulated them and a cube around
+them where it is present.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ def cubes_stage(ctx: HarvestContext) -> StageResult:
     key, pending = ctx.begin("cubes", 1)
     if not pending:
         return ctx.result("cubes", key, 1, 0, started)
-    found = _keypoint_person_cubes(ctx) if ctx.session.multi_person else _subject_cubes(ctx)
+    found = _person_cubes(ctx) if ctx.session.multi_person else _subject_cubes(ctx)
     outputs = ctx.outputs("cubes")
     for name, values in found.items():
         outputs[name][:] = values
@@ -54,7 +55,7 @@ def _subject_cubes(ctx: HarvestContext) -> dict[str, np.ndarray]:
             "cubes": place_cubes(points, inlier_count, cfg)[:, None]}
 
 
-def _keypoint_person_cubes(ctx: HarvestContext) -> dict[str, np.ndarray]:
+def _person_cubes(ctx: HarvestContext) -> dict[str, np.ndarray]:
     keypoints2d = read_array(ctx.round["keypoints2d"])  # (F, C, K, J, 3)
     members = read_array(ctx.round["members"]).astype(np.int64)  # (F, P, C)
     joints = read_array(ctx.round["person_joints"]).astype(np.float64)

@@ -1,9 +1,10 @@
 """Stage `persons`: the people of the round and their identities over time.
 
-The 2D people of a keypoint session, or of a video session with `persons` of 2 or more, are
-associated across views frame by frame and tracked (harvest_tasks/multiperson); session.toml's
-`persons = N` keeps the N longest tracks. A heatmap session, or a video session of one subject,
-follows one subject: one person, present in every frame. Writes the `persons`
+Each view's 2D people (`keypoints2d`: from keypoint JSON, from the crops of a video, or grouped
+from bottom-up heatmaps) are associated across views frame by frame and tracked
+(harvest_tasks/multiperson); session.toml's `persons = N` keeps the N longest tracks. A session
+with `persons = 1`, or a heatmaps.zarr of person crops, follows one subject: one person, present
+in every frame. Writes the `persons`
 table, each person's presence, its member 2D person per view and its triangulated joints, then
 creates the person stages' arrays, whose person axis is known from here on.
 """
@@ -26,7 +27,7 @@ def persons_stage(ctx: HarvestContext) -> StageResult:
     started = time.perf_counter()
     key, pending = ctx.begin("persons", 1)
     if pending:
-        found = _keypoint_people(ctx) if ctx.session.multi_person else _one_subject(ctx)
+        found = _every_person(ctx) if ctx.session.multi_person else _one_subject(ctx)
         outputs = ctx.outputs("persons", replace=True, persons=len(found["persons"]))
         for name, values in found.items():
             outputs[name][:] = values
@@ -47,7 +48,7 @@ def _one_subject(ctx: HarvestContext) -> dict[str, np.ndarray]:
             "person_views": np.zeros((frames, 1, joints), np.int8)}
 
 
-def _keypoint_people(ctx: HarvestContext) -> dict[str, np.ndarray]:
+def _every_person(ctx: HarvestContext) -> dict[str, np.ndarray]:
     cfg = ctx.config.persons
     keypoints2d = read_array(ctx.round["keypoints2d"])  # (F, C, K, J, 3)
     found = []
