@@ -44,7 +44,7 @@ class Person3D:
 
 
 @dataclass(frozen=True)
-class _Observations:
+class Observations:
     """The 2D people of one frame, padded to K people per view, in ideal normalized coordinates
     (undistorted, x / z and y / z in the camera frame), with the rig's extrinsics: everything after
     one undistortion per frame is linear algebra on these."""
@@ -67,7 +67,7 @@ class _Observations:
         return (rotation @ points[..., None])[..., 0] + translation
 
 
-def _observations(people2d: Sequence[np.ndarray], rig: CameraGroup, min_confidence: float) -> _Observations:
+def view_observations(people2d: Sequence[np.ndarray], rig: CameraGroup, min_confidence: float) -> Observations:
     """Per-view (P_v, J, 3) people (pixel x, y, confidence) -> padded, undistorted observations;
     a joint below `min_confidence` is missing."""
     num_cameras = len(rig)
@@ -92,17 +92,17 @@ def _observations(people2d: Sequence[np.ndarray], rig: CameraGroup, min_confiden
     cameras = rig.as_tensors()
     normalized = undistort_pixels(torch.as_tensor(pixels), cameras.matrix[:, None, None],
                                   cameras.distortions[:, None, None], DEFAULT_UNDISTORT_ITERATIONS).numpy()
-    return _Observations(np.where(scores[..., None] > 0, normalized, np.nan), scores, present,
+    return Observations(np.where(scores[..., None] > 0, normalized, np.nan), scores, present,
                          cameras.rotation_matrix.numpy(), cameras.translation.numpy())
 
 
-def _triangulate(observations: _Observations, normalized: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def triangulate_observations(observations: Observations, normalized: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted DLT of normalized (C, N, 2) observations, weights (C, N) -> (N, 3), NaN under two views."""
     projections = projection_matrices(torch.as_tensor(observations.rotation), torch.as_tensor(observations.translation))
     return triangulate_dlt(torch.as_tensor(normalized), projections, torch.as_tensor(weights)).numpy()
 
 
-def pair_proposals(observations: _Observations) -> tuple[np.ndarray, np.ndarray]:
+def pair_proposals(observations: Observations) -> tuple[np.ndarray, np.ndarray]:
     """Every pair of 2D people of two different views, triangulated joint by joint (weighted DLT).
 
     -> pairs (P, 4) int rows (view a, person a, view b, person b) with a < b, points (P, J, 3)
@@ -119,11 +119,11 @@ def pair_proposals(observations: _Observations) -> tuple[np.ndarray, np.ndarray]
     for view, person in ((pairs[:, 0], pairs[:, 1]), (pairs[:, 2], pairs[:, 3])):
         normalized[view, rows] = observations.normalized[view, person]
         weights[view, rows] = observations.scores[view, person]
-    points = _triangulate(observations, normalized.reshape(num_cameras, -1, 2), weights.reshape(num_cameras, -1))
+    points = triangulate_observations(observations, normalized.reshape(num_cameras, -1, 2), weights.reshape(num_cameras, -1))
     return pairs, points.reshape(len(pairs), num_joints, 3)
 
 
-def fit_errors(points: np.ndarray, observations: _Observations, min_common_joints: int) -> np.ndarray:
+def fit_errors(points: np.ndarray, observations: Observations, min_common_joints: int) -> np.ndarray:
     """How well each 2D person fits each 3D skeleton: the median over their common joints of the
     reprojection distance, in world units at the joint's depth (normalized distance x depth).
 
@@ -194,7 +194,7 @@ def greedy_clusters(pairs: np.ndarray, errors: np.ndarray, support_distance: flo
     return clusters
 
 
-def triangulate_members(observations: _Observations, members: dict[int, int],
+def triangulate_members(observations: Observations, members: dict[int, int],
                         inlier_distance: float) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC triangulation of one person from its member views, joint by joint.
 
@@ -206,7 +206,7 @@ def triangulate_members(observations: _Observations, members: dict[int, int],
     scores = np.zeros((num_cameras, num_joints))
     for view, person in members.items():
         normalized[view], scores[view] = observations.normalized[view, person], observations.scores[view, person]
-    first = _triangulate(observations, normalized, scores)
+    first = triangulate_observations(observations, normalized, scores)
     depth = observations.to_camera(np.nan_to_num(first))[..., 2]  # (C, J)
     seen = np.isfinite(first).all(-1)[None] & (scores > 0) & (depth > 0)
     if not seen.any():
@@ -221,13 +221,13 @@ def triangulate_members(observations: _Observations, members: dict[int, int],
     return result.points.numpy(), result.inliers.sum(0).numpy().astype(np.int64)
 
 
-def back_project(observations: _Observations, view: int, normalized: np.ndarray, depth: float) -> np.ndarray:
+def back_project(observations: Observations, view: int, normalized: np.ndarray, depth: float) -> np.ndarray:
     """(3,) the world point at camera-frame `depth` on the ray of the normalized point (2,) of `view`."""
     in_camera = np.append(normalized, 1.0) * depth
     return observations.rotation[view].T @ (in_camera - observations.translation[view])
 
 
-def complete_from_one_view(observations: _Observations, members: dict[int, int], joints: np.ndarray,
+def complete_from_one_view(observations: Observations, members: dict[int, int], joints: np.ndarray,
                            view_counts: np.ndarray, edges: Sequence[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
     """joints (J, 3) with each unknown joint that a member view sees put on the ray of the member view
     most confident of it, at that camera's depth of its best-seen triangulated skeleton neighbour
@@ -298,7 +298,7 @@ def associate_frame(people2d: Sequence[np.ndarray], rig: CameraGroup, edges: Seq
     missing; edges: the skeleton's (parent, child) limbs as index pairs. -> the people found, most
     supported first.
     """
-    observations = _observations(people2d, rig, config.min_confidence)
+    observations = view_observations(people2d, rig, config.min_confidence)
     pairs, proposals = pair_proposals(observations)
     errors = fit_errors(proposals, observations, config.min_common_joints)
     clusters = greedy_clusters(pairs, errors, config.support_distance)
@@ -329,7 +329,7 @@ def associate_frame(people2d: Sequence[np.ndarray], rig: CameraGroup, edges: Seq
     return people
 
 
-def _grow(observations: _Observations, joints: np.ndarray, members: dict[int, int], used: np.ndarray,
+def _grow(observations: Observations, joints: np.ndarray, members: dict[int, int], used: np.ndarray,
           config: AssociationConfig) -> dict[int, int]:
     """members plus, in each view without one, the best-fitting 2D person not taken by another person
     that fits the triangulated `joints` (J, 3)."""

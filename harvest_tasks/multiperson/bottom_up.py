@@ -25,15 +25,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import torch
 from scipy.ndimage import center_of_mass, label, maximum_filter
 from scipy.optimize import linear_sum_assignment
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine, subpixel_offsets
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.geometry.triangulation import projection_matrices, triangulate_dlt
-from harvest_tasks.multiperson.association import _observations, fit_errors, greedy_clusters, pair_proposals
+from harvest_tasks.multiperson.association import (
+    Observations,
+    fit_errors,
+    greedy_clusters,
+    pair_proposals,
+    triangulate_observations,
+    view_observations,
+)
 from storage_schemas.configs import BottomUpConfig
 from storage_schemas.skeleton import Skeleton
 
@@ -100,7 +105,7 @@ def match_joint(candidates: Sequence[np.ndarray], rig: CameraGroup, config: Bott
     if sum(len(view) > 0 for view in views) < 2:
         return np.zeros((0, 3)), np.zeros((0, num_cameras), dtype=np.int64)
     # Each candidate is a one-joint person: the association's geometry is then the per-joint match.
-    observations = _observations(views, rig, config.min_score)
+    observations = view_observations(views, rig, config.min_score)
     pairs, proposals = pair_proposals(observations)
     errors = fit_errors(proposals, observations, min_common_joints=1)
     clusters = greedy_clusters(pairs, errors, config.match_distance)
@@ -118,15 +123,14 @@ def match_joint(candidates: Sequence[np.ndarray], rig: CameraGroup, config: Bott
     return _triangulate_members(observations, members), members
 
 
-def _triangulate_members(observations, members: np.ndarray) -> np.ndarray:
+def _triangulate_members(observations: Observations, members: np.ndarray) -> np.ndarray:
     """(M, 3) weighted DLT of each row of members (M, C) from its member views' normalized candidates."""
     cameras = np.arange(members.shape[1])
     taken = members.T >= 0  # (C, M)
     index = np.maximum(members.T, 0)
     normalized = np.where(taken[..., None], observations.normalized[cameras[:, None], index, 0], np.nan)
     weights = np.where(taken, observations.scores[cameras[:, None], index, 0], 0.0)
-    projections = projection_matrices(torch.as_tensor(observations.rotation), torch.as_tensor(observations.translation))
-    return triangulate_dlt(torch.as_tensor(normalized), projections, torch.as_tensor(weights)).numpy().reshape(-1, 3)
+    return triangulate_observations(observations, normalized, weights).reshape(-1, 3)
 
 
 def limb_length_ranges(skeleton: Skeleton, config: BottomUpConfig) -> np.ndarray:
