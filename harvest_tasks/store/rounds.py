@@ -74,9 +74,12 @@ class RoundData:
 
     @classmethod
     def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None,
-                   person: int = 0) -> "RoundData":
+                   person: int = 0, decoded: dict[str, np.ndarray] | None = None) -> "RoundData":
         """Person `person` (an index along the person axis) of a round group; the session
-        attributes (joints, cameras, skeleton) are read from the parent group unless given."""
+        attributes (joints, cameras, skeleton) are read from the parent group unless given.
+        `decoded`: the group's arrays already read, by name, filled as they are read (so the
+        people of one round share one read of each array)."""
+        decoded = {} if decoded is None else decoded
         if session_attrs is None:
             parent = group.path.rsplit("/", 1)[0] if "/" in group.path else ""
             session_attrs = dict(zarr.open_group(store=group.store, path=parent, mode="r").attrs)
@@ -87,8 +90,11 @@ class RoundData:
         def read(name: str, dtype=None, person_axis: bool = True) -> np.ndarray | None:
             if name not in group:
                 return None
-            values = np.asarray(read_array(group[name]), dtype=dtype)
-            return values[:, person] if person_axis else values
+            if name not in decoded:
+                decoded[name] = read_array(group[name])
+            values = np.asarray(decoded[name], dtype=dtype)
+            # each person's own copy: the arrays are shared between the people of the round
+            return np.array(values[:, person]) if person_axis else np.array(values)
 
         table = read("persons", person_axis=False)
         limb_lengths = read("limb_lengths", np.float64, person_axis=False)
@@ -208,4 +214,5 @@ def read_finished_persons(store_uri: str | os.PathLike, session_id: str, round_i
     group = finished_round_group(store_uri, session_id, round_index)
     parent = group.path.rsplit("/", 1)[0] if "/" in group.path else ""
     attrs = dict(zarr.open_group(store=group.store, path=parent, mode="r").attrs)
-    return [RoundData.from_group(group, attrs, person) for person in range(RoundData.num_persons(group))]
+    decoded: dict[str, np.ndarray] = {}
+    return [RoundData.from_group(group, attrs, person, decoded) for person in range(RoundData.num_persons(group))]
