@@ -266,7 +266,6 @@ class HarvestContext:
                     update={"cached": True, "seconds": 0.0}) for stage in STAGES]
 
     def heatmap_size(self) -> tuple[int, int]:
-
         source = self.session.external_heatmaps
         if source is not None:
             return tuple(source["heatmaps"].shape[-2:])

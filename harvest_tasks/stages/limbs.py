@@ -20,7 +20,7 @@ def limbs_stage(ctx: HarvestContext) -> StageResult:
     """Limb lengths (P, J), the limb from each joint's parent.
 
     One subject: medians over confidently triangulated frames, then refined on the means of the
-    most confident PS joints of a sample of frames. Several people (keypoint sessions): each
+    most confident PS joints of a sample of frames. Several people: each
     person's medians over its track of the limbs the association triangulated.
     """
     started = time.perf_counter()

@@ -4,9 +4,9 @@ Each view's 2D people (`keypoints2d`: from keypoint JSON, from the crops of a vi
 from bottom-up heatmaps) are associated across views frame by frame and tracked
 (harvest_tasks/multiperson); session.toml's `persons = N` keeps the N longest tracks. A session
 with `persons = 1`, or a heatmaps.zarr of person crops, follows one subject: one person, present
-in every frame. Writes the `persons`
-table, each person's presence, its member 2D person per view and its triangulated joints, then
-creates the person stages' arrays, whose person axis is known from here on.
+in every frame. Writes the `persons` table, each person's presence, its member 2D person per view
+and its triangulated joints, then creates the person stages' arrays, whose person axis is known
+from here on.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from harvest_tasks.store.layout import mark_done, read_array
 
 
 def persons_stage(ctx: HarvestContext) -> StageResult:
-    """Find the round's people (one for a heatmap or video session) and store the persons table."""
+    """Find the round's people (one for a session of one subject) and store the persons table."""
     started = time.perf_counter()
     key, pending = ctx.begin("persons", 1)
     if pending:
