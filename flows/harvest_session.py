@@ -6,6 +6,7 @@ never arrays. The flow body itself reads and writes nothing in the store."""
 from __future__ import annotations
 
 from pathlib import Path
+from uuid import UUID
 
 from prefect import flow, get_run_logger, task, unmapped
 from prefect.cache_policies import INPUTS, TASK_SOURCE
@@ -71,12 +72,24 @@ class HarvestRequest(BaseModel):
     sequential_heatmaps: bool = False
     sequential_ps: bool = False
     parallel_tasks: int | None = None  # the flow's thread pool size; None: tasks run in other processes
-    model_timeout_s: float = 3600.0
+    model_timeout_s: float = 3600.0  # per chunk of frames
+    progress_artifact: UUID | None = None  # the run's progress artifact, for tasks that run a whole stage
 
-    def context(self) -> stages.HarvestContext:
+    def context(self, whole_stage: bool = False) -> stages.HarvestContext:
+        """The round's context in a task; one that runs a whole chunked stage reports its chunks
+        itself (to the run's printer and its progress artifact), as the flow does for chunk tasks."""
         session = load_session(self.session_path, self.frames)
+        progress = report_within_chunk
+        if whole_stage:
+            artifact = RunProgress(self.progress_artifact, "")
+
+            def progress(stage: str, done: int, total: int) -> None:
+                report_progress(stage, done, total)
+                if " " not in stage:
+                    artifact(stage, done, total)
+
         return stages.HarvestContext(session, self.store_uri, self.config, self.round_index,
-                                     progress=report_within_chunk, precomputed_keys=self.stage_keys)
+                                     progress=progress, precomputed_keys=self.stage_keys)
 
     def call(self, stage: str, chunk: int | None = None) -> StageCall:
         if chunk is None:
@@ -90,6 +103,12 @@ class HarvestRequest(BaseModel):
     def sequential(self, stage: str) -> bool:
         """Whether the chunks of `stage` run one after the other."""
         return (stage == "heatmaps" and self.sequential_heatmaps) or (stage == "ps" and self.sequential_ps)
+
+    def whole_stage(self, stage: str) -> bool:
+        """Whether the chunked `stage` runs as one task over its chunks: video heatmaps, whose
+        decoder, model and tracker then go on from one chunk to the next in one pipeline (a task per
+        chunk restarted them, and the model waited for every chunk's first frames to decode)."""
+        return stage == "heatmaps" and self.sequential_heatmaps
 
     def tasks_at_once(self, stage: str) -> int:
         """Tasks of `stage` running at the same time in one process."""
@@ -147,7 +166,7 @@ STAGE_CACHE_POLICY = INPUTS - "request" + TASK_SOURCE
 def run_stage(call: StageCall, request: HarvestRequest) -> stages.StageResult:
     threads_for_tasks(request.tasks_at_once(call.stage))
     run = stages.STAGE_FUNCTIONS[call.stage]
-    ctx = request.context()
+    ctx = request.context(whole_stage=call.chunk is None and call.stage in stages.CHUNKED_STAGES)
     return run(ctx, chunks=[call.chunk]) if call.chunk is not None else run(ctx)
 
 
@@ -168,15 +187,18 @@ def merge_chunk_results(stage: str, results: list[stages.StageResult]) -> stages
 
 
 def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) -> stages.StageResult:
+    if request.whole_stage(stage):
+        # Video: the tracker carries the subject from one chunk to the next, so its chunks run in
+        # order, in one task (HarvestRequest.whole_stage) that marks each chunk done as it goes.
+        task = run_stage.with_options(tags=[MODEL_TAG],
+                                      timeout_seconds=request.model_timeout_s * request.num_chunks)
+        return _outcome(task(request.call(stage), request, return_state=True))
     calls = [request.call(stage, chunk) for chunk in range(request.num_chunks)]
     results: list[stages.StageResult] = []
     if request.sequential(stage):
-        # Video: the tracker carries the subject from one chunk to the next, so its chunks run in
-        # order; keypoint PS: see plan_session.
-        task = run_stage.with_options(tags=[MODEL_TAG], timeout_seconds=request.model_timeout_s) \
-            if stage == "heatmaps" else run_stage
+        # Multi-person PS: see plan_session.
         for call in calls:
-            results.append(_outcome(task(call, request, return_state=True)))
+            results.append(_outcome(run_stage(call, request, return_state=True)))
             progress(stage, len(results), len(calls))
     else:
         for future in as_completed(run_stage.map(calls, unmapped(request))):
@@ -212,6 +234,7 @@ def harvest_session(session_path: str, store_uri: str, config: PipelineConfig | 
     with SessionLock(store_uri, session_id):
         request = plan_session(session_path, store_uri, config, frames, round_index,
                                tasks_at_once(FlowRunContext.get().task_runner))
+        request = request.model_copy(update={"progress_artifact": artifact.artifact_id})
         logger.info("%s round %d: frames %d-%d in %d chunks of %d, store %s", session_id, round_index,
                     request.frame_start, request.frame_stop - 1, request.num_chunks, config.chunk_frames, store_uri)
         for stage in stages.STAGES:

@@ -153,3 +153,44 @@ def test_prefetch_starts_no_read_while_paused(tmp_path):
         images = [prefetch.get(f) for f in range(NUM_FRAMES)]  # every frame after the pause
     assert len(reads) == 2 * NUM_FRAMES
     assert [int(np.median(image[1])) for image in images] == [_brightness(1, f) for f in range(NUM_FRAMES)]
+
+
+def test_one_prefetch_through_several_blocks_gives_what_each_block_gives_alone(tmp_path):
+    """The heatmaps stage runs one decoder thread through all its pending chunks: each chunk's
+    inference from the shared prefetch equals a call with a prefetch of its own, the frames it
+    skips are not decoded, and the shared thread ends with its `with`."""
+    sources = [open_frames(f) for f in _write_folders(tmp_path, 2, NUM_FRAMES)]
+    rig = random_rig(2, size=SIZE, seed=0)
+    model = HeatmapModel("mean", _MeanLogits(), device="cpu")
+    no_detections = SimpleNamespace(detect=lambda image, **kwargs: [])
+    blocks = [range(0, 3), range(3, 5), range(7, 9)]  # frames 5 and 6: a chunk already done
+    alone = [infer_heatmaps(sources, rig, b, model, None, HeatmapConfig(batch_size=4), detector=no_detections)
+             for b in blocks]
+    reads, gate = [], threading.Event()
+    gate.set()
+    recorded = [_GatedSource(source, reads, gate) for source in sources]
+    with FramePrefetch(recorded, ["a", "b"], [f for b in blocks for f in b], depth=2) as prefetch:
+        shared = [infer_heatmaps(sources, rig, b, model, None, HeatmapConfig(batch_size=4), detector=no_detections,
+                                 prefetch=prefetch) for b in blocks]
+        assert prefetch._thread.is_alive() or not any(prefetch._queue.queue)  # nothing left over
+    assert not prefetch._thread.is_alive()
+    assert sorted({f for read in reads for f in read}) == [0, 1, 2, 3, 4, 7, 8]
+    for (heatmaps, rois, _), (again, again_rois, _) in zip(alone, shared):
+        np.testing.assert_array_equal(again, heatmaps)
+        np.testing.assert_array_equal(again_rois, rois)
+
+
+def test_crops_in_passes_of_a_few_give_the_outputs_of_one_pass(monkeypatch):
+    """HeatmapModel.heatmaps runs a CPU batch in passes of CPU_PASS_CROPS crops (faster there):
+    every crop's scores equal those of the batch run in one pass, whatever the batch's length."""
+    from harvest_tasks.heatmaps import registry
+
+    torch.manual_seed(0)
+    model = HeatmapModel("hourglass", registry.StackedHourglass(channels=16, stacks=1, depth=2).eval(), device="cpu")
+    crops = torch.rand(7, 3, 256, 256)
+    passes = model.heatmaps(crops)
+    monkeypatch.setattr(registry, "CPU_PASS_CROPS", 64)
+    whole = model.heatmaps(crops)
+    assert passes.shape == whole.shape == (7, 17, 64, 64)
+    torch.testing.assert_close(passes, whole, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(model.heatmaps(crops[5:6]), whole[5:6], rtol=1e-5, atol=1e-6)

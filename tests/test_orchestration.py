@@ -85,6 +85,25 @@ def test_tasks_at_once_follows_the_thread_pool_and_the_chunks():
     assert request(parallel_tasks=None).tasks_at_once("ps") == 1  # Dask: decided in the worker
 
 
+def test_video_heatmaps_run_as_one_task_that_reports_its_chunks(monkeypatch):
+    from flows import harvest_session
+
+    assert request(sequential_heatmaps=True).whole_stage("heatmaps")
+    assert not request().whole_stage("heatmaps")  # heatmaps.zarr sessions: a task per chunk
+    assert not request(sequential_heatmaps=True, sequential_ps=True).whole_stage("ps")
+    # The whole stage's task forwards its chunk counts to the run's printer, which a chunk task
+    # leaves to the flow.
+    seen = []
+    monkeypatch.setattr(harvest_session, "report_progress", lambda *args: seen.append(args))
+    monkeypatch.setattr(harvest_session, "load_session", lambda *args: None)
+    monkeypatch.setattr(harvest_session.stages, "HarvestContext", lambda *args, progress, **kwargs: progress)
+    progress = request(sequential_heatmaps=True).context(whole_stage=True)
+    progress("heatmaps", 2, 7)
+    progress("heatmaps frames 16-31", 4, 16)
+    assert seen == [("heatmaps", 2, 7), ("heatmaps frames 16-31", 4, 16)]
+    assert request().context() is harvest_session.report_within_chunk
+
+
 def test_threads_per_task_splits_the_cores():
     assert threads_per_task(1, cores=16) == 16
     assert threads_per_task(2, cores=16) == 8

@@ -138,6 +138,7 @@ def infer_heatmaps(
     params: TrackingParams | None = None,
     detector=None,
     stats: dict | None = None,
+    prefetch: FramePrefetch | None = None,
 ) -> tuple[np.ndarray, np.ndarray, TrackerState]:
     """Heatmaps (F, C, J, H, W) float16 and rois (F, C, 2, 3) float64 of `frames`, and the tracker state
     after the last frame.
@@ -148,6 +149,11 @@ def infer_heatmaps(
     decode thread; `decode_wait_s`: the part the calling thread waited for), the detector, the rest of
     tracking (triangulation, planning), cropping, in the model; and the tracker's counters
     (bootstraps, rejected jumps, ...).
+
+    prefetch: a running `FramePrefetch` of these sources whose next frames are `frames` (it may
+    hold more after them, and stays open): a caller running several blocks of frames one after the
+    other keeps one decoder thread going across them, so the next block's first frames decode
+    while this one's results are stored. None: one of its own, for `frames` alone.
     """
     num_cameras = len(rig)
     if len(sources) != num_cameras:
@@ -177,8 +183,11 @@ def infer_heatmaps(
             del cache[f]
         return [cache[f] for f in block]
 
-    # one batch ahead: the next batch decodes while the model runs on this one
-    with FramePrefetch(sources, rig.names, frames, depth=per_batch) as prefetch:
+    own_prefetch = prefetch is None
+    if own_prefetch:
+        prefetch = FramePrefetch(sources, rig.names, frames, depth=per_batch)
+    wait_before = prefetch.wait_s
+    try:
         i = 0
         while i < len(frames):
             block = frames[i:i + per_batch]
@@ -212,7 +221,12 @@ def infer_heatmaps(
 
             t = time.perf_counter()
             with prefetch.paused():
-                scores = model.heatmaps(x).float().cpu().numpy().reshape(len(block), num_cameras, joints, hm, hm)
+                out = model.heatmaps(x)
+                # Contiguous and cast by torch: the output of channels-last crops is channels-last,
+                # and numpy's strided float16 cast of it cost a quarter of the model's time.
+                shape = (len(block), num_cameras, joints, hm, hm)
+                scores = out.float().contiguous().cpu().numpy().reshape(shape)
+                scores16 = out.half().contiguous().cpu().numpy().reshape(shape)
             times["model"] += time.perf_counter() - t
             crops_run += len(flat_rois)
 
@@ -220,7 +234,7 @@ def infer_heatmaps(
             affines = affines.reshape(len(block), num_cameras, 2, 3)
             done = 0
             for n, f in enumerate(block):
-                heatmaps[i + n] = scores[n]
+                heatmaps[i + n] = scores16[n]
                 rois[i + n] = affines[n]
                 state, replan = tracker.update(state, f, scores[n], affines[n])
                 done = n + 1
@@ -230,12 +244,15 @@ def infer_heatmaps(
             i += done
             if progress is not None:
                 progress(i, len(frames))
+    finally:
+        if own_prefetch:
+            prefetch.close()
     detect = tracker.stats.get("detect_s", 0.0)
     times["track"] -= detect  # the detector runs inside bootstrap / redetect
     times["detect"] = detect
     for part in ("decode", "convert"):
         times[part] = sum(source.seconds[part] - before[part] for source, before in zip(sources, decoded_before))
-    times["decode_wait"] = prefetch.wait_s
+    times["decode_wait"] = prefetch.wait_s - wait_before
     if stats is not None:
         stats.update({f"{k}_s": round(v, 4) for k, v in times.items()})
         stats.update({k: v for k, v in tracker.stats.items() if k != "detect_s"})

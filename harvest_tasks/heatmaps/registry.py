@@ -55,6 +55,12 @@ __all__ = [
 
 DEFAULT_MODEL = "blazepose-full"
 
+# Crops per forward pass on a CPU. The convolutions are bound by memory traffic there, and the
+# activations of a few crops stay in the caches: BlazePose takes 9-10 ms per crop in passes of 4
+# against 14-15 ms in one pass of 16 on this project's 2-core CPU (bench/bench_heatmaps.py), with
+# identical outputs (each crop's result does not depend on its batch). GPUs take a batch whole.
+CPU_PASS_CROPS = 4
+
 
 def state_dict_sha256(module_or_state: nn.Module | Mapping[str, torch.Tensor]) -> str:
     """Content hash of weights: sorted names, dtypes, shapes and bytes (independent of the file)."""
@@ -103,9 +109,12 @@ class HeatmapModel:
         s = self.input_size
         if crops.dim() != 4 or tuple(crops.shape[1:]) != (3, s, s):
             raise ValueError(f"{self.model_id}: expected crops (B, 3, {s}, {s}), got {tuple(crops.shape)}")
+        crops = crops.to(self.device, torch.float32, non_blocking=True)
+        step = CPU_PASS_CROPS if self.device.type == "cpu" else max(1, len(crops))
         with torch.inference_mode():
-            out = self.module(crops.to(self.device, torch.float32, non_blocking=True))
-            return self._scores(out, crops.shape[0])
+            parts = [self._scores(self.module(crops[i:i + step]), len(crops[i:i + step]))
+                     for i in range(0, len(crops), step)]
+            return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def _scores(self, out, batch: int) -> torch.Tensor:
         if isinstance(out, (list, tuple)):  # stacked networks: the last stack's output

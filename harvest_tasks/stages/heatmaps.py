@@ -7,6 +7,7 @@ people as its JSON gives them (`keypoints2d`)."""
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 import zarr
@@ -37,23 +38,25 @@ def heatmaps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> Stag
         return _video_people_stage(ctx, key, todo, started)
     source = ctx.session.external_heatmaps
     if source is not None:
-        write_chunk = _external_heatmap_writer(ctx, source)  # checked before the run's first write
+        chunk_reader = nullcontext(_external_heatmap_reader(ctx, source))  # checked before the run's first write
     else:
         model = ctx.heatmap_model
-        write_chunk = _model_heatmap_writer(ctx, model)
+        chunk_reader = _model_heatmap_reader(ctx, model, todo)
         _record_model(ctx, model)
     outputs = ctx.outputs("heatmaps")
     heatmaps, rois = outputs["heatmaps"], outputs["rois"]
-    for n, chunk in enumerate(todo):
-        local = ctx.plan.chunk(chunk)
-        block, block_rois = write_chunk(local, heatmaps, rois)
-        if "keypoints2d" in outputs:
-            outputs["keypoints2d"][local] = _bottom_up_block(ctx, block, block_rois, outputs["keypoints2d"].shape[2])
-        block = np.where(block < ctx.config.heatmaps.noise_floor, 0, block).astype(np.float16)
-        heatmaps[local] = block
-        rois[local] = block_rois
-        mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
-        ctx.progress("heatmaps", n + 1, len(todo))
+    with chunk_reader as read_chunk:
+        for n, chunk in enumerate(todo):
+            local = ctx.plan.chunk(chunk)
+            block, block_rois = read_chunk(chunk, heatmaps, rois)
+            if "keypoints2d" in outputs:
+                outputs["keypoints2d"][local] = _bottom_up_block(ctx, block, block_rois,
+                                                                 outputs["keypoints2d"].shape[2])
+            block = np.where(block < ctx.config.heatmaps.noise_floor, 0, block).astype(np.float16)
+            heatmaps[local] = block
+            rois[local] = block_rois
+            mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+            ctx.progress("heatmaps", n + 1, len(todo))
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
 
 
@@ -109,6 +112,10 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
     floor = ctx.config.heatmaps.noise_floor
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
+    all_frames = [ctx.plan.start + f for chunk in todo for f in range(ctx.plan.chunk(chunk).start,
+                                                                      ctx.plan.chunk(chunk).stop)]
+    # One decoder thread through every pending chunk (see _model_heatmap_reader).
+    prefetch = FramePrefetch(sources, session.camera_names, all_frames, depth=2)
     try:
         for n, chunk in enumerate(todo):
             local = ctx.plan.chunk(chunk)
@@ -121,23 +128,23 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
             expected = None
             if chunk > 0 and done[chunk - 1]:
                 expected = _expected_people(ctx, read_array(keypoints2d, local.start - 1))
-            with FramePrefetch(sources, session.camera_names, frames, depth=2) as prefetch:
-                for i, frame in enumerate(frames):
-                    found = frame_people(prefetch.get(frame), detector, model, joints, most, expected=expected,
-                                         up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
-                    for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
-                        check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
-                                             session.skeleton.joint_names)
-                        block[i, view, :len(people)] = people
-                        block_heatmaps[i, view, :len(people)] = np.where(maps < floor, 0, maps)
-                        block_rois[i, view, :len(people)] = rois
-                    expected = _expected_people(ctx, block[i])
-                    ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
+            for i, frame in enumerate(frames):
+                found = frame_people(prefetch.get(frame), detector, model, joints, most, expected=expected,
+                                     up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
+                for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
+                    check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
+                                         session.skeleton.joint_names)
+                    block[i, view, :len(people)] = people
+                    block_heatmaps[i, view, :len(people)] = np.where(maps < floor, 0, maps)
+                    block_rois[i, view, :len(people)] = rois
+                expected = _expected_people(ctx, block[i])
+                ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
             crop_heatmaps[local], crop_rois[local], keypoints2d[local] = block_heatmaps, block_rois, block
             mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
             done[chunk] = True
             ctx.progress("heatmaps", n + 1, len(todo))
     finally:
+        prefetch.close()
         for source in sources:
             source.close()
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
@@ -171,48 +178,59 @@ def _model_joints(session, model) -> list[int]:
     return [list(model.joint_names).index(j) for j in session.skeleton.joint_names]
 
 
-def _external_heatmap_writer(ctx: HarvestContext, source: zarr.Group):
+def _external_heatmap_reader(ctx: HarvestContext, source: zarr.Group):
     cameras, joints = ctx.session.external_camera_map, ctx.session.external_joint_map
 
-    def read(local: slice, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
-        return read_external_chunk(source, ctx.plan, local, cameras, joints)
+    def read(chunk: int, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
+        return read_external_chunk(source, ctx.plan, ctx.plan.chunk(chunk), cameras, joints)
 
     return read
 
 
-def _model_heatmap_writer(ctx: HarvestContext, model):
-    from harvest_tasks.heatmaps.inference import infer_heatmaps
+@contextmanager
+def _model_heatmap_reader(ctx: HarvestContext, model, todo: list[int]):
+    """A reader of the 2D model's heatmaps and ROIs of one chunk of `todo` at a time, in order.
+
+    One decoder thread runs through the frames of every chunk of `todo`: the next chunk's first
+    frames decode while this one's are checked and stored, instead of the model waiting for them
+    at every chunk's start.
+    """
+    from harvest_tasks.heatmaps.inference import FramePrefetch, infer_heatmaps
     from harvest_tasks.heatmaps.tracking import tracker_state_from_heatmaps
     from harvest_tasks.heatmaps.video import open_frames
 
     session = ctx.session
     joints = _model_joints(session, model)
-    sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
+    frames_of = {chunk: range(ctx.plan.start + ctx.plan.chunk(chunk).start, ctx.plan.start + ctx.plan.chunk(chunk).stop)
+                 for chunk in todo}
 
-    def infer(local: slice, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
-        # The tracker continues from the previous chunk's last frame when that chunk is done, so a
-        # resumed run follows the same person as an uninterrupted one.
+    def read(chunk: int, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
+        # A chunk after a done one starts the tracker from that chunk's stored last frame, and a
+        # chunk after a pending one from nothing (its own bootstrap), whether the chunks before it
+        # ran in this call or another: a resumed run follows the same person as an uninterrupted one.
         state = None
-        chunk = local.start // ctx.plan.chunk_frames
+        local = ctx.plan.chunk(chunk)
         if chunk > 0 and done[chunk - 1]:
             last = local.start - 1
             state = tracker_state_from_heatmaps(session.rig, read_array(heatmaps, last).astype(np.float32),
                                                 read_array(rois, last), frame=ctx.plan.start + last,
                                                 joint_names=session.skeleton.joint_names)
-        frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
-        try:
-            block, block_rois, _ = infer_heatmaps(
-                sources, session.rig, frames, model, state, ctx.config.heatmaps,
-                progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
-        finally:
-            for source in sources:
-                source.close()  # parks each decoder: the next chunk continues it without a seek
+        frames = frames_of[chunk]
+        block, block_rois, _ = infer_heatmaps(
+            sources, session.rig, frames, model, state, ctx.config.heatmaps, prefetch=prefetch,
+            progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
         block = block[:, :, joints]
         check_heatmap_values(block, frames.start, session.camera_names, session.skeleton.joint_names)
         check_rois(block_rois, frames.start, session.camera_names)
+        done[chunk] = True  # stored by the caller before it asks for the next chunk
         return block, block_rois
 
-    return infer
-
-
+    sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
+    depth = max(1, ctx.config.heatmaps.batch_size // len(sources))
+    try:
+        with FramePrefetch(sources, session.camera_names, [f for c in todo for f in frames_of[c]], depth) as prefetch:
+            yield read
+    finally:
+        for source in sources:
+            source.close()  # parks each decoder: a later call continues it without a seek
