@@ -400,3 +400,19 @@ def test_tree_schedules():
             assert upward.index(joint) < upward.index(parent)
             assert downward.index(parent) < downward.index(joint)
     assert children_lists(parents)[11] == (5, 12, 13)
+
+
+def test_dilate_cells_is_a_3x3x3_max_pool_per_joint():
+    import torch.nn.functional as F
+
+    from harvest_tasks.ps.frame import dilate_cells
+
+    generator = torch.Generator().manual_seed(0)
+    cells = torch.rand((3, 9, 7, 5), generator=generator) > 0.93
+    cells[2] = False
+    cells[1, 0, 0, 0] = cells[1, 8, 6, 4] = True  # corners: no wrap-around to the other side
+    expected = F.max_pool3d(cells[None].float(), 3, stride=1, padding=1)[0] > 0
+    dilated = dilate_cells(cells)
+    assert torch.equal(dilated, expected)
+    assert not dilated[2].any()
+    assert dilated[1, 1, 1, 1] and dilated[1, 7, 5, 3]

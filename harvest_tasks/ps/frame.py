@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from harvest_tasks.fusion.grid import grid_origin, voxel_size
 from harvest_tasks.fusion.unaries import (
@@ -76,6 +75,19 @@ def fixed_windows(marginals: list[Window], centre_index: np.ndarray, grid_size: 
     return out, origin
 
 
+def dilate_cells(cells: torch.Tensor) -> torch.Tensor:
+    """(J, X, Y, Z) bool -> the cells within one step (the 3^3 neighbourhood) of a marked one, per
+    joint: a 3^3 max-pool, as three one-axis passes of logical ors (CPU max_pool3d took 9-25 ms a
+    frame on a 32^3 coarse grid, this under 1 ms)."""
+    out = cells.clone()
+    for axis in (1, 2, 3):
+        before = out.clone()
+        n = before.shape[axis]
+        out.narrow(axis, 1, n - 1).logical_or_(before.narrow(axis, 0, n - 1))
+        out.narrow(axis, 0, n - 1).logical_or_(before.narrow(axis, 1, n - 1))
+    return out
+
+
 def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
                   parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor, fusion: FusionConfig,
                   ps: PSConfig) -> torch.Tensor:
@@ -97,8 +109,7 @@ def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[Fusi
     # Dense messages: the coarse pass must not prune what it is there to find.
     coarse_marginals = tree_marginals(coarse, parents, limb_lengths_voxels / stride, coarse_eps, method="fft")
     peak = coarse_marginals.flatten(1).max(dim=1).values
-    cells = coarse_marginals >= fusion.prune_threshold * peak[:, None, None, None]
-    cells = F.max_pool3d(cells[None].float(), 3, stride=1, padding=1)[0] > 0
+    cells = dilate_cells(coarse_marginals >= fusion.prune_threshold * peak[:, None, None, None])
     return unaries_in_cells(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, cells)
 
 
