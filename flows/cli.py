@@ -4,6 +4,7 @@ one-line reason on bad input."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import sys
@@ -58,13 +59,16 @@ def _run_session(args: argparse.Namespace, server) -> int:
     else:
         from flows.prefect_api import prefect_api
         from flows.runners import task_runner
+        from harvest_tasks.warm_up import warm_up
 
+        if args.runner == "threads":  # the tasks run in this process: their models can load now
+            warm_up(session, config)
         # Before prefect_api: an existing Dask cluster is checked against the API configured by
         # the user, not against the temporary server that its remote workers could not reach.
         runner = task_runner(args.runner, args.workers, args.dask_address)
-        with prefect_api(server):
-            # Imported once the API is set: with none, importing the flow hooks Prefect's own
-            # temporary server, which costs seconds to import.
+        # The flow is imported once the API is set (with none, importing it hooks Prefect's own
+        # temporary server, which costs seconds to import), while our server is still starting.
+        with prefect_api(server, prepare=lambda: importlib.import_module("flows.harvest_session")):
             from flows.harvest_session import harvest_session
             from flows.progress import reporting_to
 
@@ -412,5 +416,36 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def entry() -> None:
+    """The `harvest` command: main(), then an exit that skips the interpreter's teardown.
+
+    Once the command is done, freeing every module and object of torch, Prefect and the rest one
+    by one took 1.7-2 s of a run's wall time (`python -c "import torch"` alone spends a second
+    exiting). What an exit must do is done here first: other threads are joined and the atexit
+    handlers run (temporary folders, parked video decoders, Dask clusters, log handlers), then
+    the streams are flushed and the process ends at once.
+    """
+    import atexit
+    import os
+    import threading
+    import traceback
+
+    code = 1
+    try:
+        code = main() or 0
+    except SystemExit as done:  # argparse's --help and usage errors
+        code = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
+        if done.code is not None and not isinstance(done.code, int):
+            print(done.code, file=sys.stderr)
+    except BaseException:  # a bug: its traceback, as the interpreter would print it
+        traceback.print_exc()
+    finally:
+        threading._shutdown()  # what the interpreter does first at exit: join non-daemon threads
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -186,16 +186,19 @@ def early_server() -> Iterator[TemporaryServer | None]:
 
 
 @contextmanager
-def prefect_api(server: TemporaryServer | None = None) -> Iterator[str]:
+def prefect_api(server: TemporaryServer | None = None, prepare: Callable[[], object] | None = None) -> Iterator[str]:
     """The API URL this block's flow runs report to: PREFECT_API_URL when set; otherwise
     `server` (or a TemporaryServer started now), once it answers. Its URL is made the setting of
     this block and the environment of the processes started in it, so that tasks in local Dask
     workers report to the same server instead of each starting its own. A server started here is
-    stopped at the end of the block."""
+    stopped at the end of the block. `prepare`, when given, is called with the URL set, before
+    waiting for the server: work that needs the setting but not yet an answer (imports)."""
     url = configured_api_url()
     if url is not None:
         if server is not None:
             server.stop()
+        if prepare is not None:
+            prepare()
         yield url
         return
     from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, temporary_settings
@@ -204,7 +207,13 @@ def prefect_api(server: TemporaryServer | None = None) -> Iterator[str]:
     server = server or TemporaryServer()
     previous = os.environ.get("PREFECT_API_URL")
     try:
-        api_url = server.wait_ready(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+        os.environ["PREFECT_API_URL"] = server.api_url
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            if prepare is not None:
+                prepare()
+            api_url = server.wait_ready(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+        # The port may have changed (taken between our probe and the server's bind: wait_ready
+        # starts it again on another).
         os.environ["PREFECT_API_URL"] = api_url
         with temporary_settings(updates={PREFECT_API_URL: api_url}):
             yield api_url

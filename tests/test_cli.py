@@ -257,3 +257,24 @@ def test_heatmaps_of_a_camera_the_calibration_does_not_have(session_dir, tmp_pat
     code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
     assert_one_line_error(code, err, "heatmaps.zarr has heatmaps for cameras ['cam04'] the calibration does not have")
     assert not (tmp_path / "store").exists()
+
+
+@pytest.mark.parametrize("body, code, stderr", [
+    ("return 3", 3, ""),
+    ("raise RuntimeError('a bug')", 1, "RuntimeError: a bug"),
+    ("raise SystemExit('usage: wrong')", 1, "usage: wrong"),
+])
+def test_the_command_s_fast_exit_keeps_its_code_its_traceback_and_the_exit_handlers(tmp_path, body, code, stderr):
+    """`harvest` (flows.cli.entry) ends the process without the interpreter's teardown, after
+    joining threads and running the atexit handlers; a bug's traceback is still printed."""
+    marker = tmp_path / "handler-ran"
+    script = (f"import atexit, threading, time, flows.cli as cli\n"
+              f"atexit.register(lambda: open({str(marker)!r}, 'w').write('ran'))\n"
+              f"worker = threading.Thread(target=lambda: (time.sleep(0.3), open({str(marker)!r} + '.thread', 'w')))\n"
+              f"def main():\n    worker.start()\n    {body}\n"
+              f"cli.main = main\ncli.entry()\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == code
+    assert stderr in done.stderr
+    assert marker.read_text() == "ran"
+    assert (tmp_path / "handler-ran.thread").exists()  # a non-daemon thread was joined first

@@ -1,0 +1,49 @@
+"""Loading ahead what a run is about to need, in a background thread, while the run waits for
+something else.
+
+`harvest run` waits 2-3 s for its temporary Prefect server to answer (the server imports itself
+in another process, on the other core). That time is idle in the command's own process, so the
+2D model and the person detector are loaded and run once on blank input there (the first pass
+through a network also prepares its kernels), and the report's plotting library is imported. The
+models are the process-wide shared ones (`registry.inference_model`, `tracking.load_detector`):
+the heatmaps stage then finds them ready, or waits on their loading lock.
+
+Nothing here may fail a run: an error (a missing download, a broken checkpoint) is left for the
+stage itself to meet and report.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from storage_schemas.configs import PipelineConfig
+
+
+def warm_up(session, config: PipelineConfig) -> threading.Thread:
+    """Start loading what harvesting `session` with `config` will need; the started (daemon) thread."""
+    thread = threading.Thread(target=_warm_up, args=(session, config), name="harvest-warm-up", daemon=True)
+    thread.start()
+    return thread
+
+
+def _warm_up(session, config: PipelineConfig) -> None:
+    try:
+        if session.evidence == "video":
+            _warm_up_models(config.heatmaps.model)
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401 - the report's
+        from matplotlib.figure import Figure  # noqa: F401
+    except Exception:  # noqa: BLE001 - the stage reports it, with its context
+        return
+
+
+def _warm_up_models(model_id: str) -> None:
+    import numpy as np
+    import torch
+
+    from harvest_tasks.device import default_device
+    from harvest_tasks.heatmaps.registry import CPU_PASS_CROPS, inference_model
+    from harvest_tasks.heatmaps.tracking import load_detector
+
+    model = inference_model(model_id, default_device())
+    model.heatmaps(torch.zeros(CPU_PASS_CROPS, 3, model.input_size, model.input_size))
+    load_detector(str(model.device)).detect(np.zeros((256, 256, 3), np.uint8))

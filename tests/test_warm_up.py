@@ -1,0 +1,45 @@
+"""The warm-up of `harvest run`: while the command waits for its Prefect server it loads the
+session's 2D model and detector into the process-wide caches the heatmaps stage uses, and it never
+fails a run (a model that cannot load is left for the stage to report)."""
+
+from __future__ import annotations
+
+import threading
+from types import SimpleNamespace
+
+from harvest_tasks.heatmaps import registry
+from harvest_tasks.warm_up import warm_up
+from storage_schemas.configs import HeatmapConfig, PipelineConfig
+
+
+def test_warm_up_loads_the_model_the_stage_will_ask_for(monkeypatch):
+    loaded = []
+    real = registry.load_heatmap_model
+
+    def counting(model_id, device=None):
+        loaded.append(model_id)
+        return real(model_id, device)
+
+    monkeypatch.setattr(registry, "load_heatmap_model", counting)
+    monkeypatch.setattr(registry, "_INFERENCE_MODELS", {})
+    monkeypatch.setattr("harvest_tasks.heatmaps.tracking.load_detector",
+                        lambda device: SimpleNamespace(detect=lambda image: []))
+    config = PipelineConfig(heatmaps=HeatmapConfig(model="hourglass"))
+    warm_up(SimpleNamespace(evidence="video"), config).join(timeout=120)
+    assert loaded == ["hourglass"]
+    model = registry.inference_model("hourglass", "cpu")  # what the stage asks for: no second load
+    assert loaded == ["hourglass"] and model.model_id == "hourglass"
+
+
+def test_warm_up_never_raises(monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("no such checkpoint")
+
+    escaped = []
+    monkeypatch.setattr(registry, "inference_model", broken)
+    monkeypatch.setattr(threading, "excepthook", escaped.append)
+    thread = warm_up(SimpleNamespace(evidence="video"), PipelineConfig())
+    thread.join(timeout=120)
+    assert not thread.is_alive() and escaped == []
+    # sessions without video load no model
+    warm_up(SimpleNamespace(evidence="heatmaps"), PipelineConfig()).join(timeout=120)
