@@ -59,7 +59,7 @@ def _run_session(args: argparse.Namespace, server) -> int:
     else:
         from flows.prefect_api import prefect_api
         from flows.runners import task_runner
-        from harvest_tasks.warm_up import warm_up
+        from flows.warm_up import warm_up
 
         if args.runner == "threads":  # the tasks run in this process: their models can load now
             warm_up(session, config)

@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from harvest_tasks.errors import HarvestError
 
@@ -85,6 +85,11 @@ class PSConfig(StageConfig):
     unary_threshold: float = Field(1e-7, ge=0, lt=1, description="sparse method: unary values below this share of the maximum are not carried")
     message_tolerance: float = Field(1e-2, ge=0, description="sparse method: sup-norm error allowed on each message, relative to its max")
     window: int = Field(16, ge=2, le=64, description="side of the stored marginal window, voxels")
+    batch_frames: int = Field(
+        1, ge=1, le=4096,
+        description="frames of one person solved together, every voxel and whole-grid messages (exact dense "
+        "inference; needs method = \"fft\" and fusion.prune_threshold = 0): the GPU path. 1: frame by frame",
+    )
 
 
 class SelectionConfig(StageConfig):
@@ -189,6 +194,13 @@ class PipelineConfig(StageConfig):
     limbs: LimbConfig = LimbConfig()
     ps: PSConfig = PSConfig()
     selection: SelectionConfig = SelectionConfig()
+
+    @model_validator(mode="after")
+    def _batches_are_dense(self) -> "PipelineConfig":
+        if self.ps.batch_frames > 1 and (self.ps.method != "fft" or self.fusion.prune_threshold != 0):
+            raise ValueError("ps.batch_frames > 1 solves frames together by exact dense inference: it needs "
+                             "ps.method = \"fft\" and fusion.prune_threshold = 0")
+        return self
 
 
 def load_config(path: str | Path | None) -> PipelineConfig:

@@ -7,8 +7,8 @@ from __future__ import annotations
 import threading
 from types import SimpleNamespace
 
+from flows.warm_up import warm_up
 from harvest_tasks.heatmaps import registry
-from harvest_tasks.warm_up import warm_up
 from storage_schemas.configs import HeatmapConfig, PipelineConfig
 
 

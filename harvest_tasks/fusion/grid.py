@@ -16,7 +16,8 @@ def grid_origin(cube: torch.Tensor, grid_size: int) -> torch.Tensor:
 
 
 def voxel_centres(cube: torch.Tensor, grid_size: int) -> torch.Tensor:
-    """cube (4,) -> (G, G, G, 3) world positions of every voxel centre."""
-    steps = torch.arange(grid_size, dtype=cube.dtype, device=cube.device) * voxel_size(cube, grid_size)
-    axes = torch.meshgrid(steps, steps, steps, indexing="ij")
-    return grid_origin(cube, grid_size) + torch.stack(axes, dim=-1)
+    """cube (..., 4) -> (..., G, G, G, 3) world positions of every voxel centre."""
+    steps = torch.arange(grid_size, dtype=cube.dtype, device=cube.device)
+    index = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"), dim=-1)
+    size = voxel_size(cube, grid_size)[..., None, None, None, None]
+    return grid_origin(cube, grid_size)[..., None, None, None, :] + index * size

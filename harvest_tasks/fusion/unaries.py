@@ -37,26 +37,30 @@ def fusion_cameras(group: CameraGroup, device: torch.device, dtype: torch.dtype 
 
 
 def heatmap_coordinates(points: torch.Tensor, roi: torch.Tensor, camera: FusionCamera) -> tuple[torch.Tensor, torch.Tensor]:
-    """World points (N, 3) -> heatmap (u, v) (N, 2) and a visibility mask (N,).
+    """World points (..., N, 3) -> heatmap (u, v) (..., N, 2) and a visibility mask (..., N),
+    through the ROI affine roi (..., 2, 3) of the same leading (batch) shape, or (2, 3).
 
     Not visible: behind the camera, or so far off-axis that the distortion polynomial no longer
     describes the lens (it folds back and would put the point inside the image).
     """
     params = camera.params
     in_camera = world_to_camera(points, params.rotation_matrix, params.translation)
-    depth = in_camera[:, 2]
-    ideal = in_camera[:, :2] / depth.clamp(min=1e-9)[:, None]
+    depth = in_camera[..., 2]
+    ideal = in_camera[..., :2] / depth.clamp(min=1e-9)[..., None]
     pixels = normalized_to_pixels(distort_normalized(ideal, params.distortions), params.matrix)
     visible = (depth > 0) & (ideal.norm(dim=-1) < camera.max_normalized_radius)
-    return pixels @ roi[:, :2].T + roi[:, 2], visible
+    return pixels @ roi[..., :2].transpose(-1, -2) + roi[..., None, :, 2], visible
 
 
 def _sample(maps: torch.Tensor, uv: torch.Tensor, mode: str) -> torch.Tensor:
-    """maps (J, H, W) at heatmap coordinates uv (N, 2) -> (J, N); zero outside the map."""
+    """maps (J, H, W) at heatmap coordinates uv (N, 2) -> (J, N), or a batch: maps (B, J, H, W)
+    at uv (B, N, 2) -> (B, J, N); zero outside the map."""
     height, width = maps.shape[-2:]
     # align_corners=True puts pixel centres at integers, the heatmap convention.
-    grid = torch.stack([2 * uv[:, 0] / (width - 1) - 1, 2 * uv[:, 1] / (height - 1) - 1], dim=-1)
-    return F.grid_sample(maps[None], grid[None, None], mode=mode, padding_mode="zeros", align_corners=True)[0, :, 0]
+    grid = torch.stack([2 * uv[..., 0] / (width - 1) - 1, 2 * uv[..., 1] / (height - 1) - 1], dim=-1)
+    if maps.dim() == 3:
+        return F.grid_sample(maps[None], grid[None, None], mode=mode, padding_mode="zeros", align_corners=True)[0, :, 0]
+    return F.grid_sample(maps, grid[:, None], mode=mode, padding_mode="zeros", align_corners=True)[:, :, 0]
 
 
 def view_log_likelihood(
@@ -65,12 +69,13 @@ def view_log_likelihood(
     """One view's floored log heatmap value at world points.
 
     heatmaps (J, H, W) non-negative, roi (2, 3) image->heatmap affine, points (N, 3) world.
-    Returns (J, N). Points the view cannot see, or outside its crop, get the floor: the view says
-    nothing about them and must not veto them.
+    Returns (J, N); or a batch of frames: (B, J, H, W), (B, 2, 3), (B, N, 3) -> (B, J, N). Points
+    the view cannot see, or outside its crop, get the floor: the view says nothing about them and
+    must not veto them.
     """
     uv, visible = heatmap_coordinates(points, roi, camera)
     log_value = torch.log(_sample(heatmaps, uv, "bilinear").clamp(min=1e-30)).clamp(min=log_floor)
-    return torch.where(visible[None], log_value, torch.full_like(log_value, log_floor))
+    return torch.where(visible.unsqueeze(-2), log_value, torch.full_like(log_value, log_floor))
 
 
 def owned_view_log_likelihood(
@@ -103,14 +108,16 @@ def log_unaries(
 ) -> torch.Tensor:
     """Data log-likelihood of every joint at every voxel: sum over views of floored log heatmaps.
 
-    heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,) centre + side. Returns (J, G, G, G).
+    heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,) centre + side. Returns (J, G, G, G). A batch
+    of frames in one call: (B, C, J, H, W), (B, C, 2, 3), (B, 4) -> (B, J, G, G, G).
     """
     _check(heatmaps)
-    points = voxel_centres(cube, grid_size).reshape(-1, 3)
-    total = torch.zeros(heatmaps.shape[1], points.shape[0], dtype=heatmaps.dtype, device=heatmaps.device)
+    points = voxel_centres(cube, grid_size).flatten(-4, -2)  # (N, 3) or (B, N, 3)
+    total = torch.zeros((*heatmaps.shape[:-4], heatmaps.shape[-3], points.shape[-2]), dtype=heatmaps.dtype,
+                        device=heatmaps.device)
     for view, camera in enumerate(cameras):
-        total += view_log_likelihood(heatmaps[view], rois[view], camera, points, log_floor)
-    return total.reshape(-1, grid_size, grid_size, grid_size)
+        total += view_log_likelihood(heatmaps.select(-4, view), rois.select(-3, view), camera, points, log_floor)
+    return total.unflatten(-1, (grid_size, grid_size, grid_size))
 
 
 def _grid_points(cube: torch.Tensor, grid_size: int, indices: torch.Tensor) -> torch.Tensor:
@@ -171,6 +178,6 @@ def unaries_in_cells(
 
 
 def unaries_from_log(log_unary: torch.Tensor) -> torch.Tensor:
-    """(J, G, G, G) log-likelihoods -> likelihoods scaled so each joint's maximum is 1 (0 at -inf)."""
-    peak = log_unary.flatten(1).max(dim=1).values
-    return torch.exp(log_unary - peak[:, None, None, None])
+    """(..., J, G, G, G) log-likelihoods -> likelihoods scaled so each joint's maximum is 1 (0 at -inf)."""
+    peak = log_unary.flatten(-3).amax(dim=-1)
+    return torch.exp(log_unary - peak[..., None, None, None])

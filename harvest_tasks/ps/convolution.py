@@ -62,11 +62,12 @@ def fft_shell_correlate(
 ) -> torch.Tensor:
     """Message of `belief` through the shell (L = limb_length, eps), by FFT.
 
-    belief: (A, B, C) non-negative. output_lo/output_hi: half-open output box in belief-relative
-    voxel coordinates (default: the belief's own box [0, shape)). Returns (hi - lo) per axis,
-    out[i - lo] = sum_{d in shell} belief[i + d]. Values at the FFT's round-off level are set to 0.
+    belief: (..., A, B, C) non-negative, any leading (batch) dimensions, each its own belief.
+    output_lo/output_hi: half-open output box in belief-relative voxel coordinates (default: the
+    belief's own box [0, shape)). Returns (..., hi - lo per axis), out[i - lo] = sum_{d in shell}
+    belief[i + d]. Values at the FFT's round-off level are set to 0.
     """
-    shape: Triple = tuple(belief.shape)  # type: ignore[assignment]
+    shape: Triple = tuple(belief.shape[-3:])  # type: ignore[assignment]
     output_lo = (0, 0, 0) if output_lo is None else tuple(output_lo)
     output_hi = shape if output_hi is None else tuple(output_hi)
     radius = shell_radius(limb_length, eps)
@@ -80,11 +81,11 @@ def fft_shell_correlate(
     if _prefer_axis_wise(shape, tuple(hi - lo for lo, hi in zip(output_lo, output_hi)), fft_shape):
         message = _axis_wise_correlate(belief, spectrum, fft_shape, wanted)
     else:
-        message = torch.fft.irfftn(torch.fft.rfftn(belief, s=fft_shape) * spectrum, s=fft_shape)[wanted]
+        message = torch.fft.irfftn(torch.fft.rfftn(belief, s=fft_shape) * spectrum, s=fft_shape)[(..., *wanted)]
     # Every output is a sum of belief values, so the transform's round-off is about machine eps
     # times the belief's total: below that a value cannot be told from zero, and keeping it would
     # let an impossible pose (exactly zero) pass as a very unlikely one.
-    round_off = 32 * torch.finfo(message.dtype).eps * belief.sum()
+    round_off = 32 * torch.finfo(message.dtype).eps * belief.sum(dim=(-3, -2, -1), keepdim=True)
     return torch.where(message > round_off, message, torch.zeros_like(message))
 
 
@@ -106,9 +107,9 @@ def _axis_wise_correlate(
 ) -> torch.Tensor:
     """irfftn(rfftn(belief, s=fft_shape) * spectrum)[wanted], one axis at a time so that 1-D
     transforms run only over rows that are nonzero (forward) or wanted (inverse)."""
-    spectral = torch.fft.rfft(belief, n=fft_shape[2], dim=2)
-    spectral = torch.fft.fft(spectral, n=fft_shape[1], dim=1)
-    spectral = torch.fft.fft(spectral, n=fft_shape[0], dim=0) * spectrum
-    spectral = torch.fft.ifft(spectral, dim=0)[wanted[0]]
-    spectral = torch.fft.ifft(spectral, dim=1)[:, wanted[1]]
-    return torch.fft.irfft(spectral, n=fft_shape[2], dim=2)[:, :, wanted[2]]
+    spectral = torch.fft.rfft(belief, n=fft_shape[2], dim=-1)
+    spectral = torch.fft.fft(spectral, n=fft_shape[1], dim=-2)
+    spectral = torch.fft.fft(spectral, n=fft_shape[0], dim=-3) * spectrum
+    spectral = torch.fft.ifft(spectral, dim=-3)[..., wanted[0], :, :]
+    spectral = torch.fft.ifft(spectral, dim=-2)[..., wanted[1], :]
+    return torch.fft.irfft(spectral, n=fft_shape[2], dim=-1)[..., wanted[2]]

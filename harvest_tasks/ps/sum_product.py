@@ -25,9 +25,10 @@ class ZeroPosteriorError(ValueError):
 
 
 def normalise_by_max(values: torch.Tensor, what: str) -> torch.Tensor:
-    """Scale so the max is 1 (messages and beliefs only matter up to a constant)."""
-    peak = values.max()
-    if not bool(peak > 0):
+    """Scale each (X, Y, Z) volume of (..., X, Y, Z) so its max is 1 (messages and beliefs only
+    matter up to a constant)."""
+    peak = values.amax(dim=(-3, -2, -1), keepdim=True)
+    if not bool((peak > 0).all()):
         raise ZeroPosteriorError(
             f"{what} is identically zero: the unaries admit no pose with these limb lengths and eps"
         )
@@ -50,14 +51,18 @@ def dense_belief_propagation(
 ) -> torch.Tensor:
     """Sum-product with whole-grid messages. Inputs already validated and max-normalised.
 
-    unaries: (J, X, Y, Z). Returns marginals (J, X, Y, Z), each summing to 1.
+    unaries: (..., J, X, Y, Z): any leading (batch) dimensions, each its own problem with the same
+    tree and limb lengths (frames of one person, solved together on a GPU). Returns marginals of
+    the same shape, each (X, Y, Z) volume summing to 1. A zero posterior in any problem of the
+    batch raises ZeroPosteriorError.
     """
     children = children_lists(parents)
+    unary = [unaries.select(-4, joint) for joint in range(unaries.shape[-4])]
     upward: dict[int, torch.Tensor] = {}  # c -> m_{c -> parents[c]}
     for child in leaves_to_root_order(parents):
         if parents[child] == -1:
             continue
-        belief = product([upward[k] for k in children[child]], unaries[child])
+        belief = product([upward[k] for k in children[child]], unary[child])
         belief = normalise_by_max(belief, f"upward belief of joint {child}")
         upward[child] = normalise_by_max(
             message_function(belief, limb_lengths[child], eps), f"message from joint {child} to its parent"
@@ -67,7 +72,7 @@ def dense_belief_propagation(
         incoming_from_above = [downward[parent]] if parent in downward else []
         for child in children[parent]:
             others = [upward[k] for k in children[parent] if k != child]
-            belief = product(incoming_from_above + others, unaries[parent])
+            belief = product(incoming_from_above + others, unary[parent])
             belief = normalise_by_max(belief, f"belief of joint {parent} sent to joint {child}")
             downward[child] = normalise_by_max(
                 message_function(belief, limb_lengths[child], eps), f"message from joint {parent} to joint {child}"
@@ -75,9 +80,9 @@ def dense_belief_propagation(
     marginals = []
     for joint in range(len(parents)):
         incoming = [upward[k] for k in children[joint]] + ([downward[joint]] if joint in downward else [])
-        marginal = product(incoming, unaries[joint])
-        total = marginal.sum()
-        if not bool(total > 0):
+        marginal = product(incoming, unary[joint])
+        total = marginal.sum(dim=(-3, -2, -1), keepdim=True)
+        if not bool((total > 0).all()):
             raise ZeroPosteriorError(f"marginal of joint {joint} is identically zero")
         marginals.append(marginal / total)
-    return torch.stack(marginals)
+    return torch.stack(marginals, dim=-4)

@@ -13,6 +13,7 @@ from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.multiperson.bottom_up import person_masked_heatmaps
 from harvest_tasks.multiperson.person_ps import keypoint_heatmaps
+from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.layout import mark_done, read_array
@@ -67,15 +68,36 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
     evidence = round_evidence(group)
     arrays = {name: read_array(group[name], frames) for name in PS_INPUTS[evidence]}
     parents = ctx.session.skeleton.parents
-    for i, f in enumerate(frames):
-        for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1)):
-            views, view_rois = person_views(evidence, arrays, i, person, ctx.config.persons)
-            yield int(f), int(person), harvest_frame(
-                torch.as_tensor(views, device=device).float(),
-                torch.as_tensor(view_rois, dtype=torch.float32, device=device),
-                cameras, torch.as_tensor(cubes[i, person], dtype=torch.float32, device=device),
-                parents, limb_lengths[person], ctx.config.fusion, ctx.config.ps,
-            )
+    fusion, ps = ctx.config.fusion, ctx.config.ps
+    jobs = [(i, int(person)) for i in range(len(frames))
+            for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1))]
+
+    def inputs(rows: list[int], person: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        views = [person_views(evidence, arrays, i, person, ctx.config.persons) for i in rows]
+        return (torch.as_tensor(np.stack([v for v, _ in views]), device=device).float(),
+                torch.as_tensor(np.stack([r for _, r in views]), dtype=torch.float32, device=device),
+                torch.as_tensor(cubes[rows, person], dtype=torch.float32, device=device))
+
+    if ps.batch_frames == 1:
+        for i, person in jobs:
+            views, view_rois, cube = inputs([i], person)
+            yield int(frames[i]), person, harvest_frame(views[0], view_rois[0], cameras, cube[0], parents,
+                                                        limb_lengths[person], fusion, ps)
+        return
+    for person in sorted({person for _, person in jobs}):
+        rows = [i for i, p in jobs if p == person]
+        # One batch holds frames of one voxel size (the shells are measured in voxels).
+        by_side: dict[float, list[int]] = {}
+        for i in rows:
+            by_side.setdefault(float(cubes[i, person, 3]), []).append(i)
+        for same_side in by_side.values():
+            for start in range(0, len(same_side), ps.batch_frames):
+                batch = same_side[start:start + ps.batch_frames]
+                views, view_rois, batch_cubes = inputs(batch, person)
+                solved = harvest_frames_dense(views, view_rois, cameras, batch_cubes, parents, limb_lengths[person],
+                                              fusion, ps)
+                for i, frame in zip(batch, solved):
+                    yield int(frames[i]), person, frame
 
 
 def other_people(people2d: np.ndarray, members: np.ndarray) -> np.ndarray:
