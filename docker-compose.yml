@@ -22,6 +22,8 @@ x-harvest-env: &harvest-env
   AWS_DEFAULT_REGION: us-east-1
   HARVEST_SESSIONS_ROOT: ${HARVEST_SESSIONS_ROOT:-s3://harvest-sessions}
   HARVEST_STORE_URI: ${HARVEST_STORE_URI:-s3://harvest-store}
+  # The torch device of the stages (cpu, cuda, cuda:1); empty: CUDA when the worker has it.
+  HARVEST_DEVICE: ${HARVEST_DEVICE:-}
 
 x-harvest-image: &harvest-image
   image: harvest-worker:0.1.0

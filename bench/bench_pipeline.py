@@ -14,16 +14,21 @@ import torch
 from harvest_tasks.device import default_device
 
 
-def bench_pipeline(which: str = "Demo_SinglePerson", workdir: str | None = None) -> dict:
+def bench_pipeline(which: str = "Demo_SinglePerson", workdir: str | None = None, batch: int = 0) -> dict:
+    """batch > 0: PS by exact dense inference, `batch` frames at a time (ps/batched.py, the GPU
+    path), instead of the default pruned frame-by-frame path."""
     from harvest_tasks import stages
     from harvest_tasks.session.demo import build_demo_session
     from harvest_tasks.session.loading import load_session
-    from storage_schemas.configs import PipelineConfig
+    from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig
 
+    config = PipelineConfig()
+    if batch > 0:
+        config = PipelineConfig(fusion=FusionConfig(prune_threshold=0.0), ps=PSConfig(method="fft", batch_frames=batch))
     with tempfile.TemporaryDirectory() as scratch:
         session_path = build_demo_session(workdir or scratch, which=which)
         session = load_session(session_path)
-        ctx = stages.HarvestContext(session, str(Path(scratch) / "store"), PipelineConfig())
+        ctx = stages.HarvestContext(session, str(Path(scratch) / "store"), config)
         seconds = {}
         ctx.begin_all()
         for stage in stages.STAGES:
@@ -34,6 +39,7 @@ def bench_pipeline(which: str = "Demo_SinglePerson", workdir: str | None = None)
     total = sum(seconds.values())
     return {
         "session": session.session_id, "frames": frames, "cameras": views, "device": str(default_device()),
+        "ps_batch_frames": config.ps.batch_frames,
         "threads": torch.get_num_threads(), "stage_seconds": seconds,
         "heatmap_frames_per_s_per_view": round(frames * views / seconds["heatmaps"], 2),
         "heatmap_multiview_frames_per_s": round(frames / seconds["heatmaps"], 2),

@@ -14,6 +14,7 @@ import torch
 
 from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
+from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.frame import frame_marginals, frame_unaries, harvest_frame
 from storage_schemas.configs import FusionConfig, PSConfig
 from storage_schemas.skeleton import load_skeleton
@@ -42,8 +43,12 @@ def synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
     return rig, skeleton, frames, limb_lengths
 
 
-def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64) -> dict:
-    device = default_device()
+def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64, batch: int = 0,
+             device: str | None = None) -> dict:
+    """batch > 0 adds the batched arm: the same frames solved `batch` at a time by exact dense
+    inference (ps/batched.py, the GPU path), its frames/s and its error against the float64 frame-by-
+    frame exact dense inference."""
+    device = default_device(device)
     rig, skeleton, frames, limb_lengths = synthetic_frames(num_frames, num_cameras)
     cameras = fusion_cameras(rig, device)
     fusion, ps = FusionConfig(grid_size=grid_size), PSConfig()
@@ -66,13 +71,14 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64) ->
 
     exact_fusion, exact_ps = fusion.model_copy(update={"prune_threshold": 0.0}), ps.model_copy(update={"method": "fft"})
     cameras64 = fusion_cameras(rig, device, torch.float64)
-    errors, dense_seconds = [], []
+    errors, dense_seconds, exact_means = [], [], []
     for frame, fast_mean in zip(frames, fast_means):
         heatmaps, rois, cube = tensors(frame, torch.float64)
         started = time.perf_counter()
         exact = harvest_frame(heatmaps, rois, cameras64, cube, skeleton.parents, limb_lengths, exact_fusion, exact_ps)
         dense_seconds.append(time.perf_counter() - started)
         errors.append(np.linalg.norm(exact.mean - fast_mean, axis=-1).max())
+        exact_means.append(exact.mean)
 
     # The direct shell-sum reference: dense unaries, PS messages as explicit sums over the shell.
     heatmaps, rois, cube = tensors(frames[0])
@@ -83,8 +89,9 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64) ->
     frame_marginals(unaries, skeleton.parents, lengths, ps.model_copy(update={"method": "direct"}))
     direct_seconds = time.perf_counter() - started
 
+    batched = batched_arm(frames, cameras, skeleton, limb_lengths, fusion, batch, exact_means) if batch > 0 else {}
     per_frame = float(np.median(seconds))
-    return {
+    return {**batched,
         "grid": grid_size, "joints": skeleton.num_joints, "cameras": num_cameras, "frames": num_frames,
         "device": str(device), "threads": torch.get_num_threads(),
         "frames_per_s": round(1.0 / per_frame, 2), "ms_per_frame_median": round(1000 * per_frame, 1),
@@ -98,6 +105,31 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64) ->
         "voxel_mm": round(1000 * 2.2 / grid_size, 1),
         "load_average": round(os.getloadavg()[0], 2),
     }
+
+
+def batched_arm(frames, cameras, skeleton, limb_lengths, fusion: FusionConfig, batch: int,
+                exact_means: list[np.ndarray]) -> dict:
+    """Frames/s of exact dense fusion + PS `batch` frames at a time on the device (inputs already
+    there, the results copied back), after one warm-up batch; max error of its means in mm."""
+    device = cameras[0].params.matrix.device
+    dense_fusion = fusion.model_copy(update={"prune_threshold": 0.0})
+    dense_ps = PSConfig(method="fft", batch_frames=batch)
+    heatmaps, rois, cubes = (torch.as_tensor(np.stack([f[k] for f in frames]), dtype=torch.float32, device=device)
+                             for k in range(3))
+
+    def solve(lo: int, hi: int):
+        return harvest_frames_dense(heatmaps[lo:hi], rois[lo:hi], cameras, cubes[lo:hi], skeleton.parents,
+                                    limb_lengths, dense_fusion, dense_ps)
+
+    solve(0, min(batch, len(frames)))
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    started = time.perf_counter()
+    solved = [frame for lo in range(0, len(frames), batch) for frame in solve(lo, min(lo + batch, len(frames)))]
+    seconds = time.perf_counter() - started
+    error = max(float(np.linalg.norm(frame.mean - exact, axis=-1).max()) for frame, exact in zip(solved, exact_means))
+    return {"batch_frames": batch, "batched_frames_per_s": round(len(frames) / seconds, 2),
+            "batched_max_error_mm": round(1000 * error, 4)}
 
 
 if __name__ == "__main__":

@@ -189,7 +189,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
     threads_for_tasks(args.concurrency)
     if args.data is not None and args.what != "shelf":
         raise HarvestError(f"--data is for the shelf benchmark, not {args.what}")
-    result = run_benchmark(args.what, **({"data": args.data} if args.data is not None else {}))
+    if args.batch is not None and args.what not in ("ps", "pipeline"):
+        raise HarvestError(f"--batch is for the ps and pipeline benchmarks, not {args.what}")
+    if args.device is not None:
+        import os
+
+        import torch
+
+        from harvest_tasks.device import DEVICE_ENV
+
+        try:
+            torch.empty(0, device=args.device)
+        except (RuntimeError, ValueError) as err:
+            raise HarvestError(f"--device {args.device}: {str(err).splitlines()[0]}") from None
+        os.environ[DEVICE_ENV] = args.device  # every stage's default device, in this process
+    options = {"data": args.data, "batch": args.batch}
+    result = run_benchmark(args.what, **{k: v for k, v in options.items() if v is not None})
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
@@ -342,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=list(BENCHMARKS))
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--data", type=Path, help="the benchmark's data directory (shelf: the Shelf test range)")
+    bench.add_argument("--device", help="torch device of every stage (cpu, cuda, cuda:1); default: cuda when present")
+    bench.add_argument("--batch", type=int, help="ps, pipeline: also (ps) or instead (pipeline) solve frames this many "
+                                                 "at a time by exact dense inference, the GPU path")
     bench.add_argument("--concurrency", type=int, default=1,
                        help="runs sharing this machine's cores at once (threads = cores // N)")
     bench.set_defaults(func=cmd_bench)

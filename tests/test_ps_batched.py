@@ -116,3 +116,21 @@ def test_the_ps_stage_stores_the_same_poses_in_batches(tmp_path):
     np.testing.assert_allclose(results[4]["mean"], results[1]["mean"], atol=1e-4)
     np.testing.assert_allclose(results[4]["cov"], results[1]["cov"], atol=1e-6)
     np.testing.assert_array_equal(results[4]["marginal_origin"], results[1]["marginal_origin"])
+
+
+def test_the_ps_benchmark_s_batched_arm_runs_and_agrees_with_exact_inference():
+    from bench.bench_ps import bench_ps
+
+    result = bench_ps(num_frames=3, grid_size=GRID, batch=2)
+    assert result["batch_frames"] == 2 and result["batched_frames_per_s"] > 0
+    assert result["batched_max_error_mm"] < 0.01  # float32 batches against float64 frame by frame
+
+
+def test_bench_refuses_a_device_torch_does_not_know(capfd):
+    from flows.cli import main
+
+    assert main(["bench", "ps", "--device", "warp-drive"]) == 2
+    assert main(["bench", "shelf", "--batch", "4"]) == 2
+    lines = capfd.readouterr().err.strip().splitlines()
+    assert lines[0].startswith("harvest: error: --device warp-drive: ") and len(lines) == 2
+    assert lines[1] == "harvest: error: --batch is for the ps and pipeline benchmarks, not shelf"

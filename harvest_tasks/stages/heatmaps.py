@@ -112,14 +112,12 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
     floor = ctx.config.heatmaps.noise_floor
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
-    all_frames = [ctx.plan.start + f for chunk in todo for f in range(ctx.plan.chunk(chunk).start,
-                                                                      ctx.plan.chunk(chunk).stop)]
     # One decoder thread through every pending chunk (see _model_heatmap_reader).
-    prefetch = FramePrefetch(sources, session.camera_names, all_frames, depth=2)
+    prefetch = FramePrefetch(sources, session.camera_names, [f for c in todo for f in ctx.plan.session_frames(c)],
+                             depth=2)
     try:
         for n, chunk in enumerate(todo):
-            local = ctx.plan.chunk(chunk)
-            frames = range(ctx.plan.start + local.start, ctx.plan.start + local.stop)
+            local, frames = ctx.plan.chunk(chunk), ctx.plan.session_frames(chunk)
             block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
             block_heatmaps = np.zeros((len(frames), *crop_heatmaps.shape[1:]), np.float16)
             block_rois = np.full((len(frames), *crop_rois.shape[1:]), np.nan)
@@ -202,8 +200,6 @@ def _model_heatmap_reader(ctx: HarvestContext, model, todo: list[int]):
     session = ctx.session
     joints = _model_joints(session, model)
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
-    frames_of = {chunk: range(ctx.plan.start + ctx.plan.chunk(chunk).start, ctx.plan.start + ctx.plan.chunk(chunk).stop)
-                 for chunk in todo}
 
     def read(chunk: int, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
         # A chunk after a done one starts the tracker from that chunk's stored last frame, and a
@@ -216,7 +212,7 @@ def _model_heatmap_reader(ctx: HarvestContext, model, todo: list[int]):
             state = tracker_state_from_heatmaps(session.rig, read_array(heatmaps, last).astype(np.float32),
                                                 read_array(rois, last), frame=ctx.plan.start + last,
                                                 joint_names=session.skeleton.joint_names)
-        frames = frames_of[chunk]
+        frames = ctx.plan.session_frames(chunk)
         block, block_rois, _ = infer_heatmaps(
             sources, session.rig, frames, model, state, ctx.config.heatmaps, prefetch=prefetch,
             progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
@@ -229,7 +225,8 @@ def _model_heatmap_reader(ctx: HarvestContext, model, todo: list[int]):
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     depth = max(1, ctx.config.heatmaps.batch_size // len(sources))
     try:
-        with FramePrefetch(sources, session.camera_names, [f for c in todo for f in frames_of[c]], depth) as prefetch:
+        with FramePrefetch(sources, session.camera_names, [f for c in todo for f in ctx.plan.session_frames(c)],
+                           depth) as prefetch:
             yield read
     finally:
         for source in sources:

@@ -175,6 +175,11 @@ class ChunkPlan:
         lo = index * self.chunk_frames
         return slice(lo, min(lo + self.chunk_frames, self.num_frames))
 
+    def session_frames(self, index: int) -> range:
+        """Session frame indices of chunk `index` (its store frames shifted by `start`)."""
+        local = self.chunk(index)
+        return range(self.start + local.start, self.start + local.stop)
+
 
 def require_array(
     group: zarr.Group,
