@@ -71,8 +71,9 @@ def ps_seconds(session: Path, store: Path) -> np.ndarray:
     ctx = HarvestContext(load_session(session), str(store), PipelineConfig())
     device = default_device()
     cameras = fusion_cameras(ctx.session.rig, device)
-    heatmaps, rois, cubes = (read_array(ctx.round[name]) for name in ("heatmaps", "rois", "cubes"))
-    limb_lengths = read_array(ctx.round["limb_lengths"])
+    heatmaps, rois = (read_array(ctx.round[name]) for name in ("heatmaps", "rois"))
+    # One subject: person 0 of the person-major cubes (F, P, 4) and limb lengths (P, J).
+    cubes, limb_lengths = read_array(ctx.round["cubes"])[:, 0], read_array(ctx.round["limb_lengths"])[0]
     config = ctx.config
     seconds = []
     for f in range(len(heatmaps)):
