@@ -194,3 +194,4 @@ def test_crops_in_passes_of_a_few_give_the_outputs_of_one_pass(monkeypatch):
     assert passes.shape == whole.shape == (7, 17, 64, 64)
     torch.testing.assert_close(passes, whole, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(model.heatmaps(crops[5:6]), whole[5:6], rtol=1e-5, atol=1e-6)
+    assert model.heatmaps(crops[:0]).shape == (0, 17, 64, 64)

@@ -56,9 +56,9 @@ __all__ = [
 DEFAULT_MODEL = "blazepose-full"
 
 # Crops per forward pass on a CPU. The convolutions are bound by memory traffic there, and the
-# activations of a few crops stay in the caches: BlazePose takes 9-10 ms per crop in passes of 4
-# against 14-15 ms in one pass of 16 on this project's 2-core CPU (bench/bench_heatmaps.py), with
-# identical outputs (each crop's result does not depend on its batch). GPUs take a batch whole.
+# activations of a few crops stay in the caches: BlazePose took 9-10 ms per crop in passes of 4
+# against 14-15 ms in one pass of 16 on this project's 2-core CPU (16 crops, both at 2 threads),
+# with identical outputs (each crop's result does not depend on its batch). GPUs take a batch whole.
 CPU_PASS_CROPS = 4
 
 
@@ -113,7 +113,7 @@ class HeatmapModel:
         step = CPU_PASS_CROPS if self.device.type == "cpu" else max(1, len(crops))
         with torch.inference_mode():
             parts = [self._scores(self.module(crops[i:i + step]), len(crops[i:i + step]))
-                     for i in range(0, len(crops), step)]
+                     for i in range(0, max(len(crops), 1), step)]  # no crops: one empty pass, as before
             return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def _scores(self, out, batch: int) -> torch.Tensor:
