@@ -88,6 +88,7 @@ def _run_session(args: argparse.Namespace, server) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from flows.prefect_api import early_server, prefect_api
     from flows.progress import reporting_to
+    from flows.warm_up import warm_up
     from harvest_tasks.heatmaps.models import pull_models
     from harvest_tasks.products.report import build_report
     from harvest_tasks.session.demo import build_demo_session
@@ -102,8 +103,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         which = "Demo_MultiPerson" if args.multi_person else args.which
         session_path = build_demo_session(args.workdir, which=which)
         store = args.store or str(Path(args.workdir) / "store")
-        with prefect_api(server), reporting_to(printer):
-            from flows.harvest_session import harvest_session  # once the API is set (see _run_session)
+        warm_up(load_session(session_path), PipelineConfig())  # see _run_session
+        with prefect_api(server, prepare=lambda: importlib.import_module("flows.harvest_session")), \
+                reporting_to(printer):
+            from flows.harvest_session import harvest_session
 
             results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
     report = build_report(store, load_session(session_path), stage_results=results)

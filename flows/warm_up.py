@@ -4,7 +4,8 @@ something else.
 `harvest run` waits 2-3 s for its temporary Prefect server to answer (the server imports itself
 in another process, on the other core). That time is idle in the command's own process, so the
 2D model and the person detector are loaded and run once on blank input there (the first pass
-through a network also prepares its kernels), and the report's plotting library is imported. The
+through a network also prepares its kernels), and the report's plotting library draws one tiny
+figure (imports, 3D axes, fonts). The
 models are the process-wide shared ones (`registry.inference_model`, `tracking.load_detector`):
 the heatmaps stage then finds them ready, or waits on their loading lock.
 
@@ -30,10 +31,23 @@ def _warm_up(session, config: PipelineConfig) -> None:
     try:
         if session.evidence == "video":
             _warm_up_models(config.heatmaps.model)
-        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401 - the report's
-        from matplotlib.figure import Figure  # noqa: F401
+        _warm_up_plots()
     except Exception:  # noqa: BLE001 - the stage reports it, with its context
         return
+
+
+def _warm_up_plots() -> None:
+    """A tiny 3D figure with text, to PNG: imports Matplotlib's Agg canvas and 3D axes and loads
+    its fonts, as the report's pictures then need them."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(1, 1))
+    FigureCanvasAgg(figure)
+    figure.add_subplot(projection="3d").set_title("warm-up")
+    figure.savefig(io.BytesIO(), format="png", dpi=20)
 
 
 def _warm_up_models(model_id: str) -> None:
