@@ -60,6 +60,9 @@ def harvest_frames(ctx: HarvestContext, frames: np.ndarray, limb_lengths: np.nda
     one subject's stored heatmaps; a multi-person video's heatmaps of the person's own crop in each
     view it is in; full-frame bottom-up heatmaps cut to the cells nearer the person's own joints
     than anyone else's; (keypoint sessions) heatmaps drawn from the person's own 2D joints.
+
+    With `ps.batch_frames` > 1 each person's frames are solved that many at a time by exact dense
+    inference (harvest_tasks/ps/batched.py, the GPU path), person by person.
     """
     cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
