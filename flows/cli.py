@@ -203,7 +203,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         try:
             torch.empty(0, device=args.device)
-        except (RuntimeError, ValueError) as err:
+        except (RuntimeError, ValueError, AssertionError) as err:  # a CPU-only torch asserts on "cuda"
             raise HarvestError(f"--device {args.device}: {str(err).splitlines()[0]}") from None
         os.environ[DEVICE_ENV] = args.device  # every stage's default device, in this process
     options = {"data": args.data, "batch": args.batch}

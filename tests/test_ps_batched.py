@@ -134,3 +134,6 @@ def test_bench_refuses_a_device_torch_does_not_know(capfd):
     lines = capfd.readouterr().err.strip().splitlines()
     assert lines[0].startswith("harvest: error: --device warp-drive: ") and len(lines) == 2
     assert lines[1] == "harvest: error: --batch is for the ps and pipeline benchmarks, not shelf"
+    if not torch.cuda.is_available():  # a CUDA device this machine's torch does not have
+        assert main(["bench", "ps", "--device", "cuda"]) == 2
+        assert capfd.readouterr().err.strip().startswith("harvest: error: --device cuda: ")
