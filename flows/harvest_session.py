@@ -166,7 +166,7 @@ STAGE_CACHE_POLICY = INPUTS - "request" + TASK_SOURCE
 def run_stage(call: StageCall, request: HarvestRequest) -> stages.StageResult:
     threads_for_tasks(request.tasks_at_once(call.stage))
     run = stages.STAGE_FUNCTIONS[call.stage]
-    ctx = request.context(whole_stage=call.chunk is None and call.stage in stages.CHUNKED_STAGES)
+    ctx = request.context(whole_stage=request.whole_stage(call.stage))
     return run(ctx, chunks=[call.chunk]) if call.chunk is not None else run(ctx)
 
 
