@@ -5,6 +5,7 @@ never arrays. The flow body itself reads and writes nothing in the store."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from uuid import UUID
 
@@ -178,12 +179,14 @@ def _outcome(state) -> stages.StageResult:
     return result
 
 
-def merge_chunk_results(stage: str, results: list[stages.StageResult]) -> stages.StageResult:
+def merge_chunk_results(stage: str, results: list[stages.StageResult], seconds: float) -> stages.StageResult:
+    """One StageResult of a stage's chunk tasks. `seconds` is the stage's wall time: tasks that
+    ran side by side would count their common seconds twice in a sum."""
     first = results[0]
+    cached = all(r.cached for r in results)
     return stages.StageResult(stage=stage, uri=first.uri, key=first.key, chunks_total=first.chunks_total,
                               chunks_computed=sum(r.chunks_computed for r in results),
-                              seconds=round(sum(r.seconds for r in results), 3),
-                              cached=all(r.cached for r in results))
+                              seconds=0.0 if cached else round(seconds, 3), cached=cached)
 
 
 def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) -> stages.StageResult:
@@ -193,6 +196,7 @@ def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) 
         task = run_stage.with_options(tags=[MODEL_TAG],
                                       timeout_seconds=request.model_timeout_s * request.num_chunks)
         return _outcome(task(request.call(stage), request, return_state=True))
+    started = time.perf_counter()
     calls = [request.call(stage, chunk) for chunk in range(request.num_chunks)]
     results: list[stages.StageResult] = []
     if request.sequential(stage):
@@ -205,7 +209,7 @@ def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) 
             future.wait()
             results.append(_outcome(future.state))
             progress(stage, len(results), len(calls))
-    return merge_chunk_results(stage, results)
+    return merge_chunk_results(stage, results, time.perf_counter() - started)
 
 
 def stage_summary(result: stages.StageResult) -> str:

@@ -18,7 +18,14 @@ import zarr
 from prefect.states import Failed
 
 from flows.failures import is_transient, retry_transient
-from flows.harvest_session import STAGE_CACHE_POLICY, HarvestRequest, StageCall, harvest_session, run_stage
+from flows.harvest_session import (
+    STAGE_CACHE_POLICY,
+    HarvestRequest,
+    StageCall,
+    harvest_session,
+    merge_chunk_results,
+    run_stage,
+)
 from flows.progress import report, reporting_to
 from flows.runners import check_dask_address
 from harvest_tasks import stages
@@ -48,6 +55,22 @@ def cache_key(call: StageCall, req: HarvestRequest) -> str:
 @pytest.fixture(scope="module")
 def session_dir(tmp_path_factory):
     return make_synthetic_session(tmp_path_factory.mktemp("orchestration") / "walk", num_frames=8, seed=3).path
+
+
+def chunk_result(computed: int, seconds: float, cached: bool = False) -> stages.StageResult:
+    return stages.StageResult(stage="ps", uri="/stores/a/walk.zarr", key="0123456789abcdef", chunks_total=2,
+                              chunks_computed=computed, seconds=seconds, cached=cached)
+
+
+def test_a_stage_of_chunk_tasks_reports_its_wall_time_not_the_sum_of_its_tasks():
+    # Two tasks of 3 s each, side by side: the stage took 3.2 s, not 6.
+    merged = merge_chunk_results("ps", [chunk_result(1, 3.0), chunk_result(1, 3.0)], seconds=3.2)
+    assert (merged.chunks_computed, merged.seconds, merged.cached) == (2, 3.2, False)
+    # A cache hit computed nothing in this run: no seconds, whatever the flow spent asking.
+    cached = merge_chunk_results("ps", [chunk_result(0, 0.0, cached=True)] * 2, seconds=0.4)
+    assert (cached.chunks_computed, cached.seconds, cached.cached) == (0, 0.0, True)
+    partly = merge_chunk_results("ps", [chunk_result(0, 0.0, cached=True), chunk_result(1, 2.5)], seconds=2.7)
+    assert (partly.chunks_computed, partly.seconds, partly.cached) == (1, 2.7, False)
 
 
 def test_changed_fields_cover_every_field_of_a_stage_call():
