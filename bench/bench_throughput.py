@@ -4,14 +4,17 @@ the cost of its parts measured in this process. Prints one JSON object:
 
 - `marginal`: the per-frame cost of a long run over a short one on heatmap-only synthetic
   sessions, and the same frames' PS cost as `harvest bench ps` measures it (fusion + exact PS,
-  frame by frame, in one process with every core); their ratio.
+  frame by frame, in one process with every core); their ratio. Each run is made `--repeats`
+  times, short and long alternating, and the medians are used: the difference of two single
+  runs moved by 15% from one try to the next on a shared VM.
 - `rerun`: an unchanged, finished session run again, as a share of its first run.
 - `startup`: importing the command line and the flow, and the temporary server's start-up.
 - `breakdown`: where a run's wall time went, stage by stage (from its own report), Prefect
   (start-up, the flow engine and a task run per chunk) and the report being the rest.
 - `demo` (with --demo): the Pose2Sim demo session, wall time and stages.
 
-    python -m bench.bench_throughput [--short 10] [--long 70] [--rerun-frames 60] [--demo] [--workdir DIR]
+    python -m bench.bench_throughput [--short 10] [--long 70] [--repeats 3] [--rerun-frames 60] [--demo]
+                                     [--workdir DIR]
 """
 
 from __future__ import annotations
@@ -151,22 +154,26 @@ def breakdown(run: dict, startup: dict, store_io_s: float, report_s: float, fram
 
 
 def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, demo: bool = False,
-                     workdir: str | None = None) -> dict:
+                     workdir: str | None = None, repeats: int = 3) -> dict:
     from harvest_tasks.synthetic.scenes import make_synthetic_session
     from storage_schemas.configs import PipelineConfig
 
     with tempfile.TemporaryDirectory(dir=workdir) as scratch:
         root = Path(scratch)
-        runs, ps = {}, {}
         warm = make_synthetic_session(root / "warm-up", num_frames=short, seed=2).path
         harvest_run(warm, root / "warm-up-store")  # the first run after install pays for cold file caches
-        for frames in (short, long):
-            session = make_synthetic_session(root / f"walk{frames}", num_frames=frames, seed=0).path
-            runs[frames] = harvest_run(session, root / f"store{frames}")
-            ps[frames] = ps_seconds(session, root / f"store{frames}")
-        marginal_run = (runs[long]["wall_s"] - runs[short]["wall_s"]) / (long - short)
-        # The same frames' bench-ps cost: the long run's frames beyond the short run's count.
-        marginal_ps = float(ps[long].sum() - ps[long][:short].sum()) / (long - short)
+        sessions = {frames: make_synthetic_session(root / f"walk{frames}", num_frames=frames, seed=0).path
+                    for frames in (short, long)}
+        runs: dict[int, list[dict]] = {short: [], long: []}
+        for repeat in range(repeats):
+            for frames, session in sessions.items():
+                runs[frames].append(harvest_run(session, root / f"store{frames}-{repeat}"))
+        wall = {frames: float(np.median([run["wall_s"] for run in done])) for frames, done in runs.items()}
+        marginal_run = (wall[long] - wall[short]) / (long - short)
+        # The same frames' bench-ps cost: the long run's frames beyond the short run's count, the
+        # median of `repeats` passes frame by frame.
+        ps_long = np.median([ps_seconds(sessions[long], root / f"store{long}-0") for _ in range(repeats)], axis=0)
+        marginal_ps = float(ps_long[short:].sum()) / (long - short)
 
         session = make_synthetic_session(root / f"rerun{rerun_frames}", num_frames=rerun_frames, seed=1).path
         first = harvest_run(session, root / "rerun-store")
@@ -174,7 +181,8 @@ def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, de
         startup = startup_seconds()
         result = {
             "marginal": {
-                "frames": [short, long], "run_wall_s": [runs[short]["wall_s"], runs[long]["wall_s"]],
+                "frames": [short, long], "repeats": repeats,
+                "run_wall_s": {str(frames): [run["wall_s"] for run in done] for frames, done in runs.items()},
                 "run_ms_per_frame": round(1000 * marginal_run, 1),
                 "bench_ps_ms_per_frame": round(1000 * marginal_ps, 1),
                 "ratio": round(marginal_run / marginal_ps, 2),
@@ -184,9 +192,10 @@ def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, de
                       "chunks_computed_again": again["chunks_computed"]},
             "startup": startup,
         }
-        long_session, long_store = root / f"walk{long}", root / f"store{long}"
+        long_session, long_store = root / f"walk{long}", root / f"store{long}-0"
+        middle = sorted(runs[long], key=lambda run: run["wall_s"])[len(runs[long]) // 2]  # the median run
         result["breakdown"] = {f"{long}_frames": breakdown(
-            runs[long], startup, store_io_seconds(long_store, long_session.name), report_seconds(long_session, long_store),
+            middle, startup, store_io_seconds(long_store, long_session.name), report_seconds(long_session, long_store),
             long, PipelineConfig().chunk_frames)}
         if demo:
             result["demo"] = demo_run(root)
@@ -213,11 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--short", type=int, default=10)
     parser.add_argument("--long", type=int, default=70)
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each length, alternating (medians)")
     parser.add_argument("--rerun-frames", type=int, default=60)
     parser.add_argument("--demo", action="store_true", help="also run the demo session (video, the 2D model)")
     parser.add_argument("--workdir", default=None)
     args = parser.parse_args(argv)
-    print(json.dumps(bench_throughput(args.short, args.long, args.rerun_frames, args.demo, args.workdir)))
+    print(json.dumps(bench_throughput(args.short, args.long, args.rerun_frames, args.demo, args.workdir,
+                                  args.repeats)))
     return 0
 
 

@@ -3,10 +3,11 @@ something else.
 
 `harvest run` waits 2-3 s for its temporary Prefect server to answer (the server imports itself
 in another process, on the other core). That time is idle in the command's own process, so the
-2D model and the person detector are loaded and run once on blank input there (the first pass
-through a network also prepares its kernels), and the report's plotting library draws one tiny
-figure (imports, 3D axes, fonts). The
-models are the process-wide shared ones (`registry.inference_model`, `tracking.load_detector`):
+stage modules are imported there (torch with them: 1.5-2 s that the first task paid otherwise,
+whatever the session's evidence), the 2D model and the person detector are loaded and run once
+on blank input (the first pass through a network also prepares its kernels), and the report's
+plotting library draws one tiny figure (imports, 3D axes, fonts). The models are the process-wide
+shared ones (`registry.inference_model`, `tracking.load_detector`):
 the heatmaps stage then finds them ready, or waits on their loading lock.
 
 Nothing here may fail a run: an error (a missing download, a broken checkpoint) is left for the
@@ -29,11 +30,18 @@ def warm_up(session, config: PipelineConfig) -> threading.Thread:
 
 def _warm_up(session, config: PipelineConfig) -> None:
     try:
+        _warm_up_stages()
         if session.evidence == "video":
             _warm_up_models(config.heatmaps.model)
         _warm_up_plots()
     except Exception:  # noqa: BLE001 - the stage reports it, with its context
         return
+
+
+def _warm_up_stages() -> None:
+    from harvest_tasks.stages import stage_functions
+
+    stage_functions()
 
 
 def _warm_up_plots() -> None:

@@ -11,6 +11,7 @@ a Dask worker, one thread per worker thread (its nanny already sets OMP_NUM_THRE
 from __future__ import annotations
 
 import os
+import sys
 
 # The variables OpenMP, OpenBLAS and MKL read once, when they load.
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -32,6 +33,10 @@ def threads_per_task(concurrent_tasks: int, cores: int | None = None) -> int:
 
 
 def in_dask_worker() -> bool:
+    # A worker has imported distributed. Importing it only to learn that this is no worker cost
+    # the first task of every thread-pool run 0.3 s (distributed brings tornado and dask along).
+    if "distributed" not in sys.modules:
+        return False
     try:
         from distributed import get_worker
     except ImportError:

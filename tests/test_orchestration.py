@@ -135,6 +135,25 @@ def test_threads_per_task_splits_the_cores():
     assert threads_per_task(0, cores=2) == 2
 
 
+def test_a_task_outside_dask_does_not_import_distributed_to_find_out():
+    code = ("import sys; from harvest_tasks.threads import threads_for_tasks; threads_for_tasks(2); "
+            "print('distributed' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          cwd=Path(__file__).parents[1])
+    assert done.stdout.strip() == "False"
+
+
+def test_a_task_in_a_dask_worker_knows_it_is_in_one():
+    from distributed import Client, LocalCluster
+
+    from harvest_tasks.threads import in_dask_worker
+
+    assert not in_dask_worker()
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        assert client.submit(in_dask_worker, pure=False).result(timeout=60) is True
+
+
 def test_progress_goes_to_the_listener_of_its_context_only():
     seen = []
     with reporting_to(lambda stage, done, total: seen.append((stage, done, total))):

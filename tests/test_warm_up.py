@@ -4,7 +4,10 @@ fails a run (a model that cannot load is left for the stage to report)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
+from pathlib import Path
 from types import SimpleNamespace
 
 from flows.warm_up import warm_up
@@ -43,3 +46,15 @@ def test_warm_up_never_raises(monkeypatch):
     assert not thread.is_alive() and escaped == []
     # sessions without video load no model
     warm_up(SimpleNamespace(evidence="heatmaps"), PipelineConfig()).join(timeout=120)
+
+
+def test_warm_up_imports_the_stages_for_every_kind_of_session():
+    # In a fresh process: this one has long imported them.
+    code = ("import sys; from types import SimpleNamespace; from flows.warm_up import warm_up; "
+            "from storage_schemas.configs import PipelineConfig; "
+            "assert 'harvest_tasks.stages.ps' not in sys.modules and 'torch' not in sys.modules; "
+            "warm_up(SimpleNamespace(evidence='heatmaps'), PipelineConfig()).join(timeout=120); "
+            "print(all(m in sys.modules for m in ('torch', 'harvest_tasks.stages.ps', 'harvest_tasks.stages.cubes')))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          cwd=Path(__file__).parents[1])
+    assert done.stdout.strip() == "True"
