@@ -5,8 +5,9 @@ the cost of its parts measured in this process. Prints one JSON object:
 - `marginal`: the per-frame cost of a long run over a short one on heatmap-only synthetic
   sessions, and the same frames' PS cost as `harvest bench ps` measures it (fusion + exact PS,
   frame by frame, in one process with every core); their ratio. Each run is made `--repeats`
-  times, short and long alternating, and the medians are used: the difference of two single
-  runs moved by 15% from one try to the next on a shared VM.
+  times, short and long alternating: `ratio` from the medians, `fastest_ratio` from the fastest
+  run of each length (interference only adds time). The difference of two single runs moved by
+  15% and more from one try to the next on a shared VM.
 - `rerun`: an unchanged, finished session run again, as a share of its first run.
 - `startup`: importing the command line and the flow, and the temporary server's start-up.
 - `breakdown`: where a run's wall time went, stage by stage (from its own report), Prefect
@@ -168,8 +169,11 @@ def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, de
         for repeat in range(repeats):
             for frames, session in sessions.items():
                 runs[frames].append(harvest_run(session, root / f"store{frames}-{repeat}"))
-        wall = {frames: float(np.median([run["wall_s"] for run in done])) for frames, done in runs.items()}
-        marginal_run = (wall[long] - wall[short]) / (long - short)
+        walls = {frames: [run["wall_s"] for run in done] for frames, done in runs.items()}
+        marginal_run = (np.median(walls[long]) - np.median(walls[short])) / (long - short)
+        # The VM's interference only ever adds time: the fastest of each length is its cost with the
+        # least of it.
+        marginal_fastest = (min(walls[long]) - min(walls[short])) / (long - short)
         # The same frames' bench-ps cost: the long run's frames beyond the short run's count, the
         # median of `repeats` passes frame by frame.
         ps_long = np.median([ps_seconds(sessions[long], root / f"store{long}-0") for _ in range(repeats)], axis=0)
@@ -182,10 +186,12 @@ def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, de
         result = {
             "marginal": {
                 "frames": [short, long], "repeats": repeats,
-                "run_wall_s": {str(frames): [run["wall_s"] for run in done] for frames, done in runs.items()},
+                "run_wall_s": {str(frames): done for frames, done in walls.items()},
                 "run_ms_per_frame": round(1000 * marginal_run, 1),
                 "bench_ps_ms_per_frame": round(1000 * marginal_ps, 1),
                 "ratio": round(marginal_run / marginal_ps, 2),
+                "fastest_run_ms_per_frame": round(1000 * marginal_fastest, 1),
+                "fastest_ratio": round(marginal_fastest / marginal_ps, 2),
             },
             "rerun": {"frames": rerun_frames, "first_s": first["wall_s"], "again_s": again["wall_s"],
                       "share": round(again["wall_s"] / first["wall_s"], 3),
