@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--short", type=int, default=10)
     parser.add_argument("--long", type=int, default=70)
-    parser.add_argument("--repeats", type=int, default=3, help="runs of each length, alternating (medians)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each length, alternating")
     parser.add_argument("--rerun-frames", type=int, default=60)
     parser.add_argument("--demo", action="store_true", help="also run the demo session (video, the 2D model)")
     parser.add_argument("--workdir", default=None)

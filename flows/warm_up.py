@@ -7,8 +7,8 @@ stage modules are imported there (torch with them: 1.5-2 s that the first task p
 whatever the session's evidence), the 2D model and the person detector are loaded and run once
 on blank input (the first pass through a network also prepares its kernels), and the report's
 plotting library draws one tiny figure (imports, 3D axes, fonts). The models are the process-wide
-shared ones (`registry.inference_model`, `tracking.load_detector`):
-the heatmaps stage then finds them ready, or waits on their loading lock.
+shared ones (`registry.inference_model`, `tracking.load_detector`): the heatmaps stage then finds
+them ready, or waits on their loading lock.
 
 Nothing here may fail a run: an error (a missing download, a broken checkpoint) is left for the
 stage itself to meet and report.
