@@ -20,11 +20,12 @@ def bench_pipeline(which: str = "Demo_SinglePerson", workdir: str | None = None,
     from harvest_tasks import stages
     from harvest_tasks.session.demo import build_demo_session
     from harvest_tasks.session.loading import load_session
-    from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig
+    from storage_schemas.configs import PipelineConfig, exact_dense
 
     config = PipelineConfig()
     if batch > 0:
-        config = PipelineConfig(fusion=FusionConfig(prune_threshold=0.0), ps=PSConfig(method="fft", batch_frames=batch))
+        fusion, ps = exact_dense(config.fusion, config.ps, batch)
+        config = PipelineConfig(fusion=fusion, ps=ps)
     with tempfile.TemporaryDirectory() as scratch:
         session_path = build_demo_session(workdir or scratch, which=which)
         session = load_session(session_path)

@@ -16,7 +16,7 @@ from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.frame import frame_marginals, frame_unaries, harvest_frame
-from storage_schemas.configs import FusionConfig, PSConfig
+from storage_schemas.configs import FusionConfig, PSConfig, exact_dense
 from storage_schemas.skeleton import load_skeleton
 
 
@@ -69,7 +69,7 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64, ba
         seconds.append(time.perf_counter() - started)
         fast_means.append(result.mean)
 
-    exact_fusion, exact_ps = fusion.model_copy(update={"prune_threshold": 0.0}), ps.model_copy(update={"method": "fft"})
+    exact_fusion, exact_ps = exact_dense(fusion, ps)
     cameras64 = fusion_cameras(rig, device, torch.float64)
     errors, dense_seconds, exact_means = [], [], []
     for frame, fast_mean in zip(frames, fast_means):
@@ -112,8 +112,7 @@ def batched_arm(frames, cameras, skeleton, limb_lengths, fusion: FusionConfig, b
     """Frames/s of exact dense fusion + PS `batch` frames at a time on the device (inputs already
     there, the results copied back), after one warm-up batch; max error of its means in mm."""
     device = cameras[0].params.matrix.device
-    dense_fusion = fusion.model_copy(update={"prune_threshold": 0.0})
-    dense_ps = PSConfig(method="fft", batch_frames=batch)
+    dense_fusion, dense_ps = exact_dense(fusion, PSConfig(), batch)
     heatmaps, rois, cubes = (torch.as_tensor(np.stack([f[k] for f in frames]), dtype=torch.float32, device=device)
                              for k in range(3))
 

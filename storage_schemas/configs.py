@@ -92,6 +92,14 @@ class PSConfig(StageConfig):
     )
 
 
+def exact_dense(fusion: FusionConfig, ps: PSConfig, batch_frames: int | None = None) -> tuple[FusionConfig, PSConfig]:
+    """The settings of exact dense inference, every voxel and whole-grid FFT messages: `fusion`
+    without pruning and `ps` with method "fft"; with `batch_frames`, that many frames of a person
+    solved together (the GPU path, which needs these settings)."""
+    return (fusion.model_copy(update={"prune_threshold": 0.0}),
+            ps.model_copy(update={"method": "fft", "batch_frames": batch_frames or ps.batch_frames}))
+
+
 class SelectionConfig(StageConfig):
     rule: Literal["covariance_det", "heatmap_max", "all"] = "covariance_det"
     fraction: float = Field(0.7, gt=0, le=1)

@@ -13,7 +13,7 @@ from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.convolution import fft_shell_correlate
 from harvest_tasks.ps.frame import harvest_frame
 from harvest_tasks.ps.sum_product import ZeroPosteriorError, dense_belief_propagation
-from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig
+from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig, exact_dense
 
 GRID = 16
 DENSE_FUSION = FusionConfig(grid_size=GRID, prune_threshold=0.0)
@@ -98,6 +98,17 @@ def test_batches_need_exact_dense_inference():
         PipelineConfig(ps=PSConfig(batch_frames=8))
     config = PipelineConfig(ps=PSConfig(batch_frames=8, method="fft"), fusion=FusionConfig(prune_threshold=0.0))
     assert config.ps.batch_frames == 8
+
+
+def test_exact_dense_settings_are_the_ones_batches_need():
+    default = PipelineConfig()
+    fusion, ps = exact_dense(default.fusion, default.ps, batch_frames=8)
+    config = PipelineConfig(fusion=fusion, ps=ps)  # passes the batch validator
+    assert (config.fusion.prune_threshold, config.ps.method, config.ps.batch_frames) == (0.0, "fft", 8)
+    assert config.fusion.grid_size == default.fusion.grid_size and config.ps.eps_voxels == default.ps.eps_voxels
+    fusion, ps = exact_dense(default.fusion, default.ps)  # frame by frame
+    assert (fusion.prune_threshold, ps.method, ps.batch_frames) == (0.0, "fft", 1)
+    assert default.fusion.prune_threshold > 0 and default.ps.method != "fft"  # the inputs are left as they were
 
 
 def test_the_ps_stage_stores_the_same_poses_in_batches(tmp_path):

@@ -23,10 +23,10 @@ import torch
 from harvest_tasks.fusion.grid import grid_origin, voxel_size
 from harvest_tasks.fusion.unaries import FusionCamera, log_unaries, unaries_from_log
 from harvest_tasks.ps.convolution import fft_shell_correlate
-from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
+from harvest_tasks.ps.frame import FrameMarginals, harvest_frame, joint_evidence
 from harvest_tasks.ps.moments import index_moments
 from harvest_tasks.ps.sum_product import ZeroPosteriorError, dense_belief_propagation
-from storage_schemas.configs import FusionConfig, PSConfig
+from storage_schemas.configs import FusionConfig, PSConfig, exact_dense
 
 
 def dense_windows(marginals: torch.Tensor, centre_index: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -60,16 +60,15 @@ def harvest_frames_dense(
     sizes = voxel_size(cubes, grid_size)
     if not bool((sizes == sizes[0]).all()):
         raise ValueError("frames solved in one batch must share their voxel size (the cube's side)")
-    evidence = (heatmaps.flatten(-2).amax(dim=-1) > 0).any(dim=1).cpu().numpy()  # (B, J)
+    evidence = joint_evidence(heatmaps)  # (B, J)
     size = float(sizes[0])
     lengths_voxels = [float(v) for v in np.nan_to_num(limb_lengths, nan=0.0) / size]
     unaries = unaries_from_log(log_unaries(heatmaps, rois, cameras, cubes, grid_size, fusion.log_floor))
     try:
         marginals = dense_belief_propagation(unaries, parents, lengths_voxels, ps.eps_voxels, fft_shell_correlate)
     except ZeroPosteriorError:
-        dense = fusion.model_copy(update={"prune_threshold": 0.0})
-        exact = ps.model_copy(update={"method": "fft"})
-        return [harvest_frame(heatmaps[b], rois[b], cameras, cubes[b], parents, limb_lengths, dense, exact)
+        dense_fusion, dense_ps = exact_dense(fusion, ps)
+        return [harvest_frame(heatmaps[b], rois[b], cameras, cubes[b], parents, limb_lengths, dense_fusion, dense_ps)
                 for b in range(count)]
     num_joints = marginals.shape[1]
     index_mean, index_covariance = index_moments(marginals.flatten(0, 1))

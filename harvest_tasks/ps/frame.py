@@ -52,9 +52,9 @@ class FrameMarginals:
 
 
 def joint_evidence(heatmaps: torch.Tensor) -> np.ndarray:
-    """heatmaps (C, J, H, W) -> (J,) bool: some view has a positive value for the joint. A view
-    whose heatmap is all zero (nobody in view, a missing input chunk) says nothing about it."""
-    return (heatmaps.flatten(2).amax(dim=2) > 0).any(dim=0).cpu().numpy()
+    """heatmaps (..., C, J, H, W) -> (..., J) bool: some view has a positive value for the joint. A
+    view whose heatmap is all zero (nobody in view, a missing input chunk) says nothing about it."""
+    return (heatmaps.flatten(-2).amax(dim=-1) > 0).any(dim=-2).cpu().numpy()
 
 
 def fixed_windows(marginals: list[Window], centre_index: np.ndarray, grid_size: int, window: int) -> tuple[np.ndarray, np.ndarray]:
