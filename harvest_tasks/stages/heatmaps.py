@@ -94,10 +94,8 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
     """Each view's 2D people of the chunks `todo` of a multi-person video: the detector's people and
     the previous frame's people projected from 3D where it missed them, one crop each, its heatmaps,
     ROI and peaks (harvest_tasks/heatmaps/people.py)."""
-    from harvest_tasks.heatmaps.inference import FramePrefetch
     from harvest_tasks.heatmaps.people import frame_people
     from harvest_tasks.heatmaps.tracking import load_detector
-    from harvest_tasks.heatmaps.video import open_frames
 
     session, model = ctx.session, ctx.heatmap_model
     _record_model(ctx, model)
@@ -111,11 +109,7 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
     most = session.max_view_people
     floor = ctx.config.heatmaps.noise_floor
     done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
-    sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
-    # One decoder thread through every pending chunk (see _model_heatmap_reader).
-    prefetch = FramePrefetch(sources, session.camera_names, [f for c in todo for f in ctx.plan.session_frames(c)],
-                             depth=2)
-    try:
+    with _pending_video_frames(ctx, todo, depth=2) as (_, prefetch):
         for n, chunk in enumerate(todo):
             local, frames = ctx.plan.chunk(chunk), ctx.plan.session_frames(chunk)
             block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
@@ -141,10 +135,6 @@ def _video_people_stage(ctx: HarvestContext, key: str, todo: list[int], started:
             mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
             done[chunk] = True
             ctx.progress("heatmaps", n + 1, len(todo))
-    finally:
-        prefetch.close()
-        for source in sources:
-            source.close()
     return ctx.result("heatmaps", key, ctx.plan.num_chunks, len(todo), started)
 
 
@@ -187,15 +177,12 @@ def _external_heatmap_reader(ctx: HarvestContext, source: zarr.Group):
 
 @contextmanager
 def _model_heatmap_reader(ctx: HarvestContext, model, todo: list[int]):
-    """A reader of the 2D model's heatmaps and ROIs of one chunk of `todo` at a time, in order.
-
-    One decoder thread runs through the frames of every chunk of `todo`: the next chunk's first
-    frames decode while this one's are checked and stored, instead of the model waiting for them
-    at every chunk's start.
+    """A reader of the 2D model's heatmaps and ROIs of one chunk of `todo` at a time, in order,
+    with one decoder thread through all of them (_pending_video_frames): the model no longer waits
+    for every chunk's first frames at its start.
     """
-    from harvest_tasks.heatmaps.inference import FramePrefetch, infer_heatmaps
+    from harvest_tasks.heatmaps.inference import infer_heatmaps
     from harvest_tasks.heatmaps.tracking import tracker_state_from_heatmaps
-    from harvest_tasks.heatmaps.video import open_frames
 
     session = ctx.session
     joints = _model_joints(session, model)
@@ -222,12 +209,26 @@ def _model_heatmap_reader(ctx: HarvestContext, model, todo: list[int]):
         done[chunk] = True  # stored by the caller before it asks for the next chunk
         return block, block_rois
 
+    depth = max(1, ctx.config.heatmaps.batch_size // len(session.camera_names))
+    with _pending_video_frames(ctx, todo, depth) as (sources, prefetch):
+        yield read
+
+
+@contextmanager
+def _pending_video_frames(ctx: HarvestContext, todo: list[int], depth: int):
+    """(sources, prefetch): the session's videos, one per camera, and one decoder thread through
+    the frames of every chunk of `todo` in order, `depth` frames ahead of the reader: the next
+    chunk's first frames decode while this one's are checked and stored. On exit the thread stops
+    and each decoder is parked: a later call continues it without a seek."""
+    from harvest_tasks.heatmaps.inference import FramePrefetch
+    from harvest_tasks.heatmaps.video import open_frames
+
+    session = ctx.session
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
-    depth = max(1, ctx.config.heatmaps.batch_size // len(sources))
     try:
         with FramePrefetch(sources, session.camera_names, [f for c in todo for f in ctx.plan.session_frames(c)],
                            depth) as prefetch:
-            yield read
+            yield sources, prefetch
     finally:
         for source in sources:
-            source.close()  # parks each decoder: a later call continues it without a seek
+            source.close()
