@@ -34,6 +34,12 @@ class ProgressPrinter:
         self.stream.flush()
 
 
+def _import_flow() -> None:
+    """Import the harvest flow once the API is set (with none, importing it hooks Prefect's own
+    temporary server, which costs seconds to import), while our server is still starting."""
+    importlib.import_module("flows.harvest_session")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from flows.prefect_api import early_server
 
@@ -66,9 +72,7 @@ def _run_session(args: argparse.Namespace, server) -> int:
         # Before prefect_api: an existing Dask cluster is checked against the API configured by
         # the user, not against the temporary server that its remote workers could not reach.
         runner = task_runner(args.runner, args.workers, args.dask_address)
-        # The flow is imported once the API is set (with none, importing it hooks Prefect's own
-        # temporary server, which costs seconds to import), while our server is still starting.
-        with prefect_api(server, prepare=lambda: importlib.import_module("flows.harvest_session")):
+        with prefect_api(server, prepare=_import_flow):
             from flows.harvest_session import harvest_session
             from flows.progress import reporting_to
 
@@ -104,8 +108,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         session_path = build_demo_session(args.workdir, which=which)
         store = args.store or str(Path(args.workdir) / "store")
         warm_up(load_session(session_path), PipelineConfig())  # see _run_session
-        with prefect_api(server, prepare=lambda: importlib.import_module("flows.harvest_session")), \
-                reporting_to(printer):
+        with prefect_api(server, prepare=_import_flow), reporting_to(printer):
             from flows.harvest_session import harvest_session
 
             results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
