@@ -1,5 +1,9 @@
-"""Benchmarks (not tests): each module measures one thing and prints one JSON object, from its
-own `python bench/<module>.py` or, for the registered ones, `harvest bench NAME [--json]`."""
+"""Benchmarks (not tests): each `bench_*` module measures one thing and prints one JSON object, from
+its own `python bench/<module>.py` or, for the registered ones, `harvest bench NAME [--json]`.
+
+The Shelf benchmark's inputs live here too, not in `harvest_tasks`, since only it reads them: the
+Shelf distribution's reader (`shelf_data`), OpenPose's part-affinity grouping of its candidates
+(`paf_grouping`) and its PCP scoring (`shelf_scoring`)."""
 
 from __future__ import annotations
 

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_throughput import harvest_run
-from harvest_tasks.multiperson.paf_grouping import group_people
-from harvest_tasks.products.evaluation.shelf_scoring import coco17_to_shelf, score_shelf_protocols
+from bench.paf_grouping import group_people
+from bench.shelf_data import BODY25_PAF_PAIRS, read_shelf
+from bench.shelf_scoring import coco17_to_shelf, score_shelf_protocols
 from harvest_tasks.session.calibration import save_calibration_toml
 from harvest_tasks.session.keypoints import write_pose_folders
-from harvest_tasks.session.shelf import BODY25_PAF_PAIRS, read_shelf
 from harvest_tasks.store.rounds import read_finished_persons
 
 GRID_SIZE = 32  # 6.9 cm voxels over a person's 2.2 m cube

@@ -149,9 +149,9 @@ def test_wrong_number_of_views_is_a_user_error(ring):
 def test_shelf_actors_are_found_from_openpose_candidates(shelf_dir):
     """The first 40 frames of Shelf: PAF-grouped OpenPose people of 5 views, associated; every
     scored actor in view is found, near its ground truth (OpenPose's hips alone sit 7 cm off)."""
-    from harvest_tasks.multiperson.paf_grouping import BODY25_TO_COCO17, group_people
-    from harvest_tasks.products.evaluation.shelf_scoring import coco17_to_shelf
-    from harvest_tasks.session.shelf import BODY25_PAF_PAIRS, read_shelf
+    from bench.paf_grouping import BODY25_TO_COCO17, group_people
+    from bench.shelf_data import BODY25_PAF_PAIRS, read_shelf
+    from bench.shelf_scoring import coco17_to_shelf
 
     shelf = read_shelf(shelf_dir)
     errors = []

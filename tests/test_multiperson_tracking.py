@@ -4,7 +4,7 @@ import numpy as np
 
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson.association import associate_frame, pose_distances
-from harvest_tasks.multiperson.tracking import TrackingConfig, keep_longest, person_poses, smooth_poses, track_people
+from harvest_tasks.multiperson.tracking import TrackingConfig, keep_longest, track_people
 from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.skeleton import load_skeleton
 
@@ -130,25 +130,3 @@ def test_association_then_tracking_of_two_crossing_people_seen_by_a_ring():
             nearest = int(np.argmin([np.nanmean(np.linalg.norm(person.joints - p[f], axis=-1)) for p in people]))
             given.add((nearest, int(identity)))
     assert len(given) == 2 and {identity for _, identity in given} == {0, 1}
-
-
-def test_person_poses_put_each_track_in_its_column():
-    person = walker((0.0, 0.0, 0.0), (0.1, 0.0, 0.0), 3)
-    other = walker((2.0, 0.0, 0.0), (0.0, 0.1, 0.0), 3)
-    frames = [np.stack([person[0], other[0]]), np.stack([other[1]]), np.stack([other[2], person[2]])]
-    tracks = track_people(frames)
-    poses = person_poses(frames, tracks)
-    assert poses.shape == (3, 2, SKELETON.num_joints, 3)
-    np.testing.assert_array_equal(poses[[0, 2], 0], person[[0, 2]])
-    assert np.isnan(poses[1, 0]).all()
-    np.testing.assert_array_equal(poses[:, 1], other)
-
-
-def test_smooth_poses_average_known_joints_and_keep_absence():
-    poses = np.arange(5.0)[:, None, None, None] * np.ones((5, 1, 2, 3))
-    poses[2, 0, 1] = np.nan  # one joint unknown in one frame
-    poses[4] = np.nan  # the person is gone
-    smoothed = smooth_poses(poses, half_window=1)[:, 0, :, 0]
-    np.testing.assert_allclose(smoothed[:4], [[0.5, 0.5], [1.0, 0.5], [2.0, 2.0], [2.5, 3.0]])
-    assert np.isnan(smoothed[4]).all()
-    np.testing.assert_array_equal(smooth_poses(poses, half_window=0)[:4, 0, 0], poses[:4, 0, 0])

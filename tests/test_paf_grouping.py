@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from harvest_tasks.multiperson.paf_grouping import BODY25_TO_COCO17, group_candidate_indices, group_people
+from bench.paf_grouping import BODY25_TO_COCO17, group_candidate_indices, group_people
+from bench.shelf_data import BODY25_PAF_PAIRS, read_shelf
 from harvest_tasks.session.keypoints import KEYPOINT_LAYOUTS
-from harvest_tasks.session.shelf import BODY25_PAF_PAIRS, read_shelf
 from storage_schemas.skeleton import load_skeleton
 
 CHAIN = [(0, 1), (1, 2), (2, 3)]

@@ -10,10 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvest_tasks.errors import HarvestError
-from harvest_tasks.geometry.camera import look_at_rotation
-from harvest_tasks.session.calibration.errors import CalibrationError
-from harvest_tasks.session.shelf import (
+from bench.shelf_data import (
     BODY25_NUM_JOINTS,
     BODY25_PAF_PAIRS,
     read_openpose_candidates,
@@ -21,6 +18,9 @@ from harvest_tasks.session.shelf import (
     read_shelf_calibration,
     read_shelf_groundtruth,
 )
+from harvest_tasks.errors import HarvestError
+from harvest_tasks.geometry.camera import look_at_rotation
+from harvest_tasks.session.calibration.errors import CalibrationError
 
 SIZE = (1032, 776)
 

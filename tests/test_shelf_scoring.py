@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harvest_tasks.products.evaluation.shelf_scoring import (
+from bench.shelf_data import SHELF_JOINT_NAMES, read_shelf_groundtruth
+from bench.shelf_scoring import (
     SHELF_PART_NAMES,
     coco17_to_shelf,
     correct_parts,
@@ -14,7 +15,6 @@ from harvest_tasks.products.evaluation.shelf_scoring import (
     score_shelf,
     score_shelf_protocols,
 )
-from harvest_tasks.session.shelf import SHELF_JOINT_NAMES, read_shelf_groundtruth
 from storage_schemas.skeleton import load_skeleton
 
 # A person standing at the origin, Shelf joint order, metres.

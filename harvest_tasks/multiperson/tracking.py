@@ -110,33 +110,3 @@ def keep_longest(tracks: Tracks, count: int) -> Tracks:
     kept = {p.id for p in ranked[:max(count, 0)]}
     ids = tuple(np.where(np.isin(frame_ids, list(kept)), frame_ids, -1) for frame_ids in tracks.ids)
     return Tracks(ids, tuple(p for p in tracks.persons if p.id in kept))
-
-
-def person_poses(frames: Sequence[np.ndarray], tracks: Tracks) -> np.ndarray:
-    """Each person's pose in each frame: (F, P, J, 3), persons in the order of `tracks.persons`, NaN
-    where a person is absent or a joint unknown; frames as given to `track_people`."""
-    column = {person.id: index for index, person in enumerate(tracks.persons)}
-    num_joints = next((_as_poses(d).shape[1] for d in frames if len(d)), 0)
-    poses = np.full((len(frames), len(column), num_joints, 3), np.nan)
-    for frame, (detections, ids) in enumerate(zip(frames, tracks.ids)):
-        for pose, person in zip(_as_poses(detections), ids):
-            if person in column:
-                poses[frame, column[person]] = pose
-    return poses
-
-
-def smooth_poses(poses: np.ndarray, half_window: int = 1) -> np.ndarray:
-    """Each joint of each person averaged over the frames within `half_window` where it is known,
-    for the frames the person is present in: (F, P, J, 3) -> (F, P, J, 3). A joint unknown in one
-    frame is filled from its neighbours; a person absent from a frame stays absent."""
-    known = np.isfinite(poses).all(-1, keepdims=True)  # (F, P, J, 1)
-    values = np.where(known, poses, 0.0)
-    total, count = np.zeros_like(values), np.zeros(known.shape)
-    num_frames = len(poses)
-    for offset in range(-half_window, half_window + 1):
-        target = slice(max(0, -offset), num_frames - max(0, offset))
-        source = slice(max(0, offset), num_frames - max(0, -offset))
-        total[target] += values[source]
-        count[target] += known[source]
-    present = known.any(-2, keepdims=True)  # (F, P, 1, 1)
-    return np.where(present & (count > 0), total / np.maximum(count, 1), np.nan)

@@ -157,14 +157,6 @@ class RoundFigures(BaseModel):
     joints: list[JointFigures]  # every present person's frames pooled per joint
     persons: list[PersonFigures] = []  # in the order of the round's persons table
 
-    def joint_rows(self) -> list[dict[str, Any]]:
-        """One dict per joint (NaN as None), e.g. for a table."""
-        rows = []
-        for j in self.joints:
-            row = j.model_dump()
-            rows.append({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in row.items()})
-        return rows
-
 
 def _median(values: np.ndarray) -> float:
     values = np.asarray(values, dtype=np.float64)

@@ -15,7 +15,7 @@ Two protocols decide which prediction an actor is held against in a frame:
   prediction of a bystander is not given to an actor) are matched one to one by the Hungarian
   algorithm on the mean joint error; an actor left without a prediction scores every part wrong.
 
-Poses are (14, 3) in Shelf joint order (`SHELF_JOINT_NAMES` of `harvest_tasks.session.shelf`, its
+Poses are (14, 3) in Shelf joint order (`SHELF_JOINT_NAMES` of `bench.shelf_data`, its
 15th joint, the mid-hip, is not scored), in metres; a prediction's NaN joints make their parts
 wrong and are left out of its matching cost.
 """
@@ -129,11 +129,6 @@ class ShelfScore:
     part_pcp: dict[str, float]
     mpjpe_mm: float
     actor_frames: dict[int, int]  # frames each actor was scored in
-
-    def as_dict(self) -> dict:
-        return {"protocol": self.protocol, "actor_pcp": {str(k): v for k, v in self.actor_pcp.items()},
-                "average_pcp": self.average_pcp, "part_pcp": dict(self.part_pcp), "mpjpe_mm": self.mpjpe_mm,
-                "actor_frames": {str(k): v for k, v in self.actor_frames.items()}}
 
 
 def _frame_poses(predictions: np.ndarray, frame: int) -> np.ndarray:
