@@ -11,7 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-from bench import BENCHMARKS
 from harvest_tasks.errors import HarvestError, user_error
 from harvest_tasks.store.layout import DEFAULT_STORE
 
@@ -188,6 +187,23 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+class _BenchmarkNames:
+    """The bench command's choices, read from `bench` only when argparse checks or lists them: the
+    other commands run without importing the benchmarks."""
+
+    def __contains__(self, name: object) -> bool:
+        return name in _benchmark_names()
+
+    def __iter__(self):
+        return iter(_benchmark_names())
+
+
+def _benchmark_names() -> list[str]:
+    from bench import BENCHMARKS
+
+    return list(BENCHMARKS)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from bench import run_benchmark
     from harvest_tasks.threads import threads_for_tasks
@@ -296,8 +312,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from prefect.client.orchestration import get_client
 
     from flows.harvest_session import MODEL_TAG
+    from harvest_tasks.claims import release_claim
     from storage_schemas.configs import load_config
 
+    release_claim()  # the server only waits; its flow runs, processes of their own, claim their share
     load_config(args.config)  # a bad config fails now, not at the first scheduled run
     with get_client(sync_client=True) as client:
         client.create_concurrency_limit(tag=MODEL_TAG, concurrency_limit=args.model_concurrency)
@@ -360,7 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
     pull.set_defaults(func=cmd_models_pull)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as JSON")
-    bench.add_argument("what", choices=list(BENCHMARKS))
+    # A metavar of its own: argparse would otherwise list the choices, importing `bench`, as it builds the parser.
+    bench.add_argument("what", choices=_BenchmarkNames(), metavar="NAME", help="the benchmark: %(choices)s")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--data", type=Path, help="the benchmark's data directory (shelf: the Shelf test range)")
     bench.add_argument("--device", help="torch device of every stage (cpu, cuda, cuda:1); default: cuda when present")
@@ -454,6 +473,9 @@ def entry() -> None:
     import threading
     import traceback
 
+    from harvest_tasks.threads import share_cores
+
+    share_cores()  # at start, before torch loads: this process counts among the machine's harvests
     code = 1
     try:
         code = main() or 0

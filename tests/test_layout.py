@@ -125,3 +125,46 @@ def test_no_source_cites_a_file_the_repository_does_not_have():
     offenders = [str(path.relative_to(ROOT)) for folder in (PACKAGE, "flows", "bench", "storage_schemas", "tests")
                  for path in sorted((ROOT / folder).rglob("*.py")) if cited.search(path.read_text(encoding="utf-8"))]
     assert offenders == []
+
+
+# The bench command's own functions in flows/cli.py: its handler and the lazy list of its choices.
+BENCH_COMMAND_FUNCTIONS = {("flows/cli.py", "cmd_bench"), ("flows/cli.py", "_benchmark_names")}
+
+
+def bench_imports(path: Path) -> list[tuple[str | None, int]]:
+    """(enclosing function name, or None at module level, line) of each import of `bench` or a
+    submodule in one file; a class body at module level runs at import, so it counts as module level."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    found = []
+
+    def visit(node: ast.AST, function: str | None) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.Import):
+                names = [alias.name for alias in child.names]
+            elif isinstance(child, ast.ImportFrom):
+                names = [child.module or ""] if child.level == 0 else []
+            else:
+                names = []
+            if any(name == "bench" or name.startswith("bench.") for name in names):
+                found.append((function, child.lineno))
+            inner = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else function
+            visit(child, inner)
+
+    visit(tree, None)
+    return found
+
+
+def test_bench_imports_see_module_level_and_function_level(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text("import bench.bench_ps\nclass C:\n    from bench import BENCHMARKS\n\n"
+                    "def f():\n    def g():\n        from bench import run_benchmark\n    import benchmark\n")
+    assert bench_imports(path) == [(None, 1), (None, 3), ("g", 7)]
+
+
+def test_flows_import_bench_only_inside_the_bench_command():
+    imports = {(str(path.relative_to(ROOT)), function, line)
+               for path in sorted((ROOT / "flows").rglob("*.py")) for function, line in bench_imports(path)}
+    assert ("flows/cli.py", "cmd_bench") in {(path, function) for path, function, _ in imports}  # it sees real imports
+    assert sorted((path, line) for path, function, line in imports if function is None) == []
+    assert sorted((path, function, line) for path, function, line in imports
+                  if function is not None and (path, function) not in BENCH_COMMAND_FUNCTIONS) == []
