@@ -1,6 +1,8 @@
 """Everyone from full-frame bottom-up heatmaps: peaks, per-joint 3D matches, skeleton assembly, the
 association of the 2D people it gives, and one person's masked heatmaps."""
 
+import shutil
+
 import numpy as np
 import pytest
 import zarr
@@ -239,7 +241,8 @@ def test_masked_heatmaps_keep_each_person_its_own_peak():
 @pytest.fixture(scope="module")
 def bottom_up_harvest(tmp_path_factory):
     """A bottom-up heatmaps.zarr session of 3 people (the pair passing 0.5 m apart at frame 4),
-    harvested through the stages."""
+    harvested through the stages. Shared by the module's tests: a test that changes the session
+    changes a copy of it."""
     from harvest_tasks.session.loading import load_session
     from harvest_tasks.stages import HarvestContext, run_all_stages
     from storage_schemas.configs import FusionConfig, PipelineConfig
@@ -274,7 +277,8 @@ def test_persons_one_reads_full_frame_heatmaps_as_one_subject(bottom_up_harvest,
     from harvest_tasks.session.loading import load_session
 
     session, _ = bottom_up_harvest
-    with open(session.path / "session.toml", "a") as manifest:
+    copy = shutil.copytree(session.path, tmp_path / session.path.name)
+    with open(copy / "session.toml", "a") as manifest:
         manifest.write("persons = 1\n")
-    one = load_session(session.path)
+    one = load_session(copy)
     assert one.bottom_up and not one.multi_person
