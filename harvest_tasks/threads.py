@@ -4,14 +4,23 @@ Each busy thread wants a core. A process that runs several tasks at once (chunk 
 threads, a Dask worker with several threads, several runs started side by side) must split the
 cores among them, or the threads of every task fight over the same cores and the whole machine
 slows down many times over (two `harvest bench ps` at two threads each on two cores: 1.3 frames/s
-together instead of 14). The rule is Dask's: cores // tasks running at once, at least 1; inside
-a Dask worker, one thread per worker thread (its nanny already sets OMP_NUM_THREADS=1).
+together instead of 14). The rule is Dask's, over the whole machine: cores // (tasks running at
+once in this process x harvest processes running on the machine), at least 1; inside a Dask
+worker, one thread per worker thread (its nanny already sets OMP_NUM_THREADS=1).
+
+Processes know of each other through their claims (harvest_tasks.claims): a process takes part
+once it calls share_cores (the `harvest` command does, first thing), and so do the processes it
+starts, once they decide their threads. One that takes no part (a test, a notebook calling the
+flow) keeps the rule within itself. The count is taken again whenever a task starts, so a run
+started beside a long one makes the long one give up its share at its next task.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+
+from harvest_tasks import claims
 
 # The variables OpenMP, OpenBLAS and MKL read once, when they load.
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -25,11 +34,36 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def threads_per_task(concurrent_tasks: int, cores: int | None = None) -> int:
-    """cores // concurrent_tasks, at least 1: the threads each of `concurrent_tasks` tasks
-    running at once on `cores` cores (default: this process's) may use without oversubscribing."""
+# Set in a process that takes part, and so inherited by the processes it starts (a served
+# deployment's flow runs, the `harvest run`s of a benchmark).
+SHARE_ENV = "HARVEST_SHARE_CORES"
+
+
+def threads_per_task(concurrent_tasks: int, cores: int | None = None, processes: int = 1) -> int:
+    """cores // (concurrent_tasks x processes), at least 1: the threads each of
+    `concurrent_tasks` tasks running at once in each of `processes` processes on `cores` cores
+    (default: this process's) may use without oversubscribing."""
     cores = available_cores() if cores is None else cores
-    return max(1, cores // max(1, int(concurrent_tasks)))
+    return max(1, cores // (max(1, int(concurrent_tasks)) * max(1, int(processes))))
+
+
+def share_cores() -> None:
+    """Make this process, and the processes it starts, harvests that share the machine's cores:
+    claim its place now. Call it at process start, before torch loads: a process that claims
+    only once it computes could count before its neighbour, started a moment later, has claimed."""
+    os.environ[SHARE_ENV] = "1"
+    claims.take_claim()
+
+
+def harvests_running() -> int:
+    """The harvest processes this process shares the machine's cores with, itself included: the
+    live claims where it takes part (claiming its own place first if it inherited the part and
+    has not claimed yet), else 1."""
+    if os.environ.get(SHARE_ENV) == "1":
+        claims.take_claim()
+    if not claims.holds_claim():
+        return 1
+    return max(1, claims.running_harvests())
 
 
 def in_dask_worker() -> bool:
@@ -67,5 +101,12 @@ def use_threads(threads: int) -> int:
 
 def threads_for_tasks(concurrent_tasks: int) -> int:
     """Apply and return the thread count of a task that runs beside `concurrent_tasks - 1`
-    others in this process (1 in a Dask worker, by Dask's convention)."""
-    return use_threads(1 if in_dask_worker() else threads_per_task(concurrent_tasks))
+    others in this process and the other harvests on this machine (1 in a Dask worker, by
+    Dask's convention). Cheap enough (a folder listing) to call as every task starts."""
+    if in_dask_worker():
+        return use_threads(1)
+    # torch first: on the first call its import takes seconds, in which harvests started at the
+    # same moment claim their places and so are counted.
+    import torch  # noqa: F401
+
+    return use_threads(threads_per_task(concurrent_tasks, processes=harvests_running()))
