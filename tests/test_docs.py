@@ -1,8 +1,11 @@
 """The project's own docs hold together: every `docs/<page>.md, <Section>` the code cites, every
-link and every repository path that README.md and docs/ name, exists."""
+link and every repository path that README.md and docs/ name, exists; the data-flow diagram and
+the store table name every stage and every array the code has; the README's figures and
+docs/measurements.md's entries each name their command."""
 
 from __future__ import annotations
 
+import ast
 import re
 from pathlib import Path
 
@@ -34,9 +37,23 @@ def anchor(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.lower()).replace(" ", "-")
 
 
+def citations(text: str) -> list[tuple[str, list[str]]]:
+    """Each `docs/<page>.md, <Section>` of `text`: the page, and what the section may be: up to the
+    line's end, or on to the next punctuation when a line break splits the section's name."""
+    found = []
+    for match in CITATION.finditer(text):
+        candidates = [match[2]]
+        wrapped = re.match(r"\n[ \t#]*([\w -]*?)\s*(?=[().;:,`])", text[match.end():])
+        if wrapped and wrapped[1]:
+            candidates.append(f"{match[2]} {wrapped[1]}")
+        found.append((match[1], candidates))
+    return found
+
+
 def test_citation_pattern_reads_the_section():
     text = "see docs/method.md, Personalisation) and docs/formats.md,\n    Heatmap convention: the affine"
     assert CITATION.findall(text) == [("method.md", "Personalisation"), ("formats.md", "Heatmap convention")]
+    assert citations("(docs/formats.md, Store\n    layout). The") == [("formats.md", ["Store", "Store layout"])]
 
 
 def test_anchor_follows_github():
@@ -52,10 +69,10 @@ def test_every_cited_section_exists():
     missing = []
     for folder in CODE_DIRS:
         for path in sorted((ROOT / folder).rglob("*.py")):
-            for page, section in CITATION.findall(path.read_text(encoding="utf-8")):
+            for page, sections in citations(path.read_text(encoding="utf-8")):
                 target = DOCS / page
-                if not target.is_file() or section not in headings(target):
-                    missing.append(f"{path.relative_to(ROOT)}: docs/{page}, {section}")
+                if not target.is_file() or not set(sections) & set(headings(target)):
+                    missing.append(f"{path.relative_to(ROOT)}: docs/{page}, {sections[-1]}")
     assert missing == []
 
 
@@ -110,3 +127,127 @@ def test_docs_stand_on_their_own(page):
     text = page.read_text(encoding="utf-8")
     assert "../shared" not in text
     assert re.search(r"\b(DESIGN|PAPER)\.md\b", text) is None
+
+
+def section_text(page: Path, heading: str) -> str:
+    """The text of `page` under `heading`, to the next heading of the same or a higher level."""
+    lines = page.read_text(encoding="utf-8").splitlines()
+    level = next(line.split(" ")[0] for line in lines if line.lstrip("#").strip() == heading and line.startswith("#"))
+    start = next(i for i, line in enumerate(lines) if line.startswith(level + " ") and line.lstrip("#").strip() == heading)
+    end = next((i for i in range(start + 1, len(lines)) if re.match(rf"#{{1,{len(level)}}} ", lines[i])), len(lines))
+    return "\n".join(lines[start + 1:end])
+
+
+def code_blocks(text: str) -> list[str]:
+    return re.findall(r"```[a-z]*\n(.*?)```", text, re.DOTALL)
+
+
+def _callee(node: ast.expr) -> str | None:
+    return node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else None
+
+
+def stored_arrays() -> dict[str, set[tuple[str, int | None]]]:
+    """Every array a round of the store can hold, from the code: each `"name": ArraySpec(shape,
+    dtype, ...)` under harvest_tasks/ (the specs the stages' `output_specs` create), as its
+    dtype's name and its rank (None where the shape unpacks a call, as the heatmap size)."""
+    found: dict[str, set[tuple[str, int | None]]] = {}
+    for path in sorted((ROOT / "harvest_tasks").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.Dict):
+                continue
+            for key, value in zip(node.keys, node.values):
+                if not (isinstance(key, ast.Constant) and isinstance(key.value, str) and isinstance(value, ast.Call)
+                        and _callee(value.func) == "ArraySpec"):
+                    continue
+                shape, dtype = value.args[0], value.args[1]
+                rank = (len(shape.elts) if isinstance(shape, ast.Tuple)
+                        and not any(isinstance(e, ast.Starred) for e in shape.elts) else None)
+                found.setdefault(key.value, set()).add((_callee(dtype), rank))
+    return found
+
+
+def test_stored_arrays_are_found_in_the_code():
+    arrays = stored_arrays()
+    assert {"heatmaps", "keypoints2d", "persons", "members", "mean", "cov", "selected"} <= set(arrays)
+    assert ("float16", None) in arrays["heatmaps"] and ("bool", 3) in arrays["selected"]
+
+
+# A row of the store table: `    name   (axis, axis, ...)  dtype  meaning`.
+STORE_ROW = re.compile(r"^ {4}(\w+)\s+\(([^)]*)\)\s+(\w+)\b", re.MULTILINE)
+
+
+def store_table() -> dict[str, tuple[str, int]]:
+    """docs/formats.md's store table: each array's dtype and rank, by name."""
+    block = next(b for b in code_blocks(section_text(DOCS / "formats.md", "Store layout")) if "round-<k>/" in b)
+    return {name: (dtype, len(axes.split(","))) for name, axes, dtype in STORE_ROW.findall(block)}
+
+
+def test_store_table_has_every_array_the_code_creates():
+    table, arrays = store_table(), stored_arrays()
+    assert sorted(set(arrays) - set(table)) == [], "arrays the code creates that docs/formats.md does not list"
+    assert sorted(set(table) - set(arrays) - {"done"}) == [], "arrays docs/formats.md lists that the code does not create"
+    wrong = {name: (table[name], sorted(specs, key=str)) for name, specs in arrays.items()
+             if not any(dtype == table[name][0] and rank in (None, table[name][1]) for dtype, rank in specs)}
+    assert wrong == {}, "dtype or number of axes differs between docs/formats.md and the code"
+
+
+def data_flow_diagram() -> str:
+    return code_blocks(section_text(DOCS / "architecture.md", "Data flow"))[0]
+
+
+def test_data_flow_diagram_shows_every_stage_in_order():
+    from harvest_tasks.stages import STAGES
+
+    starts = [line.split()[0] for line in data_flow_diagram().splitlines() if line.strip()]
+    assert [word for word in starts if word in STAGES] == list(STAGES)
+
+
+def test_data_flow_diagram_names_every_stored_array():
+    diagram = data_flow_diagram()
+    missing = [name for name in sorted(stored_arrays()) if not re.search(rf"\b{name}\b", diagram)]
+    assert missing == []
+
+
+def test_stage_table_has_a_row_per_stage():
+    from harvest_tasks.stages import STAGES
+
+    rows = re.findall(r"^\| `(\w+)` \|", section_text(DOCS / "architecture.md", "Stages"), re.MULTILINE)
+    assert rows == list(STAGES)
+
+
+# What a changelog says; the docs say what is true (docs/measurements.md keeps the history).
+CHANGELOG = re.compile(r"\b(no longer|now takes|not yet wired|before the restructure|used to|as before)\b",
+                       re.IGNORECASE)
+
+
+@pytest.mark.parametrize("page", [p for p in PAGES if p.name != "measurements.md"], ids=lambda p: str(p.relative_to(ROOT)))
+def test_docs_state_what_is_true_not_what_changed(page):
+    assert CHANGELOG.findall(page.read_text(encoding="utf-8")) == []
+
+
+def measurement_entries() -> list[tuple[str, str]]:
+    """docs/measurements.md's entries: each `###` heading and its text."""
+    text = (DOCS / "measurements.md").read_text(encoding="utf-8")
+    return re.findall(r"^### ([^\n]+)\n(.*?)(?=^#{1,3} |\Z)", text, re.MULTILINE | re.DOTALL)
+
+
+def test_every_measurement_has_its_date_machine_and_command():
+    entries = measurement_entries()
+    assert len(entries) >= 10
+    bad = [heading for heading, body in entries
+           if not re.match(r"\d{4}-\d{2}-\d{2}\b", heading)
+           or not re.search(r"^\* Machine: \S", body, re.MULTILINE)
+           or not re.search(r"^\* Command: \S", body, re.MULTILINE)]
+    assert bad == []
+
+
+def test_every_readme_figure_has_its_command_and_its_measurement():
+    rows = [line for line in section_text(ROOT / "README.md", "Figures").splitlines()
+            if line.startswith("| ") and not line.startswith("| claim")]
+    assert len(rows) >= 10
+    bad = []
+    for row in rows:
+        cells = [cell.strip() for cell in row.strip("|").split(" | ")]
+        if len(cells) != 4 or "`" not in cells[2] or "](docs/measurements.md#" not in cells[3]:
+            bad.append(row[:80])
+    assert bad == []
