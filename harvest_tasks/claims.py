@@ -50,16 +50,22 @@ def claims_dir() -> Path:
     return Path(cache).expanduser() / CLAIMS_FOLDER
 
 
-def process_start(pid: int) -> str | None:
-    """The kernel's start time of process `pid` (clock ticks since boot, /proc/PID/stat field
-    22), which tells a PID's process from a later one given the same PID; None where /proc does
-    not have it (no such process, or not Linux)."""
+def process_stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat from the third on (state, parent, ..., start time), or None
+    where /proc does not have them (no such process, or not Linux)."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    # The command name (field 2) is in parentheses and may hold spaces: count after its end.
-    return stat[stat.rindex(")") + 2:].split()[19]
+    # The command name (field 2) is in parentheses and may hold spaces: split after its end.
+    return stat[stat.rindex(")") + 2:].split()
+
+
+def process_start(pid: int) -> str | None:
+    """The kernel's start time of process `pid` (clock ticks since boot, field 22 of its stat),
+    which tells a PID's process from a later one given the same PID; None where unknown."""
+    fields = process_stat(pid)
+    return None if fields is None else fields[19]
 
 
 def pid_exists(pid: int) -> bool:
@@ -83,11 +89,15 @@ def claim_path(claim: Claim, directory: Path) -> Path:
 
 
 def is_live(claim: Claim) -> bool:
-    """Whether the process that wrote `claim` (on this host) still runs: its PID exists and,
-    where the system says, was started at the same time."""
+    """Whether the process that wrote `claim` (on this host) still runs: its PID exists, is no
+    zombie (a process killed and not yet reaped by its parent) and, where the system says, was
+    started at the same time."""
     if not pid_exists(claim.pid):
         return False
-    return claim.started is None or process_start(claim.pid) in (None, claim.started)
+    fields = process_stat(claim.pid)
+    if fields is None:
+        return True
+    return fields[0] != "Z" and claim.started in (None, fields[19])
 
 
 def write_claim(claim: Claim, directory: Path) -> Path:
