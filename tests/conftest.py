@@ -1,6 +1,7 @@
 import flows  # noqa: F401, I001 - first: it turns Prefect's analytics off (flows/__init__.py) before Prefect loads
 import os
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 from prefect.logging.configuration import setup_logging
@@ -8,6 +9,20 @@ from prefect.logging.configuration import setup_logging
 # Prefect's console handler keeps the stream it first sees; configure it now, on the session's
 # stream, not on the per-test capture stream of whichever test first runs a flow (closed after it).
 setup_logging()
+
+
+def under_ci() -> bool:
+    """Whether the tests run in CI (`CI` set, as CI services set it, to anything but 0 or false)."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false")
+
+
+def skip_or_fail(reason: str) -> NoReturn:
+    """Skip a test whose input is missing on this machine (the real 2D model or the demo data that
+    cannot be downloaded, the Shelf data), but fail it in CI, which has them all: there a skip would
+    let a test pass without running."""
+    if under_ci():
+        pytest.fail(f"{reason} (CI has it: a test that needs it fails there rather than skips)", pytrace=False)
+    pytest.skip(reason)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -32,7 +47,8 @@ def prefect_harness():
 
 
 def demo_inputs(tmp_path_factory, which: str):
-    """A demo session with its frame sources and the generic model; skips when they cannot be fetched."""
+    """A demo session with its frame sources and the generic model; skips (fails in CI) when they
+    cannot be fetched."""
     from harvest_tasks.heatmaps.models.cache import FetchError
     from harvest_tasks.heatmaps.registry import load_heatmap_model
     from harvest_tasks.heatmaps.video import open_frames
@@ -43,7 +59,7 @@ def demo_inputs(tmp_path_factory, which: str):
         root = build_demo_session(tmp_path_factory.mktemp("sessions"), which)
         model = load_heatmap_model("blazepose-full", device="cpu")
     except FetchError as exc:
-        pytest.skip(f"cannot download the demo or the model: {exc}")
+        skip_or_fail(f"cannot download the demo or the model: {exc}")
     session = load_session(root)
     sources = [open_frames(root / session.manifest.videos[c]) for c in session.camera_names]
     return session, sources, model
@@ -97,6 +113,7 @@ def fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
     peaks = np.concatenate([pixels + rng.normal(0, 2.0, pixels.shape), rng.uniform(0.2, 1.0, pixels.shape[:3] + (1,))], -1)
     selected = rng.random((num_frames, skeleton.num_joints)) < 0.7
     r = round_group(group, 0)
+    r.attrs["evidence"] = "subject"
     r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
     r.create_array("selected", data=selected[:, None])
     r.create_array("rois", data=rois)
@@ -183,8 +200,8 @@ def faststart(data: bytes) -> bytes:
 @pytest.fixture(scope="session")
 def shelf_dir():
     """The Shelf test range (frames 300-600; see its README): HARVEST_SHELF_DATA, else the
-    workplace's shared data beside the repository; skips where it is absent."""
+    workplace's shared data beside the repository; skips (fails in CI) where it is absent."""
     directory = Path(os.environ.get("HARVEST_SHELF_DATA", Path(__file__).parents[2] / "shared/data/shelf"))
     if not (directory / "gt.txt").is_file():
-        pytest.skip(f"Shelf data not found at {directory} (set HARVEST_SHELF_DATA to its folder)")
+        skip_or_fail(f"Shelf data not found at {directory} (set HARVEST_SHELF_DATA to its folder)")
     return directory
