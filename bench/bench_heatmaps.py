@@ -67,9 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workdir", default=None, help="where the demo session is built (default: a temp dir)")
     args = parser.parse_args(argv)
 
-    from harvest_tasks.heatmaps.inference import infer_heatmaps, triangulation_summary
+    from bench.triangulation_summary import triangulation_summary
+    from harvest_tasks.heatmaps.inference import infer_heatmaps
     from harvest_tasks.heatmaps.registry import load_heatmap_model
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
     from harvest_tasks.session.demo import build_demo_session
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import HeatmapConfig, PipelineConfig

@@ -1,5 +1,5 @@
 """The crop helper against its closed form: crop index i of an S crop of a square ROI (centre c, side
-L, rotation t) is image index c + (L / S) R(t) (i + 0.5 - S / 2) - 0.5."""
+L, rotation t) is image index c + (L / S) R(t) (i + 0.5 - S / 2) - 0.5; the ROI around image points."""
 
 from __future__ import annotations
 
@@ -12,11 +12,13 @@ from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.crops import (
     Roi,
     crop_affine,
+    crop_images,
     crop_roi,
     crop_to_heatmap,
     heatmap_affine,
     heatmap_to_crop,
     project_to_image,
+    roi_from_points,
     warp,
 )
 
@@ -90,3 +92,44 @@ def test_heatmap_affine_and_crop_affine_are_the_closed_form(roi, offset, index):
 @pytest.mark.parametrize("roi", ROIS)
 def test_project_to_image_uses_continuous_coordinates(roi, index):
     np.testing.assert_allclose(project_to_image(index + 0.5, roi, 64), closed_form(roi, 64, index) + 0.5, atol=1e-9)
+
+
+def test_heatmap_affine_inverts_the_crop_map():
+    roi = Roi(812.3, 401.7, 517.0, 0.7)
+    to_image = roi.crop_to_image_matrix(64)
+    ij = np.array([[0.0, 0.0], [63.0, 0.0], [10.5, 40.25], [31.5, 31.5]])
+    image = ij @ to_image[:, :2].T + to_image[:, 2]
+    for offset, shift in ((0.5, 0.0), (0.0, 0.5)):
+        a = heatmap_affine(roi, 64, offset)
+        np.testing.assert_allclose(image @ a[:, :2].T + a[:, 2], ij + shift, atol=1e-9)
+
+
+def test_crop_pixels_land_where_the_roi_says():
+    """A dot in the image is found in the 256 crop where the heatmap affine puts it (x4 stride)."""
+    image = np.zeros((1080, 1920, 3), np.uint8)
+    x, y = 1000, 500
+    image[y - 2:y + 3, x - 2:x + 3] = 255
+    roi = Roi(980.0, 530.0, 400.0, 0.4)
+    crop = crop_images([image], [roi], 256)[0, ..., 0].astype(float)
+    vs, us = np.mgrid[0:256, 0:256]
+    found = np.array([(us * crop).sum(), (vs * crop).sum()]) / crop.sum()  # crop pixel indices
+    a = heatmap_affine(roi, 64, 0.5)
+    uv = a @ [x, y, 1.0]
+    np.testing.assert_allclose((found + 0.5) / 4 - 0.5, uv, atol=0.05)
+
+
+def test_roi_from_points_contains_the_points_upright():
+    rng = np.random.default_rng(0)
+    body = np.c_[rng.uniform(-40, 40, 30), rng.uniform(-200, 200, 30)]  # tall, thin
+    body[:2] = [[0, -200], [0, 200]]
+    angle = 0.6
+    turn = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    points = body @ turn.T + [700, 500]
+    hip, shoulder = turn @ [0, 150] + [700, 500], turn @ [0, -150] + [700, 500]
+    roi = roi_from_points(points, 0.25, up=(hip, shoulder))
+    assert roi.rotation == pytest.approx(angle, abs=1e-9)
+    uv = points @ heatmap_affine(roi, 64, 0.5)[:, :2].T + heatmap_affine(roi, 64, 0.5)[:, 2]
+    assert uv.min() > 64 * 0.25 / 1.5 - 1
+    assert uv.max() < 64 - 64 * 0.25 / 1.5
+    assert roi.side == pytest.approx(400 * 1.5, rel=0.05)
+    assert roi_from_points(np.full((3, 2), np.nan), 0.25) is None

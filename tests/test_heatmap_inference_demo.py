@@ -9,8 +9,9 @@ from __future__ import annotations
 import pytest
 from conftest import demo_inputs
 
-from harvest_tasks.heatmaps.inference import infer_heatmaps, triangulation_summary
-from harvest_tasks.heatmaps.video import VideoError
+from bench.triangulation_summary import triangulation_summary
+from harvest_tasks.heatmaps.inference import infer_heatmaps
+from harvest_tasks.heatmaps.video.frame_source import VideoError
 from storage_schemas.configs import HeatmapConfig
 
 

@@ -14,13 +14,10 @@ from harvest_tasks.geometry.crops import Roi, crop_roi
 from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, INPUT_SIZE, to_input_tensor
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.models.fetch import pull_demo_video
-from harvest_tasks.heatmaps.registry import (
-    HeatmapModel,
-    StackedHourglass,
-    load_heatmap_model,
-    parse_model_spec,
-    state_dict_sha256,
-)
+from harvest_tasks.heatmaps.checkpoints import state_dict_sha256
+from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
+from harvest_tasks.heatmaps.models.hourglass import StackedHourglass
+from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec
 
 TINY_NET = textwrap.dedent('''
     import torch
@@ -178,7 +175,7 @@ def test_hourglass_forward_and_checkpoint(tmp_path):
 
 
 def test_inference_models_are_loaded_once_per_spec_device_and_checkpoint(tmp_path):
-    from harvest_tasks.heatmaps.registry import inference_model
+    from harvest_tasks.heatmaps.shared_models import inference_model
 
     assert inference_model("hourglass", "cpu") is inference_model("hourglass", "cpu")
     assert inference_model("hourglass", "cpu") is not load_heatmap_model("hourglass", "cpu")  # training gets its own

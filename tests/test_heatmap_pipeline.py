@@ -15,8 +15,9 @@ from torch import nn
 
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.heatmaps.inference import FramePrefetch, infer_heatmaps
-from harvest_tasks.heatmaps.registry import HeatmapModel
-from harvest_tasks.heatmaps.video import VideoError, open_frames
+from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
+from harvest_tasks.heatmaps.video.frame_source import VideoError
+from harvest_tasks.heatmaps.video.opening import open_frames
 from storage_schemas.configs import HeatmapConfig
 
 SIZE = (48, 32)  # (width, height)
@@ -183,13 +184,14 @@ def test_one_prefetch_through_several_blocks_gives_what_each_block_gives_alone(t
 def test_crops_in_passes_of_a_few_give_the_outputs_of_one_pass(monkeypatch):
     """HeatmapModel.heatmaps runs a CPU batch in passes of CPU_PASS_CROPS crops (faster there):
     every crop's scores equal those of the batch run in one pass, whatever the batch's length."""
-    from harvest_tasks.heatmaps import registry
+    from harvest_tasks.heatmaps import heatmap_model
+    from harvest_tasks.heatmaps.models.hourglass import StackedHourglass
 
     torch.manual_seed(0)
-    model = HeatmapModel("hourglass", registry.StackedHourglass(channels=16, stacks=1, depth=2).eval(), device="cpu")
+    model = HeatmapModel("hourglass", StackedHourglass(channels=16, stacks=1, depth=2).eval(), device="cpu")
     crops = torch.rand(7, 3, 256, 256)
     passes = model.heatmaps(crops)
-    monkeypatch.setattr(registry, "CPU_PASS_CROPS", 64)
+    monkeypatch.setattr(heatmap_model, "CPU_PASS_CROPS", 64)
     whole = model.heatmaps(crops)
     assert passes.shape == whole.shape == (7, 17, 64, 64)
     torch.testing.assert_close(passes, whole, rtol=1e-5, atol=1e-6)

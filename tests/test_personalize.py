@@ -15,7 +15,9 @@ from conftest import FAST_PERSONALIZE, fake_round, tiny_video_session
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.crops import Roi, crop_affine, heatmap_affine
 from harvest_tasks.heatmaps.models.cache import FetchError
-from harvest_tasks.heatmaps.registry import StackedHourglass, load_heatmap_model, state_dict_sha256
+from harvest_tasks.heatmaps.checkpoints import state_dict_sha256
+from harvest_tasks.heatmaps.models.hourglass import StackedHourglass
+from harvest_tasks.heatmaps.registry import load_heatmap_model
 from harvest_tasks.products.personalize import (
     PersonalizeConfig,
     TrainingSet,

@@ -8,7 +8,7 @@ import pytest
 import torch
 from conftest import FAST_PERSONALIZE
 
-from harvest_tasks.heatmaps.registry import StackedHourglass
+from harvest_tasks.heatmaps.models.hourglass import StackedHourglass
 from harvest_tasks.store.layout import round_group
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.skeleton import load_skeleton

@@ -1,18 +1,18 @@
 """3D-guided tracking on Pose2Sim's Demo_SinglePerson (real video, BlazePose; ~10-25 s on 2 cores).
 
 Every 4th frame of the whole sequence (25 frames x 4 views), in two chunks: the second resumes
-from the first's tracker state through strict JSON, as the store would hand it over.
+from the first's tracker state.
 """
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest
 from conftest import demo_inputs
 
-from harvest_tasks.heatmaps.inference import infer_heatmaps, triangulation_summary
+from bench.triangulation_summary import triangulation_summary
+from harvest_tasks.heatmaps.inference import infer_heatmaps
 from harvest_tasks.heatmaps.tracking import tracker_state_from_heatmaps
 from storage_schemas.configs import HeatmapConfig
 
@@ -25,8 +25,7 @@ def tracked(tmp_path_factory):
     first, second = FRAMES[:12], FRAMES[12:]
     stats1, stats2 = {}, {}
     hm1, rois1, state = infer_heatmaps(sources, session.rig, first, model, None, HeatmapConfig(), stats=stats1)
-    handed_over = json.loads(json.dumps(state.to_dict(), allow_nan=False))
-    hm2, rois2, final = infer_heatmaps(sources, session.rig, second, model, handed_over, HeatmapConfig(), stats=stats2)
+    hm2, rois2, final = infer_heatmaps(sources, session.rig, second, model, state, HeatmapConfig(), stats=stats2)
     return {
         "rig": session.rig, "heatmaps": np.concatenate([hm1, hm2]), "rois": np.concatenate([rois1, rois2]),
         "state": state, "final": final, "stats": (stats1, stats2),

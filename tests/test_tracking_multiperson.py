@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from conftest import demo_inputs
 
-from harvest_tasks.heatmaps.inference import infer_heatmaps, triangulation_summary
-from harvest_tasks.heatmaps.tracking import load_detector
+from bench.triangulation_summary import triangulation_summary
+from harvest_tasks.heatmaps.inference import infer_heatmaps
+from harvest_tasks.heatmaps.shared_models import load_detector
 from storage_schemas.configs import HeatmapConfig
 
 FRAMES = range(0, 100, 4)

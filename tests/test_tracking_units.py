@@ -1,24 +1,20 @@
-"""Tracking without a network: ROI geometry, state serialisation, subject choice, update rules (fast)."""
+"""Tracking without a network: state copies, subject choice, update rules (fast)."""
 
 from __future__ import annotations
 
-import json
-import math
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.geometry.crops import Roi, heatmap_affine
+from harvest_tasks.geometry.crops import heatmap_affine, roi_from_points
 from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES
 from harvest_tasks.heatmaps.models.blazepose_detector import PoseDetection
 from harvest_tasks.heatmaps.tracking import (
     Tracker,
     TrackerState,
     TrackingParams,
-    crop_images,
-    roi_from_points,
     tracker_state_from_heatmaps,
     triangulate_heatmaps,
 )
@@ -58,58 +54,17 @@ def _render(rig, joints3d, sigma=1.5, size=64):
     return np.asarray(heatmaps, np.float32), np.asarray(rois)
 
 
-def test_heatmap_affine_inverts_the_crop_map():
-    roi = Roi(812.3, 401.7, 517.0, 0.7)
-    to_image = roi.crop_to_image_matrix(64)
-    ij = np.array([[0.0, 0.0], [63.0, 0.0], [10.5, 40.25], [31.5, 31.5]])
-    image = ij @ to_image[:, :2].T + to_image[:, 2]
-    for offset, shift in ((0.5, 0.0), (0.0, 0.5)):
-        a = heatmap_affine(roi, 64, offset)
-        np.testing.assert_allclose(image @ a[:, :2].T + a[:, 2], ij + shift, atol=1e-9)
-
-
-def test_crop_pixels_land_where_the_roi_says():
-    """A dot in the image is found in the 256 crop where the heatmap affine puts it (x4 stride)."""
-    image = np.zeros((1080, 1920, 3), np.uint8)
-    x, y = 1000, 500
-    image[y - 2:y + 3, x - 2:x + 3] = 255
-    roi = Roi(980.0, 530.0, 400.0, 0.4)
-    crop = crop_images([image], [roi], 256)[0, ..., 0].astype(float)
-    vs, us = np.mgrid[0:256, 0:256]
-    found = np.array([(us * crop).sum(), (vs * crop).sum()]) / crop.sum()  # crop pixel indices
-    a = heatmap_affine(roi, 64, 0.5)
-    uv = a @ [x, y, 1.0]
-    np.testing.assert_allclose((found + 0.5) / 4 - 0.5, uv, atol=0.05)
-
-
-def test_roi_from_points_contains_the_points_upright():
-    rng = np.random.default_rng(0)
-    body = np.c_[rng.uniform(-40, 40, 30), rng.uniform(-200, 200, 30)]  # tall, thin
-    body[:2] = [[0, -200], [0, 200]]
-    angle = 0.6
-    turn = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    points = body @ turn.T + [700, 500]
-    hip, shoulder = turn @ [0, 150] + [700, 500], turn @ [0, -150] + [700, 500]
-    roi = roi_from_points(points, 0.25, up=(hip, shoulder))
-    assert roi.rotation == pytest.approx(angle, abs=1e-9)
-    uv = points @ heatmap_affine(roi, 64, 0.5)[:, :2].T + heatmap_affine(roi, 64, 0.5)[:, 2]
-    assert uv.min() > 64 * 0.25 / 1.5 - 1
-    assert uv.max() < 64 - 64 * 0.25 / 1.5
-    assert roi.side == pytest.approx(400 * 1.5, rel=0.05)
-    assert roi_from_points(np.full((3, 2), np.nan), 0.25) is None
-
-
-def test_state_round_trips_through_strict_json():
+def test_a_state_is_copied_for_its_own_rig_only():
     state = TrackerState(4, frame=41, joints3d=np.r_[np.ones((16, 3)), np.full((1, 3), np.nan)],
                          velocity=[0.01, 0, 0], view_ok=[True, False, True, True], lost=0)
-    text = json.dumps(state.to_dict(), allow_nan=False)
-    back = TrackerState.from_dict(json.loads(text))
-    np.testing.assert_array_equal(back.joints3d, state.joints3d)
-    np.testing.assert_array_equal(back.view_ok, state.view_ok)
-    assert back.frame == 41
-    assert back.tracking
+    copy = TrackerState.coerce(state, 4)
+    copy.joints3d[0] = 5.0
+    copy.view_ok[1] = True
+    np.testing.assert_array_equal(state.joints3d[0], [1.0, 1.0, 1.0])
+    assert not state.view_ok[1]
+    assert copy.frame == 41 and copy.tracking
     with pytest.raises(ValueError, match="the rig has 3"):
-        TrackerState.coerce(state.to_dict(), 3)
+        TrackerState.coerce(state, 3)
 
 
 def test_state_from_synthetic_heatmaps_recovers_the_pose(rig, pose):

@@ -15,15 +15,10 @@ from conftest import faststart
 
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.models.fetch import pull_demo_video
-from harvest_tasks.heatmaps.video import (
-    MAX_FORWARD_GRAB,
-    ImageFolderSource,
-    VideoError,
-    VideoSource,
-    common_frame_count,
-    count_frames,
-    open_frames,
-)
+from harvest_tasks.heatmaps.video.decoding import MAX_FORWARD_GRAB, VideoSource
+from harvest_tasks.heatmaps.video.frame_source import VideoError
+from harvest_tasks.heatmaps.video.image_folder import ImageFolderSource
+from harvest_tasks.heatmaps.video.opening import common_frame_count, count_frames, open_frames
 from harvest_tasks.session.demo import demo_files
 
 
@@ -259,7 +254,7 @@ def test_seek_on_b_frame_clips_gives_the_sequential_frames(tmp_path, name):
 
 
 def test_the_frame_index_is_cached_for_later_processes(tmp_path, monkeypatch):
-    import harvest_tasks.heatmaps.video as video
+    import harvest_tasks.heatmaps.video.frame_index as frame_index
 
     monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
     clip = tmp_path / "clip.mp4"
@@ -269,7 +264,7 @@ def test_the_frame_index_is_cached_for_later_processes(tmp_path, monkeypatch):
     first = open_frames(clip).read([0, 39])
 
     # a later process: nothing in memory, and no decode to count the frames
-    monkeypatch.setattr(video, "_INDEXES", {})
+    monkeypatch.setattr(frame_index, "_INDEXES", {})
     monkeypatch.setattr(VideoSource, "_index_from_packets", lambda self: pytest.fail("indexed again"))
     assert count_frames(clip) == 40
     for a, b in zip(first, open_frames(clip).read([0, 39])):
@@ -278,12 +273,12 @@ def test_the_frame_index_is_cached_for_later_processes(tmp_path, monkeypatch):
     # a changed file, or an index file that does not read back, is indexed again
     monkeypatch.undo()
     monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(video, "_INDEXES", {})
+    monkeypatch.setattr(frame_index, "_INDEXES", {})
     _encode_clip(clip, 30, *B_FRAME_CLIPS["long-gop.mp4"])
     assert count_frames(clip) == 30
     for index_file in (tmp_path / "cache" / "video-index").glob("*.json"):
         index_file.write_text("{not json")
-    monkeypatch.setattr(video, "_INDEXES", {})
+    monkeypatch.setattr(frame_index, "_INDEXES", {})
     assert count_frames(clip) == 30
 
 

@@ -9,7 +9,7 @@ from torch import nn
 
 from harvest_tasks.geometry.crops import Roi
 from harvest_tasks.heatmaps.people import frame_people
-from harvest_tasks.heatmaps.registry import HeatmapModel
+from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
 
 
 class _Brightness(nn.Module):

@@ -11,26 +11,26 @@ from pathlib import Path
 from types import SimpleNamespace
 
 from flows.warm_up import warm_up
-from harvest_tasks.heatmaps import registry
+from harvest_tasks.heatmaps import shared_models
 from storage_schemas.configs import HeatmapConfig, PipelineConfig
 
 
 def test_warm_up_loads_the_model_the_stage_will_ask_for(monkeypatch):
     loaded = []
-    real = registry.load_heatmap_model
+    real = shared_models.load_heatmap_model
 
     def counting(model_id, device=None):
         loaded.append(model_id)
         return real(model_id, device)
 
-    monkeypatch.setattr(registry, "load_heatmap_model", counting)
-    monkeypatch.setattr(registry, "_INFERENCE_MODELS", {})
-    monkeypatch.setattr("harvest_tasks.heatmaps.tracking.load_detector",
+    monkeypatch.setattr(shared_models, "load_heatmap_model", counting)
+    monkeypatch.setattr(shared_models, "_INFERENCE_MODELS", {})
+    monkeypatch.setattr("harvest_tasks.heatmaps.shared_models.load_detector",
                         lambda device: SimpleNamespace(detect=lambda image: []))
     config = PipelineConfig(heatmaps=HeatmapConfig(model="hourglass"))
     warm_up(SimpleNamespace(evidence="video"), config).join(timeout=120)
     assert loaded == ["hourglass"]
-    model = registry.inference_model("hourglass", "cpu")  # what the stage asks for: no second load
+    model = shared_models.inference_model("hourglass", "cpu")  # what the stage asks for: no second load
     assert loaded == ["hourglass"] and model.model_id == "hourglass"
 
 
@@ -39,7 +39,7 @@ def test_warm_up_never_raises(monkeypatch):
         raise RuntimeError("no such checkpoint")
 
     escaped = []
-    monkeypatch.setattr(registry, "inference_model", broken)
+    monkeypatch.setattr(shared_models, "inference_model", broken)
     monkeypatch.setattr(threading, "excepthook", escaped.append)
     thread = warm_up(SimpleNamespace(evidence="video"), PipelineConfig())
     thread.join(timeout=120)

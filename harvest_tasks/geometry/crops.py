@@ -1,4 +1,5 @@
-"""Square crops of an image: the ROI, the affines between image, crop and heatmap pixels, the crop.
+"""Square crops of an image: the ROI, where to place one (around image points, or the whole image),
+the affines between image, crop and heatmap pixels, the crop.
 
 Pixel indices follow OpenCV (pixel i covers the continuous coordinates i .. i + 1, its centre is
 i + 0.5). A `Roi` is a square of `side` image pixels centred on (x_center, y_center) (continuous
@@ -17,6 +18,7 @@ the image -> crop affine of the crop the model saw.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -24,8 +26,8 @@ import numpy as np
 import torch
 
 __all__ = [
-    "Roi", "heatmap_affine", "crop_affine", "crop_to_heatmap", "heatmap_to_crop", "project_to_image", "warp",
-    "crop_roi",
+    "Roi", "roi_from_points", "image_roi", "heatmap_affine", "crop_affine", "crop_to_heatmap", "heatmap_to_crop",
+    "project_to_image", "warp", "crop_roi", "crop_images",
 ]
 
 _BORDERS = {"replicate": cv2.BORDER_REPLICATE, "zero": cv2.BORDER_CONSTANT}
@@ -50,6 +52,37 @@ class Roi:
         lin = np.array([[c * k, -s * k], [s * k, c * k]])
         off = np.array([self.x_center, self.y_center]) - lin @ np.array([size / 2, size / 2]) + lin @ [0.5, 0.5] - 0.5
         return np.hstack([lin, off[:, None]])
+
+
+def roi_from_points(points: np.ndarray, margin: float, up: tuple[np.ndarray, np.ndarray] | None = None,
+                    min_side: float = 32.0) -> Roi | None:
+    """Square crop around image points (N, 2) (pixel indices; NaN ignored) with `margin` of the
+    box's larger side added on every side. `up` = (lower, upper) image points (e.g. mid-hip,
+    mid-shoulder) turns the crop so that lower -> upper points up in the crop. None: no point."""
+    points = np.asarray(points, np.float64)
+    points = points[np.isfinite(points).all(-1)]
+    if len(points) == 0:
+        return None
+    rotation = 0.0
+    if up is not None and np.isfinite(up[0]).all() and np.isfinite(up[1]).all():
+        dx, dy = np.asarray(up[1]) - np.asarray(up[0])
+        if math.hypot(dx, dy) > 1e-6:
+            rotation = math.pi / 2 - math.atan2(-dy, dx)
+            rotation -= 2 * math.pi * math.floor((rotation + math.pi) / (2 * math.pi))
+    c, s = math.cos(rotation), math.sin(rotation)
+    rot = np.array([[c, -s], [s, c]])
+    anchor = points.mean(0)
+    local = (points - anchor) @ rot  # R^T (p - anchor), as rows
+    lo, hi = local.min(0), local.max(0)
+    side = max(float((hi - lo).max()) * (1.0 + 2.0 * margin), min_side)
+    centre = anchor + rot @ ((lo + hi) / 2)
+    return Roi(float(centre[0] + 0.5), float(centre[1] + 0.5), side, float(rotation))
+
+
+def image_roi(size: tuple[int, int]) -> Roi:
+    """The whole (width, height) image, letterboxed into a square."""
+    width, height = size
+    return Roi(width / 2.0, height / 2.0, float(max(width, height)), 0.0)
 
 
 def heatmap_affine(roi: Roi, heatmap_size: int, heatmap_offset: float) -> np.ndarray:
@@ -105,3 +138,15 @@ def crop_roi(image: np.ndarray, roi: Roi, size: int, border: str = "replicate",
              dst: np.ndarray | None = None) -> np.ndarray:
     """The (size, size, ...) crop of `roi` out of an image (bilinear; see `warp` for border and dst)."""
     return warp(image, roi.crop_to_image_matrix(size), size, inverse=True, border=border, dst=dst)
+
+
+def crop_images(images: Sequence[np.ndarray], rois: Sequence[Roi], input_size: int,
+                swap_red_blue: bool = False) -> np.ndarray:
+    """Bilinear crops (B, S, S, 3) uint8 of `rois` out of `images` (border replicated);
+    `swap_red_blue` turns BGR images into RGB crops (cheaper than converting whole frames)."""
+    out = np.empty((len(rois), input_size, input_size, 3), np.uint8)
+    for i, (image, roi) in enumerate(zip(images, rois)):
+        crop_roi(image, roi, input_size, dst=out[i])
+        if swap_red_blue:
+            cv2.cvtColor(out[i], cv2.COLOR_BGR2RGB, dst=out[i])
+    return out

@@ -13,8 +13,8 @@ Frames are read in order, so a background thread decodes them ahead (`FramePrefe
 queue of one batch) while the calling thread crops and tracks. It holds back while the model or the
 detector runs: torch's OpenMP pool takes every core, and one more busy thread beside it stalls its
 barriers (on 2 cores one detection took 0.2 to 1.2 s beside a decoding thread, 27 ms alone).
-The returned `TrackerState` resumes tracking in the next chunk (`state.to_dict()` is JSON for the
-store; `tracker_state_from_heatmaps` rebuilds one from the stored last frame instead).
+The returned `TrackerState` resumes tracking in the next chunk (the heatmaps stage rebuilds one
+from the stored last frame instead, with `tracking.tracker_state_from_heatmaps`).
 """
 
 from __future__ import annotations
@@ -22,28 +22,20 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.geometry.crops import heatmap_affine
-from harvest_tasks.heatmaps.registry import HeatmapModel
-from harvest_tasks.heatmaps.tracking import (
-    Tracker,
-    TrackerState,
-    TrackingParams,
-    crop_images,
-    tracker_state_from_heatmaps,
-)
-from harvest_tasks.heatmaps.video import FrameSource, VideoError
+from harvest_tasks.geometry.crops import crop_images, heatmap_affine
+from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
+from harvest_tasks.heatmaps.tracking import Tracker, TrackerState, TrackingParams
+from harvest_tasks.heatmaps.video.frame_source import FrameSource, VideoError
 from storage_schemas.configs import HeatmapConfig
 
-__all__ = ["infer_heatmaps", "tracker_state_from_heatmaps", "triangulation_summary", "TriangulationSummary",
-           "TrackerState", "TrackingParams", "FramePrefetch"]
+__all__ = ["infer_heatmaps", "FramePrefetch"]
 
 Progress = Callable[[int, int], None]
 
@@ -131,7 +123,7 @@ def infer_heatmaps(
     rig: CameraGroup,
     frames: range,
     model: HeatmapModel,
-    tracker_state: TrackerState | Mapping | None = None,
+    tracker_state: TrackerState | None = None,
     config: HeatmapConfig = HeatmapConfig(),
     progress: Progress | None = None,
     *,
@@ -143,8 +135,8 @@ def infer_heatmaps(
     """Heatmaps (F, C, J, H, W) float16 and rois (F, C, 2, 3) float64 of `frames`, and the tracker state
     after the last frame.
 
-    sources: one per camera, in the rig's order. tracker_state: None (bootstrap on the first frame),
-    a `TrackerState` or its `to_dict()`. progress(done_frames, total_frames) is called after each
+    sources: one per camera, in the rig's order. tracker_state: None (bootstrap on the first frame)
+    or a `TrackerState`. progress(done_frames, total_frames) is called after each
     batch. `stats`, when given, receives seconds spent: decoding and converting frames (in the
     decode thread; `decode_wait_s`: the part the calling thread waited for), the detector, the rest of
     tracking (triangulation, planning), cropping, in the model; and the tracker's counters
@@ -259,71 +251,3 @@ def infer_heatmaps(
         stats["frames"] = len(frames)
         stats["crops"] = crops_run  # through the model in the main loop (batches cut short included)
     return heatmaps, rois, state
-
-
-@dataclass
-class TriangulationSummary:
-    """Per-frame robust triangulation of harvested heatmap peaks: a check of heatmaps and ROIs."""
-
-    points3d: np.ndarray  # (F, J, 3), NaN where not triangulated
-    inliers: np.ndarray  # (F, C, J) bool
-    reprojection_px: np.ndarray  # (F, C, J) pixel distance of each inlier peak to its reprojection, NaN elsewhere
-    in_crop: np.ndarray  # (F, C) share of the frame's triangulated joints projecting inside view c's heatmap
-    centre: np.ndarray  # (F, 3) median over joints
-
-    @property
-    def joints_per_frame(self) -> np.ndarray:
-        return np.isfinite(self.points3d).all(-1).sum(-1)
-
-    @property
-    def median_reprojection_px(self) -> float:
-        return float(np.nanmedian(self.reprojection_px))
-
-    @property
-    def centre_steps(self) -> np.ndarray:
-        """(F - 1,) distance between consecutive frames' centres."""
-        return np.linalg.norm(np.diff(self.centre, axis=0), axis=-1)
-
-    def figures(self) -> dict[str, float]:
-        steps = self.centre_steps
-        extent = np.nanmax(self.points3d, axis=1) - np.nanmin(self.points3d, axis=1)
-        return {
-            "reprojection_median_px": round(self.median_reprojection_px, 2),
-            "reprojection_p90_px": round(float(np.nanpercentile(self.reprojection_px, 90)), 2),
-            "joints_per_frame_min": int(self.joints_per_frame.min()),
-            "inlier_share": round(float(self.inliers.mean()), 3),
-            "in_crop_min": round(float(self.in_crop.min()), 3),
-            "centre_step_max": round(float(np.nanmax(steps)), 4) if len(steps) else 0.0,
-            "body_extent_max": [round(float(v), 3) for v in np.nanmax(extent, axis=0)],
-        }
-
-
-def triangulation_summary(rig: CameraGroup, heatmaps: np.ndarray, rois: np.ndarray,
-                          params: TrackingParams | None = None) -> TriangulationSummary:
-    """Triangulate every frame's peaks of heatmaps (F, C, J, H, W) / rois (F, C, 2, 3)."""
-    from harvest_tasks.fusion.peaks import apply_affine
-    from harvest_tasks.heatmaps.tracking import triangulate_heatmaps
-
-    params = params or TrackingParams()
-    num_frames, num_cameras, num_joints, height, width = heatmaps.shape
-    points = np.full((num_frames, num_joints, 3), np.nan)
-    inliers = np.zeros((num_frames, num_cameras, num_joints), bool)
-    errors = np.full((num_frames, num_cameras, num_joints), np.nan)
-    in_crop = np.zeros((num_frames, num_cameras))
-    for f in range(num_frames):
-        estimate = triangulate_heatmaps(rig, np.asarray(heatmaps[f], np.float32), rois[f], params)
-        found = np.isfinite(estimate.points3d).all(-1)
-        points[f], inliers[f] = estimate.points3d, estimate.inliers
-        projected = rig.project(np.nan_to_num(estimate.points3d))
-        distance = np.linalg.norm(projected - estimate.pixels, axis=-1)
-        errors[f] = np.where(estimate.inliers, distance, np.nan)
-        uv = apply_affine(np.asarray(rois[f])[:, None], projected)  # (C, J, 2)
-        inside = (uv >= -0.5).all(-1) & (uv[..., 0] <= width - 0.5) & (uv[..., 1] <= height - 0.5)
-        in_crop[f] = (inside & found[None]).sum(-1) / max(int(found.sum()), 1)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            centre = np.nanmedian(points, axis=1)
-    return TriangulationSummary(points, inliers, errors, in_crop, centre)

@@ -17,7 +17,7 @@ import torch
 
 from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.geometry.crops import Roi, heatmap_affine
-from harvest_tasks.heatmaps.tracking import crop_images, roi_from_points
+from harvest_tasks.geometry.crops import crop_images, roi_from_points
 
 CROP_MARGIN = 0.25  # of a projected person's extent on each side, as the one-subject tracker's crops
 MIN_PROJECTED_JOINTS = 6  # inside the image, for a projected person to get a crop

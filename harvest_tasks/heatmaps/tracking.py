@@ -18,19 +18,18 @@
   preferring the previous pose.
 
 ROIs follow docs/formats.md, Heatmap convention: a 2x3 affine A with [u, v] = A @ [x, y, 1] from
-image pixels (OpenCV, pixel centres at integers) to heatmap pixels. `TrackerState` is small and
-JSON-serialisable, so a later chunk resumes where the previous one stopped (`to_dict` /
-`from_dict`), or rebuilds it from stored heatmaps (`tracker_state_from_heatmaps`).
+image pixels (OpenCV, pixel centres at integers) to heatmap pixels; the crops themselves are
+`harvest_tasks.geometry.crops`. A later chunk resumes where the previous one stopped from its
+`TrackerState`, or from one rebuilt from the stored heatmaps of its last frame
+(`tracker_state_from_heatmaps`).
 """
 
 from __future__ import annotations
 
-import functools
-import math
 import time
 from dataclasses import dataclass, field, replace
 from itertools import combinations
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import cv2
 import numpy as np
@@ -39,25 +38,21 @@ import torch
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.geometry.crops import Roi, crop_roi, heatmap_affine
+from harvest_tasks.geometry.crops import Roi, crop_images, heatmap_affine, image_roi, roi_from_points
 from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES
+from harvest_tasks.heatmaps.shared_models import load_detector
 
 if TYPE_CHECKING:
+    from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
     from harvest_tasks.heatmaps.models.blazepose_detector import BlazePoseDetector, PoseDetection
-    from harvest_tasks.heatmaps.registry import HeatmapModel
 
 __all__ = [
     "TrackingParams",
     "TrackerState",
     "Tracker",
-    "crop_images",
-    "roi_from_points",
     "triangulate_heatmaps",
     "tracker_state_from_heatmaps",
-    "load_detector",
 ]
-
-STATE_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -77,50 +72,7 @@ class TrackingParams:
     upright_crops: bool = True  # turn crops so that the body is upright (False: rotation 0)
 
 
-# --------------------------------------------------------------------------- ROI geometry
-
-def crop_images(images: Sequence[np.ndarray], rois: Sequence[Roi], input_size: int,
-                swap_red_blue: bool = False) -> np.ndarray:
-    """Bilinear crops (B, S, S, 3) uint8 of `rois` out of `images` (border replicated);
-    `swap_red_blue` turns BGR images into RGB crops (cheaper than converting whole frames)."""
-    out = np.empty((len(rois), input_size, input_size, 3), np.uint8)
-    for i, (image, roi) in enumerate(zip(images, rois)):
-        crop_roi(image, roi, input_size, dst=out[i])
-        if swap_red_blue:
-            cv2.cvtColor(out[i], cv2.COLOR_BGR2RGB, dst=out[i])
-    return out
-
-
-def roi_from_points(points: np.ndarray, margin: float, up: tuple[np.ndarray, np.ndarray] | None = None,
-                    min_side: float = 32.0) -> Roi | None:
-    """Square crop around image points (N, 2) (pixel indices; NaN ignored) with `margin` of the
-    box's larger side added on every side. `up` = (lower, upper) image points (e.g. mid-hip,
-    mid-shoulder) turns the crop so that lower -> upper points up in the crop. None: no point."""
-    points = np.asarray(points, np.float64)
-    points = points[np.isfinite(points).all(-1)]
-    if len(points) == 0:
-        return None
-    rotation = 0.0
-    if up is not None and np.isfinite(up[0]).all() and np.isfinite(up[1]).all():
-        dx, dy = np.asarray(up[1]) - np.asarray(up[0])
-        if math.hypot(dx, dy) > 1e-6:
-            rotation = math.pi / 2 - math.atan2(-dy, dx)
-            rotation -= 2 * math.pi * math.floor((rotation + math.pi) / (2 * math.pi))
-    c, s = math.cos(rotation), math.sin(rotation)
-    rot = np.array([[c, -s], [s, c]])
-    anchor = points.mean(0)
-    local = (points - anchor) @ rot  # R^T (p - anchor), as rows
-    lo, hi = local.min(0), local.max(0)
-    side = max(float((hi - lo).max()) * (1.0 + 2.0 * margin), min_side)
-    centre = anchor + rot @ ((lo + hi) / 2)
-    return Roi(float(centre[0] + 0.5), float(centre[1] + 0.5), side, float(rotation))
-
-
-def _image_roi(size: tuple[int, int]) -> Roi:
-    """The whole image, letterboxed into a square."""
-    width, height = size
-    return Roi(width / 2.0, height / 2.0, float(max(width, height)), 0.0)
-
+# --------------------------------------------------------------------------- visibility
 
 def _visible_share(points: np.ndarray, size: tuple[int, int]) -> float:
     """Share of the box around image points (N, 2) that lies inside a (width, height) image."""
@@ -141,7 +93,7 @@ def _joint_index(joint_names: Sequence[str], names: Sequence[str]) -> list[int]:
 
 @dataclass
 class TrackerState:
-    """The subject's latest 3D pose and which views see it; small, JSON-serialisable.
+    """The subject's latest 3D pose and which views see it.
 
     `frame`: frame of `joints3d` (-1: none yet). `lost`: frames since the last accepted pose.
     `view_ok[c]`: view c had the subject in its last frame. `detected[c]`: last frame a
@@ -179,38 +131,11 @@ class TrackerState:
         steps = max(frame - self.frame, 0) if self.lost == 0 else 0
         return self.joints3d + self.velocity * steps
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-safe (NaN as None), e.g. for zarr attributes."""
-        def clean(a):
-            return None if a is None else [[None if not np.isfinite(v) else float(v) for v in row] for row in a]
-        return {
-            "version": STATE_VERSION,
-            "num_cameras": self.num_cameras,
-            "frame": int(self.frame),
-            "joints3d": clean(self.joints3d),
-            "velocity": [float(v) for v in self.velocity],
-            "view_ok": [bool(v) for v in self.view_ok],
-            "detected": [int(v) for v in self.detected],
-            "lost": int(self.lost),
-        }
-
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "TrackerState":
-        if data.get("version", STATE_VERSION) != STATE_VERSION:
-            raise HarvestError(f"tracker state version {data.get('version')} is not {STATE_VERSION}")
-        joints = data.get("joints3d")
-        if joints is not None:
-            joints = np.array([[np.nan if v is None else v for v in row] for row in joints], np.float64)
-        return cls(int(data["num_cameras"]), int(data.get("frame", -1)), joints,
-                   np.asarray(data.get("velocity", [0, 0, 0]), np.float64), data.get("view_ok"),
-                   data.get("detected"), int(data.get("lost", 0)))
-
-    @classmethod
-    def coerce(cls, state: "TrackerState | Mapping | None", num_cameras: int) -> "TrackerState":
+    def coerce(cls, state: "TrackerState | None", num_cameras: int) -> "TrackerState":
+        """A copy of `state` (a fresh state when None) for a rig of `num_cameras`."""
         if state is None:
             return cls(num_cameras)
-        if isinstance(state, Mapping):
-            state = cls.from_dict(state)
         if state.num_cameras != num_cameras:
             raise HarvestError(f"tracker state is for {state.num_cameras} cameras, the rig has {num_cameras}")
         return replace(state, joints3d=None if state.joints3d is None else state.joints3d.copy(),
@@ -256,13 +181,6 @@ def triangulate_heatmaps(rig: CameraGroup, heatmaps: np.ndarray, rois: np.ndarra
 
 
 # --------------------------------------------------------------------------- detector
-
-@functools.lru_cache(maxsize=4)
-def load_detector(device: str = "cpu") -> "BlazePoseDetector":
-    from harvest_tasks.heatmaps.models.blazepose_detector import BlazePoseDetector
-
-    return BlazePoseDetector.from_pretrained().to(device).eval()
-
 
 def _detection_points(d: "PoseDetection", size: tuple[int, int]) -> np.ndarray:
     """(2, 2) mid-hip and mid-shoulder in pixel indices."""
@@ -336,7 +254,7 @@ class Tracker:
             rois = [None] * self.num_cameras
             if state.has_pose:
                 rois, _ = self.rois_from_pose(state.predicted(f))
-            out.append([r if r is not None else _image_roi(self.sizes[c]) for c, r in enumerate(rois)])
+            out.append([r if r is not None else image_roi(self.sizes[c]) for c, r in enumerate(rois)])
         return out
 
     # ---- model on crops
@@ -566,7 +484,7 @@ class Tracker:
         else:
             fallback = []
             for c, dets in enumerate(detections):
-                fallback.append(dets[0].to_roi(*self.sizes[c]) if dets else _image_roi(self.sizes[c]))
+                fallback.append(dets[0].to_roi(*self.sizes[c]) if dets else image_roi(self.sizes[c]))
         return state, fallback
 
 

@@ -17,6 +17,9 @@ Outputs of :meth:`BlazePoseLandmark.forward` (dict):
 * ``segmentation_logits`` ``(B, 1, 256, 256)``.
 * ``world_landmarks`` ``(B, 39, 3)`` metres, hip-centred.
 * ``pose_presence`` ``(B,)`` probability (already through a sigmoid in the graph).
+
+:class:`BlazePoseHeatmaps` is the same network returning only its COCO-17 heatmap logits
+``(B, 17, 64, 64)``: the heatmap model the pipeline runs (``blazepose-full``).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ __all__ = [
     "INPUT_SIZE",
     "HEATMAP_SIZE",
     "BlazePoseLandmark",
+    "BlazePoseHeatmaps",
     "coco17_heatmaps",
     "coco17_landmarks",
     "heatmap_argmax",
@@ -105,6 +109,16 @@ class BlazePoseLandmark(TFLiteModule):
                 v = v.reshape(b)
             out[n] = v
         return out
+
+
+class BlazePoseHeatmaps(BlazePoseLandmark):
+    """BlazePose-Full whose forward returns its COCO-17 heatmap logits (B, 17, 64, 64).
+
+    Same parameters (and state-dict keys) as `BlazePoseLandmark`, so fine-tuned weights saved from
+    either load into the other."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        return coco17_heatmaps(super().forward(x, outputs=["heatmap_logits"])["heatmap_logits"])
 
 
 def coco17_heatmaps(heatmap_logits: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 # The building blocks of our stacked hourglass (same Newell et al. residual and hourglass modules).
-from harvest_tasks.heatmaps.registry import _Hourglass, _Residual
+from harvest_tasks.heatmaps.models.hourglass import Hourglass, Residual
 
 __all__ = ["SingleView3D", "default_target_statistics"]
 
@@ -62,10 +62,10 @@ class SingleView3D(nn.Module):
         half = channels // 2
         self.stem = nn.Sequential(
             nn.Conv2d(3, half, 7, stride=2, padding=3), nn.BatchNorm2d(half), nn.ReLU(inplace=True),
-            _Residual(half, channels), nn.MaxPool2d(2), _Residual(channels, channels), _Residual(channels, channels),
+            Residual(half, channels), nn.MaxPool2d(2), Residual(channels, channels), Residual(channels, channels),
         )
-        self.hourglass = _Hourglass(depth, channels)
-        self.features = nn.Sequential(_Residual(channels, channels), nn.Conv2d(channels, channels, 1),
+        self.hourglass = Hourglass(depth, channels)
+        self.features = nn.Sequential(Residual(channels, channels), nn.Conv2d(channels, channels, 1),
                                       nn.BatchNorm2d(channels), nn.ReLU(inplace=True))
         down = []
         for _ in range(3):
