@@ -67,7 +67,7 @@ def ps_seconds(session: Path, store: Path) -> np.ndarray:
     from harvest_tasks.ps.frame import harvest_frame
     from harvest_tasks.session.loading import load_session
     from harvest_tasks.stages import HarvestContext
-    from harvest_tasks.store.layout import read_array
+    from harvest_tasks.store.reads import read_array
     from harvest_tasks.threads import threads_for_tasks
     from storage_schemas.configs import PipelineConfig
 
@@ -114,7 +114,7 @@ def store_io_seconds(store: Path, session_id: str) -> float:
     a copy beside it, same chunks and codecs): the store's share of the PS stage."""
     import zarr
 
-    from harvest_tasks.store.layout import read_array
+    from harvest_tasks.store.reads import read_array
 
     group = zarr.open_group(str(store / f"{session_id}.zarr" / "round-0"), mode="r")
     started = time.perf_counter()

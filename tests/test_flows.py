@@ -14,7 +14,7 @@ from flows.harvest_session import harvest_session
 from flows.runners import task_runner
 from flows.scan_sessions import scan_sessions
 from harvest_tasks.session.sources import list_sessions
-from harvest_tasks.store.layout import SessionLock, StoreLockedError
+from harvest_tasks.store.lock import SessionLock, StoreLockedError
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 
@@ -85,7 +85,7 @@ def test_scan_harvests_new_sessions_reports_bad_ones_and_skips_unchanged(session
 def test_lock_refuses_a_second_live_writer_and_takes_over_from_a_killed_one(tmp_path):
     holder = subprocess.Popen(
         [sys.executable, "-c",
-         "import sys, time; from harvest_tasks.store.layout import SessionLock; "
+         "import sys, time; from harvest_tasks.store.lock import SessionLock; "
          f"l = SessionLock({str(tmp_path)!r}, 's'); l.acquire(); print('held', flush=True); time.sleep(60)"],
         stdout=subprocess.PIPE, text=True)
     try:

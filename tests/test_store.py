@@ -4,21 +4,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvest_tasks.store.layout import (
-    STORE_FORMAT_VERSION,
-    ChunkError,
-    ChunkPlan,
-    StoreError,
-    done_flags,
-    local_path,
-    mark_done,
-    open_session,
-    pending_chunks,
-    read_array,
-    require_array,
-    reset_stage,
-    round_group,
-)
+from harvest_tasks.chunk_plan import ChunkPlan
+from harvest_tasks.store.done import done_flags, mark_done, pending_chunks, reset_stage
+from harvest_tasks.store.errors import StoreError
+from harvest_tasks.store.layout import STORE_FORMAT_VERSION, open_session, require_array, round_group
+from harvest_tasks.store.reads import ChunkError, read_array
+from harvest_tasks.store.uris import local_path
 
 SESSION_ATTRS = {"joint_names": ["a", "b"], "camera_names": ["c1", "c2"], "skeleton": {"name": "two"}}
 

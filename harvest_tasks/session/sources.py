@@ -11,7 +11,7 @@ import fsspec
 from pydantic import BaseModel
 
 from harvest_tasks.errors import HarvestError
-from harvest_tasks.store.layout import local_path, storage_options
+from harvest_tasks.store.uris import local_path, storage_options
 
 # A directory is a session when it holds one of these (docs/formats.md, Session directory).
 SESSION_MARKERS = ("session.toml", "calibration.toml", "cameras.json", "intri.yml", "calibration")
