@@ -168,3 +168,29 @@ def test_flows_import_bench_only_inside_the_bench_command():
     assert sorted((path, line) for path, function, line in imports if function is None) == []
     assert sorted((path, function, line) for path, function, line in imports
                   if function is not None and (path, function) not in BENCH_COMMAND_FUNCTIONS) == []
+
+
+def private_names_imported(path: Path, name: str) -> set[str]:
+    """The names starting with `_` that module `name` (at `path`) imports from other modules, as
+    imported_names spells them (`from x import _y` gives x._y); dunders such as __version__ are
+    public and left out."""
+    found = set()
+    for imported in imported_names(path, name):
+        last = imported.rpartition(".")[2]
+        if last.startswith("_") and not (last.startswith("__") and last.endswith("__")):
+            found.add(imported)
+    return found
+
+
+def test_private_names_imported_are_found_at_any_level(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text("from a import _b, c\nfrom harvest_tasks import __version__\n\ndef f():\n    from .d import _e\n")
+    assert private_names_imported(path, "pkg.mod") == {"a._b", "pkg.d._e"}
+
+
+def test_no_module_imports_another_modules_private_names():
+    offenders = sorted(f"{path.relative_to(ROOT)}: {imported}"
+                       for folder in (PACKAGE, "flows", "bench", "storage_schemas")
+                       for path in sorted((ROOT / folder).rglob("*.py"))
+                       for imported in private_names_imported(path, module_name(path)))
+    assert offenders == []
