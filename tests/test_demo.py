@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from conftest import skip_or_fail
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.session.demo import DEMOS, build_demo_session
 from harvest_tasks.session.loading import load_session
@@ -13,7 +14,7 @@ def _build(tmp_path, which):
     try:
         return build_demo_session(tmp_path, which)
     except FetchError as exc:
-        pytest.skip(f"cannot download the pose2sim wheel: {exc}")
+        skip_or_fail(f"cannot download the pose2sim wheel: {exc}")
 
 
 def test_single_person_session(tmp_path):

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import skip_or_fail
 from harvest_tasks.store.rounds import finished_round_group
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,9 +40,7 @@ TIMINGS: dict[str, float] = {}
 
 
 def _unavailable(reason: str):
-    if os.environ.get("CI"):
-        pytest.fail(f"{reason} (required under CI: .ci/run installs it)")
-    pytest.skip(reason)
+    skip_or_fail(f"{reason} (.ci/run installs it)")
 
 
 def _free_port() -> int:

@@ -10,6 +10,7 @@ import cv2
 import pytest
 import torch
 
+from conftest import skip_or_fail
 from harvest_tasks.geometry.crops import Roi, crop_roi
 from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, INPUT_SIZE, to_input_tensor
 from harvest_tasks.heatmaps.models.cache import FetchError
@@ -50,7 +51,7 @@ def blazepose():
     try:
         return load_heatmap_model("blazepose-full", device="cpu")
     except FetchError as exc:
-        pytest.skip(f"cannot download the mediapipe wheel: {exc}")
+        skip_or_fail(f"cannot download the mediapipe wheel: {exc}")
 
 
 @pytest.fixture
@@ -73,7 +74,7 @@ def test_blazepose_heatmaps_on_a_person(blazepose):
     try:
         path = pull_demo_video("cam01")
     except FetchError as exc:
-        pytest.skip(f"cannot download the pose2sim wheel: {exc}")
+        skip_or_fail(f"cannot download the pose2sim wheel: {exc}")
     cap = cv2.VideoCapture(str(path))
     image = cv2.cvtColor(cap.read()[1], cv2.COLOR_BGR2RGB)
     cap.release()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import skip_or_fail
 from harvest_tasks.heatmaps.models.cache import FetchError
 
 FRAMES = 12
@@ -21,7 +22,7 @@ def demo_root(tmp_path_factory):
     try:
         return build_demo_session(tmp_path_factory.mktemp("sessions"), "Demo_SinglePerson")
     except FetchError as exc:
-        pytest.skip(f"cannot download the demo or the model: {exc}")
+        skip_or_fail(f"cannot download the demo or the model: {exc}")
 
 
 def _stage_outputs(root, store, chunks_per_call):
@@ -48,7 +49,7 @@ def test_one_call_over_every_chunk_stores_what_a_call_per_chunk_stores(demo_root
     try:
         whole = _stage_outputs(demo_root, tmp_path / "whole", chunks_per_call=3)
     except FetchError as exc:
-        pytest.skip(f"cannot download the model: {exc}")
+        skip_or_fail(f"cannot download the model: {exc}")
     per_chunk = _stage_outputs(demo_root, tmp_path / "per-chunk", chunks_per_call=1)
     assert whole[0].shape == (FRAMES, 4, 17, 64, 64)
     assert (whole[0].max(axis=(-1, -2)) > 0.5).mean() > 0.8  # the subject, not empty maps

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import skip_or_fail
 from harvest_tasks.geometry.crops import Roi, crop_roi, project_to_image
 from harvest_tasks.heatmaps.models.blazepose import (
     COCO17_FROM_BLAZEPOSE,
@@ -36,7 +37,7 @@ def model_files():
     try:
         return pull_models(names=("pose_landmark_full",))["pose_landmark_full"]
     except FetchError as exc:
-        pytest.skip(f"cannot download mediapipe wheel: {exc}")
+        skip_or_fail(f"cannot download mediapipe wheel: {exc}")
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def crops():
     try:
         path = pull_demo_video("cam01")
     except FetchError as exc:
-        pytest.skip(f"cannot download pose2sim wheel: {exc}")
+        skip_or_fail(f"cannot download pose2sim wheel: {exc}")
     cap = cv2.VideoCapture(str(path))
     out, i = [], 0
     while len(out) < len(FRAMES):

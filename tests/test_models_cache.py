@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import skip_or_fail
 from harvest_tasks.heatmaps.models import cache as cache_mod
 from harvest_tasks.heatmaps.models.cache import FetchError, IntegrityError, ModelError, cache_root
 from harvest_tasks.heatmaps.models.fetch import MODEL_MEMBERS, pull_models
@@ -20,7 +21,7 @@ def warm():
     try:
         return pull_models()
     except FetchError as exc:
-        pytest.skip(f"cannot download mediapipe wheel: {exc}")
+        skip_or_fail(f"cannot download mediapipe wheel: {exc}")
 
 
 @pytest.fixture

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import skip_or_fail
 from harvest_tasks.geometry.crops import crop_roi, project_to_image
 from harvest_tasks.heatmaps.models.blazepose import INPUT_SIZE, BlazePoseLandmark, to_input_tensor
 from harvest_tasks.heatmaps.models.blazepose_detector import (
@@ -42,7 +43,7 @@ def files():
     try:
         return pull_models()
     except FetchError as exc:
-        pytest.skip(f"cannot download mediapipe wheel: {exc}")
+        skip_or_fail(f"cannot download mediapipe wheel: {exc}")
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +57,7 @@ def frame0():
     try:
         path = pull_demo_video("cam01")
     except FetchError as exc:
-        pytest.skip(f"cannot download pose2sim wheel: {exc}")
+        skip_or_fail(f"cannot download pose2sim wheel: {exc}")
     cap = cv2.VideoCapture(str(path))
     ok, frame = cap.read()
     cap.release()

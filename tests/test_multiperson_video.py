@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import skip_or_fail
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.store.rounds import member_crops, person_heatmaps, person_rois, read_finished_persons
 
@@ -27,7 +28,7 @@ def harvested(tmp_path_factory):
                              PipelineConfig(chunk_frames=6, fusion=FusionConfig(grid_size=32)))
         run_all_stages(ctx)
     except FetchError as exc:
-        pytest.skip(f"cannot download the demo or the model: {exc}")
+        skip_or_fail(f"cannot download the demo or the model: {exc}")
     return ctx
 
 

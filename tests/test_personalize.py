@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import FAST_PERSONALIZE, fake_round, tiny_video_session
+from conftest import FAST_PERSONALIZE, fake_round, skip_or_fail, tiny_video_session
 
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.crops import Roi, crop_affine, heatmap_affine
@@ -226,7 +226,7 @@ def blazepose():
     try:
         return load_heatmap_model("blazepose-full", device="cpu")
     except FetchError as exc:
-        pytest.skip(f"cannot download the mediapipe wheel: {exc}")
+        skip_or_fail(f"cannot download the mediapipe wheel: {exc}")
 
 
 def test_blazepose_checkpoint_round_trip_through_the_registry(blazepose, tmp_path):

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 from av.video.frame import PictureType
-from conftest import faststart
+from conftest import faststart, skip_or_fail
 
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.models.fetch import pull_demo_video
@@ -27,7 +27,7 @@ def demo_video():
     try:
         return pull_demo_video("cam01")
     except FetchError as exc:
-        pytest.skip(f"cannot download the pose2sim wheel: {exc}")
+        skip_or_fail(f"cannot download the pose2sim wheel: {exc}")
 
 
 @pytest.fixture(scope="module")
@@ -229,7 +229,7 @@ def test_seek_on_the_demo_videos_gives_the_sequential_frames(which):
     try:
         videos = {c: p for c, p in demo_files(which).items() if c != "calibration"}
     except FetchError as exc:
-        pytest.skip(f"cannot download the pose2sim wheel: {exc}")
+        skip_or_fail(f"cannot download the pose2sim wheel: {exc}")
     with_b_frames = []
     for camera, path in sorted(videos.items()):
         types, keys = _frame_types(path)
