@@ -12,7 +12,7 @@ object with the issue's two figures:
   bench_throughput runs them, started side by side against one after the other; the
   throughput ratio is the sequential wall time over the side-by-side wall time (target >= 0.95).
 
-    python -m bench.bench_concurrency [--runs 1 2] [--seconds 20] [--wait-policies default passive]
+    python -m bench.bench_concurrency [--runs 1 2] [--seconds 20] [--wait-policies passive default]
                                       [--frames 120] [--repeats 1] [--only ps|run] [--workdir DIR]
 """
 
@@ -29,13 +29,16 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from harvest_tasks.threads import available_cores, thread_env
+from harvest_tasks.threads import WAIT_POLICY_ENV, available_cores, thread_env
 
 NUM_FRAMES = 8  # distinct synthetic frames, harvested over and over for the window
 
-# OpenMP's wait policy (read once, when torch loads OpenMP): "default" leaves it unset, so that
-# libgomp spins a while at the end of each parallel region before it sleeps.
-WAIT_POLICIES = {"default": None, "passive": "PASSIVE", "active": "ACTIVE"}
+# OpenMP's wait policies, as the environment of a run sets them (OpenMP reads it once, when torch
+# loads it). "default" is libgomp's own, made explicit (its spin count when no policy is set,
+# about 3 ms before a waiting thread sleeps) so that harvest_tasks.threads.share_cores, which
+# makes "passive" the harvest's default, keeps it.
+WAIT_POLICIES = {"default": {"GOMP_SPINCOUNT": "300000"}, "passive": {"OMP_WAIT_POLICY": "PASSIVE"},
+                 "active": {"OMP_WAIT_POLICY": "ACTIVE"}}
 
 PS_TARGET, RUN_TARGET = 0.9, 0.95
 
@@ -84,11 +87,10 @@ def worker(seconds: float, threads: int | None = None) -> dict:
 
 
 def worker_env(wait_policy: str, threads: int | None) -> dict[str, str]:
-    """A worker's environment: the wait policy's variable set or removed, and with fixed
-    `threads` numpy's BLAS threads too (read once, at start)."""
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    if WAIT_POLICIES[wait_policy] is not None:
-        env["OMP_WAIT_POLICY"] = WAIT_POLICIES[wait_policy]
+    """A worker's environment: the wait policy's variables in place of any of ours, and with
+    fixed `threads` numpy's BLAS threads too (read once, at start)."""
+    env = {k: v for k, v in os.environ.items() if k not in WAIT_POLICY_ENV}
+    env.update(WAIT_POLICIES[wait_policy])
     return {**env, **thread_env(threads)} if threads is not None else env
 
 
@@ -168,7 +170,7 @@ def run_arm(frames: int, repeats: int, workdir: str | None) -> dict:
 
 
 def bench_concurrency(runs: tuple[int, ...] = (1, 2), seconds: float = 20.0, threads: int | None = None,
-                      wait_policies: tuple[str, ...] = ("default",), frames: int = 120, repeats: int = 1,
+                      wait_policies: tuple[str, ...] = ("passive", "default"), frames: int = 120, repeats: int = 1,
                       only: str | None = None, workdir: str | None = None) -> dict:
     result: dict = {"cores": available_cores(), "load_average_at_start": round(os.getloadavg()[0], 2)}
     targets = {}
@@ -191,8 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="measured window of each ps run")
     parser.add_argument("--threads", type=int, help="threads of every ps run, fixed instead of decided by the claims "
                         "(processes that do not know of each other)")
-    parser.add_argument("--wait-policies", nargs="+", choices=list(WAIT_POLICIES), default=["default"],
-                        help="OpenMP wait policies to measure the ps runs under")
+    parser.add_argument("--wait-policies", nargs="+", choices=list(WAIT_POLICIES), default=["passive", "default"],
+                        help="OpenMP wait policies to measure the ps runs under (passive: the harvest's own)")
     parser.add_argument("--frames", type=int, default=120, help="frames of each harvest run's session")
     parser.add_argument("--repeats", type=int, default=1, help="harvest run: measurements of each way, alternating")
     parser.add_argument("--only", choices=["ps", "run"], help="measure one of the two figures only")

@@ -27,7 +27,11 @@ CLAIMING = ("import sys; from harvest_tasks import claims, threads; threads.shar
 def cache(tmp_path, monkeypatch):
     """An empty cache of this test's own, this process taking no part until a test makes it."""
     monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv(threads.SHARE_ENV, "0")  # restored (unset) after the test, whatever it sets
+    # Set first so that each is restored after the test (unset where it was), whatever it sets.
+    monkeypatch.setenv(threads.SHARE_ENV, "0")
+    for name in threads.WAIT_POLICY_ENV:
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     yield claims.claims_dir()
     claims.release_claim()
 
@@ -181,3 +185,18 @@ def test_a_process_started_by_one_that_takes_part_claims_when_it_decides_its_thr
     assert not claims.holds_claim()
     assert threads.harvests_running() == 1
     assert claims.holds_claim()
+
+
+def test_a_harvest_has_openmp_wait_passively_unless_its_environment_says(cache, monkeypatch):
+    threads.share_cores()
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    claims.release_claim()
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    threads.share_cores()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+def test_libgomps_own_spinning_stays_where_the_environment_asks_for_it(cache, monkeypatch):
+    monkeypatch.setenv("GOMP_SPINCOUNT", "300000")
+    threads.share_cores()
+    assert "OMP_WAIT_POLICY" not in os.environ
