@@ -198,7 +198,7 @@ def test_worker_polls_the_pool_of_prefect_yaml(services, prefect_yaml, dockerfil
 def test_environment_the_code_reads_is_set(services, prefect_yaml):
     code = "\n".join(p.read_text() for d in CODE_DIRS for p in (REPO / d).rglob("*.py"))
     read_by_code = set(re.findall(r"[\"'](HARVEST_[A-Z0-9_]+)[\"']", code))
-    assert "HARVEST_S3_ENDPOINT" in read_by_code  # the store's endpoint variable (harvest_tasks/store/layout.py)
+    assert "HARVEST_S3_ENDPOINT" in read_by_code  # the store's endpoint variable (harvest_tasks/store/uris.py)
     worker = _env(services["worker"])
     assert read_by_code <= set(worker), f"not set for the worker: {read_by_code - set(worker)}"
 
