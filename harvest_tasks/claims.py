@@ -106,6 +106,7 @@ def write_claim(claim: Claim, directory: Path) -> Path:
     path = claim_path(claim, directory)
     fd, temporary = tempfile.mkstemp(dir=directory, prefix=".", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o644)  # readable by every user's harvests, where they share a cache folder
         with os.fdopen(fd, "w") as f:
             json.dump({"host": claim.host, "pid": claim.pid, "started": claim.started, "parent": claim.parent}, f)
         os.replace(temporary, path)
@@ -171,8 +172,17 @@ def live_claims(directory: Path) -> list[Claim]:
         if claim is not None and is_live(claim):
             live.append(claim)
         else:
-            path.unlink(missing_ok=True)
+            remove_stale(path)
     return live
+
+
+def remove_stale(path: Path) -> None:
+    """Remove a stale claim; one that cannot be removed (another user's, in a shared cache
+    folder) is left for its owner's harvests, and still not counted."""
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def harvests_at_work(claims: list[Claim]) -> list[Claim]:
