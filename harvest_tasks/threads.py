@@ -101,10 +101,12 @@ def thread_env(threads: int) -> dict[str, str]:
 
 
 def use_threads(threads: int) -> int:
-    """Limit torch's intra-op pool (its OpenMP threads) in this process to `threads`; returns
-    `threads`. The pool is per process, so tasks running at once in one process must ask for the
-    same count, which threads_for_tasks gives them. numpy's own BLAS pool is set by thread_env
-    only, at process start (it matters little here: the heavy work runs in torch)."""
+    """Limit torch's intra-op threads (OpenMP's) to `threads` for the work this thread starts;
+    returns `threads`. The count is the calling thread's own (OpenMP keeps it per thread: one set
+    in another thread, a watcher's say, leaves this one's as it was), so each task sets it in its
+    own thread as it starts, and tasks running at once in one process ask for the same count,
+    which threads_for_tasks gives them. numpy's own BLAS pool is set by thread_env only, at
+    process start (it matters little here: the heavy work runs in torch)."""
     import torch
 
     if torch.get_num_threads() != threads:
