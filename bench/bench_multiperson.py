@@ -23,7 +23,7 @@ import numpy as np
 
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.store.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons
 from harvest_tasks.synthetic.multiperson import ViewNoise, make_multiperson_session
 from storage_schemas.configs import AssociationConfig, FusionConfig, PersonsConfig, PipelineConfig
 

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import flows  # noqa: F401 - Prefect's analytics off before Prefect loads
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.products.rounds import finished_round_group
 
 
 def stored_ratio(array) -> float:

@@ -49,8 +49,8 @@ from harvest_tasks.products.personalize import (
 from harvest_tasks.products.personalize.evaluate import reference_figures, target_agreement
 from harvest_tasks.session.demo import build_demo_session
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.layout import session_uri
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.store.uris import session_uri
+from harvest_tasks.products.rounds import finished_round_group
 from storage_schemas.configs import PipelineConfig
 
 

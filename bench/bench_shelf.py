@@ -28,7 +28,7 @@ from bench.shelf_data import BODY25_PAF_PAIRS, read_shelf
 from bench.shelf_scoring import coco17_to_shelf, score_shelf_protocols
 from harvest_tasks.session.calibration import save_calibration_toml
 from harvest_tasks.session.keypoints import write_pose_folders
-from harvest_tasks.store.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons
 
 GRID_SIZE = 32  # 6.9 cm voxels over a person's 2.2 m cube
 SESSION_ID = "shelf"

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from harvest_tasks.errors import HarvestError, user_error
-from harvest_tasks.store.layout import DEFAULT_STORE
+from harvest_tasks.store.uris import DEFAULT_STORE
 
 
 class ProgressPrinter:
@@ -156,7 +156,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def check_out(out: str | Path | None, folder: bool) -> None:
     """Refuse a local --out of the wrong kind (a file for a folder, a folder for a file) before
     the work that ends in writing it: minutes of evaluation or training."""
-    from harvest_tasks.store.layout import local_path
+    from harvest_tasks.store.uris import local_path
 
     path = local_path(out) if out is not None else None
     if path is None:
@@ -250,10 +250,16 @@ def cmd_personalize(args: argparse.Namespace) -> int:
             print(f"{summary['session_id']} round {model['round_index']}: {model['model_spec']}"
                   f"{' (reused)' if model['reused'] else ''}")
         for figures in summary["evaluation"]:
-            print(f"{summary['session_id']} round {figures['round']} held-out frames: reprojection "
-                  f"{figures.get('reprojection_median_px', float('nan')):.2f} px, leave-one-camera-out "
-                  f"{figures.get('loco_median_px', float('nan')):.2f} px (medians)")
+            print(f"{summary['session_id']} round {figures['round']} held-out frames: {_error_medians(figures)}")
+            if len(figures.get("persons", [])) > 1:
+                for person in figures["persons"]:
+                    print(f"  person {person['person']} ({person['frames']} frames): {_error_medians(person)}")
     return 0
+
+
+def _error_medians(figures: dict) -> str:
+    return (f"reprojection {figures.get('reprojection_median_px', float('nan')):.2f} px, leave-one-camera-out "
+            f"{figures.get('loco_median_px', float('nan')):.2f} px (medians)")
 
 
 def config_from_options(model: type, **options):

@@ -24,7 +24,7 @@ from flows.progress import report_within_chunk
 from flows.runners import tasks_at_once
 from harvest_tasks import stages
 from harvest_tasks.session.loading import SessionError, infer_manifest, load_session
-from harvest_tasks.store.layout import SessionLock
+from harvest_tasks.store.lock import SessionLock
 from harvest_tasks.threads import threads_for_tasks
 from storage_schemas.configs import PipelineConfig
 from storage_schemas.manifest import FrameRange
@@ -152,10 +152,8 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
     return HarvestRequest(session_path=session_path, store_uri=store_uri, config=config, frames=frames,
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
-                          sequential_heatmaps=ctx.session.evidence == "video",
-                          # Many small per-person solves: their Python overhead holds the GIL, so two
-                          # tasks in one process run slower than one task on both cores.
-                          sequential_ps=ctx.session.multi_person, parallel_tasks=parallel_tasks)
+                          sequential_heatmaps=ctx.evidence.runs_model(ctx.session),
+                          sequential_ps=ctx.evidence.several_people, parallel_tasks=parallel_tasks)
 
 
 # The task's whole identity is its `call`; the request only says how to rebuild the context.

@@ -4,10 +4,10 @@ something else.
 `harvest run` waits 2-3 s for its temporary Prefect server to answer (the server imports itself
 in another process, on the other core). That time is idle in the command's own process, so the
 stage modules are imported there (torch with them: 1.5-2 s that the first task paid otherwise,
-whatever the session's evidence), the 2D model and the person detector are loaded and run once
+whatever the session's kind of evidence), the 2D model and the person detector are loaded and run once
 on blank input (the first pass through a network also prepares its kernels), and the report's
 plotting library draws one tiny figure (imports, 3D axes, fonts). The models are the process-wide
-shared ones (`registry.inference_model`, `tracking.load_detector`): the heatmaps stage then finds
+shared ones (`shared_models.inference_model`, `shared_models.load_detector`): the heatmaps stage then finds
 them ready, or waits on their loading lock.
 
 Nothing here may fail a run: an error (a missing download, a broken checkpoint) is left for the
@@ -31,7 +31,7 @@ def warm_up(session, config: PipelineConfig) -> threading.Thread:
 def _warm_up(session, config: PipelineConfig) -> None:
     try:
         _warm_up_stages()
-        if session.evidence == "video":
+        if session.inputs == "video":  # the first stage runs the 2D model on the videos
             _warm_up_models(config.heatmaps.model)
         _warm_up_plots()
     except Exception:  # noqa: BLE001 - the stage reports it, with its context
@@ -63,8 +63,8 @@ def _warm_up_models(model_id: str) -> None:
     import torch
 
     from harvest_tasks.device import default_device
-    from harvest_tasks.heatmaps.registry import CPU_PASS_CROPS, inference_model
-    from harvest_tasks.heatmaps.tracking import load_detector
+    from harvest_tasks.heatmaps.heatmap_model import CPU_PASS_CROPS
+    from harvest_tasks.heatmaps.shared_models import inference_model, load_detector
 
     model = inference_model(model_id, default_device())
     model.heatmaps(torch.zeros(CPU_PASS_CROPS, 3, model.input_size, model.input_size))

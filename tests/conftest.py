@@ -51,7 +51,7 @@ def demo_inputs(tmp_path_factory, which: str):
     cannot be fetched."""
     from harvest_tasks.heatmaps.models.cache import FetchError
     from harvest_tasks.heatmaps.registry import load_heatmap_model
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
     from harvest_tasks.session.demo import build_demo_session
     from harvest_tasks.session.loading import load_session
 
@@ -116,6 +116,8 @@ def fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
     r.attrs["evidence"] = "subject"
     r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
     r.create_array("selected", data=selected[:, None])
+    r.create_array("cov", data=np.broadcast_to(np.float32(1e-4) * np.eye(3, dtype=np.float32),
+                                               (num_frames, 1, skeleton.num_joints, 3, 3)).copy())
     r.create_array("rois", data=rois)
     r.create_array("peaks", data=peaks.astype(np.float32)[:, None])
     for stage in ("ps", "selection"):
@@ -205,3 +207,30 @@ def shelf_dir():
     if not (directory / "gt.txt").is_file():
         skip_or_fail(f"Shelf data not found at {directory} (set HARVEST_SHELF_DATA to its folder)")
     return directory
+
+
+# Frames of Demo_MultiPerson the multi-person video tests harvest (the tile search runs at frame 0).
+MULTIPERSON_DEMO_FRAMES = 12
+
+
+@pytest.fixture(scope="session")
+def multiperson_demo_round(tmp_path_factory):
+    """Round 0 of Pose2Sim's Demo_MultiPerson, frames 0-11, harvested with the generic model (PS at
+    grid 32, chunks of 6 frames): its HarvestContext. Skips (fails in CI) when the demo or the
+    model cannot be fetched."""
+    from harvest_tasks.heatmaps.models.cache import FetchError
+    from harvest_tasks.session.demo import build_demo_session
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.stages import HarvestContext, run_all_stages
+    from storage_schemas.configs import FusionConfig, PipelineConfig
+    from storage_schemas.manifest import FrameRange
+
+    try:
+        root = build_demo_session(tmp_path_factory.mktemp("sessions"), "Demo_MultiPerson")
+        ctx = HarvestContext(load_session(root, frames=FrameRange(start=0, stop=MULTIPERSON_DEMO_FRAMES)),
+                             str(tmp_path_factory.mktemp("store")),
+                             PipelineConfig(chunk_frames=6, fusion=FusionConfig(grid_size=32)))
+        run_all_stages(ctx)
+    except FetchError as exc:
+        skip_or_fail(f"cannot download the demo or the model: {exc}")
+    return ctx

@@ -8,7 +8,7 @@ import numpy as np
 from bench.bench_shelf import build_shelf_session, shelf_scores
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.store.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons
 from storage_schemas.configs import FusionConfig, PipelineConfig
 from storage_schemas.manifest import FrameRange
 

@@ -256,10 +256,10 @@ def bottom_up_harvest(tmp_path_factory):
 
 
 def test_full_frame_heatmaps_are_harvested_for_everyone(bottom_up_harvest):
-    from harvest_tasks.store.rounds import read_finished_persons
+    from harvest_tasks.products.rounds import read_finished_persons
 
     session, ctx = bottom_up_harvest
-    assert ctx.session.bottom_up and ctx.session.multi_person
+    assert ctx.session.full_frame_heatmaps and ctx.session.evidence == "full-frame"
     assert {"heatmaps", "rois", "keypoints2d"} <= set(ctx.round.array_keys())
     persons = read_finished_persons(ctx.store_uri, ctx.session.session_id)
     assert len(persons) == session.truth.shape[1]
@@ -281,4 +281,4 @@ def test_persons_one_reads_full_frame_heatmaps_as_one_subject(bottom_up_harvest,
     with open(copy / "session.toml", "a") as manifest:
         manifest.write("persons = 1\n")
     one = load_session(copy)
-    assert one.bottom_up and not one.multi_person
+    assert one.full_frame_heatmaps and one.evidence == "subject"

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from conftest import skip_or_fail
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.products.rounds import finished_round_group
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

@@ -18,8 +18,8 @@ from harvest_tasks.products.evaluation import (
 )
 from harvest_tasks.products.report import default_report_dir
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.layout import StoreError
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.store.errors import StoreError
+from harvest_tasks.products.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 

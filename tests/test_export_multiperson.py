@@ -23,7 +23,7 @@ from harvest_tasks.products.exports import (
 )
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.store.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons
 from harvest_tasks.synthetic.multiperson import make_multiperson_session
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import FusionConfig, PipelineConfig
@@ -134,7 +134,7 @@ def test_coco_images_and_training_set_need_videos(room, tmp_path):
         with pytest.raises(ExportError, match="has no video") as err:
             export_coco(room["store"], session, tmp_path / "coco", images=images)
         assert "\n" not in str(err.value)
-    with pytest.raises(ExportError, match=f"needs video crops; keypoint session {session.session_id} has none"):
+    with pytest.raises(ExportError, match=f"session {session.session_id} has no video: a training set needs images"):
         export_training_set(room["store"], session, tmp_path / "train.zarr")
     assert list(tmp_path.iterdir()) == []
 

@@ -14,7 +14,7 @@ from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.products.exports import ExportError, export_coco, export_training_set, open_training_set
 from harvest_tasks.products.exports.training_set import model_heatmap_offset
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.products.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 

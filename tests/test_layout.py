@@ -194,3 +194,15 @@ def test_no_module_imports_another_modules_private_names():
                        for path in sorted((ROOT / folder).rglob("*.py"))
                        for imported in private_names_imported(path, module_name(path)))
     assert offenders == []
+
+
+def test_no_stage_module_imports_another_stage_module():
+    """A stage reads what another wrote from the store, never its code: what stages share lives
+    in stages/context.py or below (harvest_tasks/evidence)."""
+    from harvest_tasks.stages import _STAGE_FUNCTIONS
+
+    stage_modules = {module for module, _ in _STAGE_FUNCTIONS.values()}
+    graph = import_graph()
+    assert stage_modules <= set(graph)
+    crossing = {module: sorted(graph[module] & (stage_modules - {module})) for module in stage_modules}
+    assert {module: targets for module, targets in crossing.items() if targets} == {}

@@ -11,8 +11,9 @@ import pytest
 from harvest_tasks.products.exports.npz import export_npz
 from harvest_tasks.session.loading import SessionError, load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.store.layout import STORE_FORMAT_VERSION, StoreError, open_session
-from harvest_tasks.store.rounds import read_finished_persons, read_finished_round
+from harvest_tasks.store.errors import StoreError
+from harvest_tasks.store.layout import STORE_FORMAT_VERSION, open_session
+from harvest_tasks.products.rounds import read_finished_persons, read_finished_round
 from harvest_tasks.synthetic.multiperson import make_multiperson_session
 from storage_schemas.configs import FusionConfig, PipelineConfig
 

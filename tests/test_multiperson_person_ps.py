@@ -7,9 +7,10 @@ import torch
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson.association import associate_frame
-from harvest_tasks.multiperson.person_ps import keypoint_heatmaps, person_limb_lengths, person_views2d, refine_person
+from harvest_tasks.multiperson.person_ps import keypoint_heatmaps, person_cube, person_limb_lengths
+from harvest_tasks.ps.frame import harvest_frame
 from harvest_tasks.synthetic.scenes import body_frame_pose
-from storage_schemas.configs import FusionConfig
+from storage_schemas.configs import FusionConfig, PersonPSConfig, PSConfig
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
@@ -30,6 +31,15 @@ def views_of(rig, people, rng, noise_px=1.0):
     pixels = rig.project(np.stack(people))  # (C, P, J, 2)
     noisy = pixels + rng.normal(0, noise_px, pixels.shape)
     return [np.concatenate([noisy[c], np.full(noisy[c].shape[:-1] + (1,), 0.9)], -1) for c in range(len(rig))]
+
+
+def own_views(person, people2d):
+    """(C, J, 3) the person's own 2D joints in each of its member views, NaN in the others (what a
+    round's `peaks` hold for it)."""
+    views = np.full((len(people2d), len(person.joints), 3), np.nan)
+    for view, index in person.members.items():
+        views[view] = people2d[view][index]
+    return views
 
 
 def true_limb_lengths(pose):
@@ -53,7 +63,7 @@ def test_heatmaps_are_blank_outside_the_persons_views_and_peak_on_its_joints(rin
     found = associate_frame(views, ring, SKELETON.edge_indices)
     first = next(p for p in found if np.nanmean(np.linalg.norm(p.joints - people[0], axis=-1)) < 0.05)
     assert 4 not in first.members
-    heatmaps, rois = keypoint_heatmaps(person_views2d(first, views))
+    heatmaps, rois = keypoint_heatmaps(own_views(first, views))
     assert heatmaps.shape == (5, SKELETON.num_joints, 64, 64) and not heatmaps[4].any()
     for view, index in first.members.items():
         joints2d = views[view][index]
@@ -74,7 +84,11 @@ def test_ps_of_a_person_next_to_another_is_close_to_its_truth(ring):
     assert len(found) == 2
     for person in found:
         truth = people[int(np.argmin([np.nanmean(np.linalg.norm(person.joints - p, axis=-1)) for p in people]))]
-        marginals = refine_person(person, views, cameras, true_limb_lengths(truth), SKELETON.parents, FUSION)
+        heatmaps, rois = keypoint_heatmaps(own_views(person, views))
+        dtype = cameras[0].params.matrix.dtype
+        marginals = harvest_frame(torch.as_tensor(heatmaps, dtype=dtype), torch.as_tensor(rois, dtype=dtype), cameras,
+                                  torch.as_tensor(person_cube(person.joints, PersonPSConfig().cube_side), dtype=dtype), SKELETON.parents,
+                                  true_limb_lengths(truth), FUSION, PSConfig())
         errors = np.linalg.norm(marginals.mean - truth, axis=-1)
         assert np.isfinite(marginals.mean).all()
         assert np.median(errors) < 0.03 and errors.max() < 0.08, np.round(errors, 3)

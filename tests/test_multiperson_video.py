@@ -1,35 +1,21 @@
 """Several people in real video (Pose2Sim's Demo_MultiPerson, frames 0-11, 4 views of 1080p): one
 crop per 2D person per view, its heatmaps stored (`crop_heatmaps`), and each tracked person's PS
-made from its own crops alone. Skips when the demo or the model cannot be fetched. ~40 s."""
+made from its own crops alone (the conftest's `multiperson_demo_round`). Skips when the demo or the
+model cannot be fetched (fails under CI). ~40 s."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from conftest import skip_or_fail
-from harvest_tasks.heatmaps.models.cache import FetchError
-from harvest_tasks.store.rounds import member_crops, person_heatmaps, person_rois, read_finished_persons
-
-FRAMES = 12
+from conftest import MULTIPERSON_DEMO_FRAMES as FRAMES
+from harvest_tasks.evidence.video_people import member_crops
+from harvest_tasks.products.rounds import read_finished_persons
 
 
 @pytest.fixture(scope="module")
-def harvested(tmp_path_factory):
-    from harvest_tasks.session.demo import build_demo_session
-    from harvest_tasks.session.loading import load_session
-    from harvest_tasks.stages import HarvestContext, run_all_stages
-    from storage_schemas.configs import FusionConfig, PipelineConfig
-    from storage_schemas.manifest import FrameRange
-
-    try:
-        root = build_demo_session(tmp_path_factory.mktemp("sessions"), "Demo_MultiPerson")
-        ctx = HarvestContext(load_session(root, frames=FrameRange(start=0, stop=FRAMES)), str(tmp_path_factory.mktemp("store")),
-                             PipelineConfig(chunk_frames=6, fusion=FusionConfig(grid_size=32)))
-        run_all_stages(ctx)
-    except FetchError as exc:
-        skip_or_fail(f"cannot download the demo or the model: {exc}")
-    return ctx
+def harvested(multiperson_demo_round):
+    return multiperson_demo_round
 
 
 def test_every_view_person_has_its_own_crop_heatmaps(harvested):
@@ -60,11 +46,11 @@ def test_each_person_is_harvested_from_its_own_crops(harvested):
     group, rig = harvested.round, harvested.session.rig
     members = np.asarray(group["members"][:])
     for person in longest:
-        rois = person_rois(group, person.person_index)  # (F, C, 2, 3): its own crop, NaN where not in the view
+        rois = person.rois  # (F, C, 2, 3): its own crop, NaN where not in the view
         inside = members[:, person.person_index] >= 0
         np.testing.assert_array_equal(np.isfinite(rois).all(axis=(-1, -2)), inside)
         frame = int(np.flatnonzero(person.present)[0])
-        heatmaps = person_heatmaps(group, frame, person.person_index)
+        heatmaps = person.heatmaps(frame)
         assert heatmaps.shape[:2] == (4, person.num_joints)
         assert not heatmaps[~inside[frame]].any()
         # The harvested joints reproject onto the person's own 2D joints in its views.

@@ -18,7 +18,7 @@ from harvest_tasks.products.personalize.evaluate import reference_figures, refer
 from harvest_tasks.products.personalize.targets import gaussian_heatmaps
 from harvest_tasks.session.loading import SessionError, load_session
 from harvest_tasks.store.layout import open_session, round_group
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.products.rounds import finished_round_group
 from harvest_tasks.synthetic.scenes import make_synthetic_session, person_roi, walking_sequence
 from storage_schemas.configs import PipelineConfig
 from storage_schemas.skeleton import load_skeleton
@@ -130,7 +130,7 @@ def _round(group, mean, selected, rois=None, frame_stop=None):
     r.create_array("selected", data=selected[:, None])
     if rois is not None:
         r.create_array("rois", data=rois)
-    r.attrs.update({"frame_start": 0, "frame_stop": frame_stop or len(mean)})
+    r.attrs.update({"frame_start": 0, "frame_stop": frame_stop or len(mean), "evidence": "subject"})
     return r
 
 

@@ -28,7 +28,7 @@ from harvest_tasks.products.report import (
 from harvest_tasks.products.report.html import DATA_ELEMENT_ID
 from harvest_tasks.products.report.pictures import PEAK_RGB, _scale
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.products.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 

@@ -32,7 +32,7 @@ from harvest_tasks.products.report.html import DATA_ELEMENT_ID
 from harvest_tasks.products.report.pictures import CANVAS_GREY, _scale
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.store.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons
 from harvest_tasks.synthetic.multiperson import make_multiperson_session
 from storage_schemas.configs import FusionConfig, PipelineConfig
 

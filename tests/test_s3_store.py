@@ -11,8 +11,9 @@ from moto.server import ThreadedMotoServer
 
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.layout import mark_done, open_session, pending_chunks, require_array, reset_stage, round_group
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.store.done import mark_done, pending_chunks, reset_stage
+from harvest_tasks.store.layout import open_session, require_array, round_group
+from harvest_tasks.products.rounds import finished_round_group
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import PipelineConfig
 

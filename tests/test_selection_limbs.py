@@ -60,7 +60,7 @@ def test_limb_lengths_error_names_limb():
 def test_limb_refinement_solves_refine_frames_evenly_spaced_frames(tmp_path, monkeypatch, refine_frames):
     from harvest_tasks import stages
     from harvest_tasks.session.loading import load_session
-    from harvest_tasks.stages import limbs as limbs_module
+    from harvest_tasks.evidence import person_frames
     from harvest_tasks.synthetic.scenes import make_synthetic_session
     from storage_schemas.configs import PipelineConfig
 
@@ -72,10 +72,10 @@ def test_limb_refinement_solves_refine_frames_evenly_spaced_frames(tmp_path, mon
 
     def counting(ctx, frames, *args):
         solved.extend(int(f) for f in frames)
-        return harvest_frames(ctx, frames, *args)
+        return harvest_person_frames(ctx, frames, *args)
 
-    harvest_frames = limbs_module.harvest_frames
-    monkeypatch.setattr(limbs_module, "harvest_frames", counting)
+    harvest_person_frames = person_frames.harvest_person_frames
+    monkeypatch.setattr(person_frames, "harvest_person_frames", counting)
     for stage in ("heatmaps", "persons", "cubes", "limbs"):
         stages.STAGE_FUNCTIONS[stage](ctx)
     assert solved == np.linspace(0, 11, refine_frames).round().astype(int).tolist()

@@ -148,7 +148,7 @@ def _tiny_harvested_session(tmp_path, rig, num_frames=12):
     r.create_array("rois", data=np.stack([[person_roi(pixels[f, c], 64) for c in range(4)] for f in range(num_frames)]))
     for stage in ("ps", "selection"):
         r.create_array(f"done/{stage}", data=np.ones(1, bool))
-    r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0})
+    r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0, "evidence": "subject"})
     return session, store
 
 

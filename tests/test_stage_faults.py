@@ -11,9 +11,11 @@ import zarr
 
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.stages.inputs import HeatmapError
-from harvest_tasks.store.layout import STORE_FORMAT_VERSION, ChunkError, StoreError, open_session
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.evidence.checks import HeatmapError
+from harvest_tasks.store.errors import StoreError
+from harvest_tasks.store.layout import STORE_FORMAT_VERSION, open_session
+from harvest_tasks.store.reads import ChunkError
+from harvest_tasks.products.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session, write_heatmap_store
 from storage_schemas.configs import PipelineConfig
 

@@ -15,12 +15,13 @@ import harvest_tasks.products.personalize.rounds as rounds
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.geometry.crops import crop_affine, warp
-from harvest_tasks.heatmaps.video import open_frames
+from harvest_tasks.heatmaps.video.opening import open_frames
 from harvest_tasks.products.exports import ExportError, export_training_set, open_training_set
 from harvest_tasks.products.personalize import PersonalizeConfig, personalize_round, view_annotations
 from harvest_tasks.products.single_view import camera_targets, root_indices, single_view_samples
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.store.layout import mark_done, open_session, require_array, round_group
+from harvest_tasks.store.done import mark_done
+from harvest_tasks.store.layout import open_session, require_array, round_group
 from harvest_tasks.synthetic.scenes import person_roi, walking_sequence
 from storage_schemas.configs import PipelineConfig
 from storage_schemas.skeleton import load_skeleton
@@ -67,7 +68,8 @@ def _write_round(store, session, arrays, heatmaps_shape):
     require_array(r, "crop_heatmaps" if "crop_rois" in arrays else "heatmaps", heatmaps_shape, np.float16, F)
     for stage in ("ps", "selection"):
         mark_done(r, stage, 1, 0)
-    r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0, "frame_stop": F})
+    r.attrs.update({"heatmap_model": "hourglass", "frame_start": 0, "frame_stop": F,
+                    "evidence": "video-people" if "crop_rois" in arrays else "subject"})
     return r
 
 

@@ -28,7 +28,7 @@ def test_warm_up_loads_the_model_the_stage_will_ask_for(monkeypatch):
     monkeypatch.setattr("harvest_tasks.heatmaps.shared_models.load_detector",
                         lambda device: SimpleNamespace(detect=lambda image: []))
     config = PipelineConfig(heatmaps=HeatmapConfig(model="hourglass"))
-    warm_up(SimpleNamespace(evidence="video"), config).join(timeout=120)
+    warm_up(SimpleNamespace(inputs="video"), config).join(timeout=120)
     assert loaded == ["hourglass"]
     model = shared_models.inference_model("hourglass", "cpu")  # what the stage asks for: no second load
     assert loaded == ["hourglass"] and model.model_id == "hourglass"
@@ -41,11 +41,11 @@ def test_warm_up_never_raises(monkeypatch):
     escaped = []
     monkeypatch.setattr(shared_models, "inference_model", broken)
     monkeypatch.setattr(threading, "excepthook", escaped.append)
-    thread = warm_up(SimpleNamespace(evidence="video"), PipelineConfig())
+    thread = warm_up(SimpleNamespace(inputs="video"), PipelineConfig())
     thread.join(timeout=120)
     assert not thread.is_alive() and escaped == []
     # sessions without video load no model
-    warm_up(SimpleNamespace(evidence="heatmaps"), PipelineConfig()).join(timeout=120)
+    warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig()).join(timeout=120)
 
 
 def test_warm_up_imports_the_stages_for_every_kind_of_session():
@@ -53,7 +53,7 @@ def test_warm_up_imports_the_stages_for_every_kind_of_session():
     code = ("import sys; from types import SimpleNamespace; from flows.warm_up import warm_up; "
             "from storage_schemas.configs import PipelineConfig; "
             "assert 'harvest_tasks.stages.ps' not in sys.modules and 'torch' not in sys.modules; "
-            "warm_up(SimpleNamespace(evidence='heatmaps'), PipelineConfig()).join(timeout=120); "
+            "warm_up(SimpleNamespace(inputs='heatmaps'), PipelineConfig()).join(timeout=120); "
             "print(all(m in sys.modules for m in ('torch', 'harvest_tasks.stages.ps', 'harvest_tasks.stages.cubes')))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                           cwd=Path(__file__).parents[1])

@@ -14,14 +14,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import torch
 
-from harvest_tasks.fusion.unaries import FusionCamera
 from harvest_tasks.geometry.crops import Roi, heatmap_affine
-from harvest_tasks.multiperson.association import Person3D
-from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
-from storage_schemas.configs import FusionConfig, PersonPSConfig, PSConfig
+from storage_schemas.configs import PersonPSConfig
 
 
 def person_limb_lengths(poses: np.ndarray, parents: Sequence[int]) -> np.ndarray:
@@ -39,15 +35,6 @@ def person_limb_lengths(poses: np.ndarray, parents: Sequence[int]) -> np.ndarray
             if len(shown) or len(everyone):
                 lengths[person, joint] = np.median(shown if len(shown) else everyone)
     return lengths
-
-
-def person_views2d(person: Person3D, people2d: Sequence[np.ndarray]) -> np.ndarray:
-    """(C, J, 3) the person's own 2D joints (x, y px, confidence) in each of its member views, NaN
-    in the others; people2d: per view the (P_v, J, 3) 2D people given to the association."""
-    views = np.full((len(people2d), len(person.joints), 3), np.nan)
-    for view, index in person.members.items():
-        views[view] = people2d[view][index]
-    return views
 
 
 def keypoint_heatmaps(views2d: np.ndarray, config: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
@@ -78,18 +65,3 @@ def person_cube(joints: np.ndarray, side: float) -> np.ndarray:
     """(4,) cube centre (the middle of the known joints' (J, 3) bounding box) and side."""
     known = joints[np.isfinite(joints).all(-1)]
     return np.append((known.min(0) + known.max(0)) / 2, side)
-
-
-def refine_person(person: Person3D, people2d: Sequence[np.ndarray], cameras: list[FusionCamera],
-                  limb_lengths: np.ndarray, parents: tuple[int, ...], fusion: FusionConfig = FusionConfig(),
-                  ps: PSConfig = PSConfig(), config: PersonPSConfig = PersonPSConfig()) -> FrameMarginals:
-    """The PS marginals of one person found by `associate_frame` in this frame.
-
-    people2d: the frame's 2D people per view, as given to the association; cameras: the rig's
-    `fusion_cameras`; limb_lengths (J,) this person's, world units (`person_limb_lengths`).
-    """
-    heatmaps, rois = keypoint_heatmaps(person_views2d(person, people2d), config)
-    dtype = cameras[0].params.matrix.dtype
-    return harvest_frame(torch.as_tensor(heatmaps, dtype=dtype), torch.as_tensor(rois, dtype=dtype), cameras,
-                         torch.as_tensor(person_cube(person.joints, config.cube_side), dtype=dtype), parents,
-                         limb_lengths, fusion, ps)

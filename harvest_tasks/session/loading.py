@@ -114,28 +114,35 @@ class Session:
         return zarr.open_group(str(self.root / self.manifest.heatmaps), mode="r")
 
     @property
-    def evidence(self) -> str:
-        """What the views give: "heatmaps" (the session's heatmaps.zarr), "keypoints" (2D keypoint
+    def inputs(self) -> str:
+        """What the session brings: "heatmaps" (its own heatmaps.zarr), "keypoints" (2D keypoint
         JSON, several people per view) or "video" (the 2D model runs on the videos)."""
         if self.manifest.heatmaps is not None:
             return "heatmaps"
         return "keypoints" if self.manifest.keypoints is not None else "video"
 
-    @property
-    def multi_person(self) -> bool:
-        """Whether the session's views hold several people to find: a keypoint session; a video
-        session or one of full-frame (bottom-up) heatmaps, unless `persons = 1` (the one subject the
-        3D tracker, or the heatmaps' single peaks, follow)."""
-        if self.evidence == "keypoints":
-            return True
-        return self.manifest.persons != 1 and (self.evidence == "video" or self.bottom_up)
+    @cached_property
+    def evidence(self) -> str:
+        """The kind of 2D evidence the session's rounds hold, decided here once (harvest_tasks/evidence,
+        one adapter per kind; docs/architecture.md, Evidence): "keypoints" (every view's 2D people);
+        "full-frame" (its own full-frame heatmaps, every person's peaks in one map, as bottom-up models
+        give them); "video-people" (a video of several people: one crop per 2D person); "subject"
+        (one subject's crops: its own crop heatmaps, or the 2D model on a video with `persons = 1`,
+        or full-frame heatmaps with `persons = 1`, whose single peaks follow one subject)."""
+        if self.inputs == "keypoints":
+            return "keypoints"
+        if self.manifest.persons == 1:
+            return "subject"
+        if self.inputs == "video":
+            return "video-people"
+        return "full-frame" if self.full_frame_heatmaps else "subject"
 
     @cached_property
-    def bottom_up(self) -> bool:
+    def full_frame_heatmaps(self) -> bool:
         """Whether the session's own heatmaps are full-frame, as bottom-up models give them (one map
         holds every person's peaks): the first frame's ROI of every camera maps its whole image into
         the heatmap (letterboxed). Crop heatmaps map a part of the image only."""
-        if self.evidence != "heatmaps":
+        if self.inputs != "heatmaps":
             return False
         source = self.external_heatmaps
         rois = np.asarray(source["rois"][0], np.float64)[self.external_camera_map]  # (C, 2, 3)
@@ -151,7 +158,7 @@ class Session:
     @property
     def max_view_people(self) -> int:
         """The most 2D people one view of one frame can hold in the store (keypoints2d's K)."""
-        if self.evidence == "keypoints":
+        if self.inputs == "keypoints":
             return int(self.keypoints.shape[2])
         return int(self.manifest.persons or DEFAULT_PERSONS) + VIDEO_EXTRA_DETECTIONS
 
@@ -193,9 +200,10 @@ class Session:
         """Frames available in the inputs (the shortest camera decides)."""
         if self.external_heatmaps is not None:
             return int(self.external_heatmaps["heatmaps"].shape[0])
-        if self.evidence == "keypoints":
+        if self.inputs == "keypoints":
             return int(self.keypoints.shape[0])
-        from harvest_tasks.heatmaps.video import VideoError, common_frame_count
+        from harvest_tasks.heatmaps.video.frame_source import VideoError
+        from harvest_tasks.heatmaps.video.opening import common_frame_count
 
         try:
             return common_frame_count({c: self.root / self.manifest.videos[c] for c in self.camera_names})
@@ -316,4 +324,5 @@ def load_session(path: str | Path, frames: FrameRange | None = None) -> Session:
             raise SessionError(f"session {root}: no video for calibrated cameras {missing} (found {sorted(manifest.videos)})")
         _refuse_uncalibrated(session, list(manifest.videos), f"session {root} has videos")
     session.frames  # validates the frame range against the recordings
+    session.evidence  # the kind of evidence, decided once: every stage and product asks its adapter
     return session

@@ -16,37 +16,22 @@ import zarr
 from pydantic import BaseModel
 
 from harvest_tasks import __version__
+from harvest_tasks.evidence import Evidence, evidence_adapter, every_evidence_array
+from harvest_tasks.evidence.checks import check_external_heatmaps
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.stages.inputs import check_external_heatmaps
-from harvest_tasks.store.layout import (
-    ChunkPlan,
-    StoreError,
-    done_flags,
-    mark_done,
-    open_session,
-    pending_chunks,
-    pending_chunks_read_only,
-    require_array,
-    reset_stage,
-    round_group,
-    session_uri,
-    stage_record,
-    unreadable_blocks,
-)
+from harvest_tasks.chunk_plan import ChunkPlan
+from harvest_tasks.store.done import done_flags, mark_done, pending_chunks, reset_stage, stage_record
+from harvest_tasks.store.errors import StoreError
+from harvest_tasks.store.layout import open_session, pending_chunks_read_only, require_array, round_group
+from harvest_tasks.store.reads import unreadable_blocks
+from harvest_tasks.store.uris import session_uri
+from harvest_tasks.store.schema import PERSON_STAGES, ArraySpec, person_stage_arrays
 from storage_schemas.configs import PipelineConfig
 
 STAGE_VERSIONS = {"heatmaps": 2, "persons": 1, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
 STAGES = tuple(STAGE_VERSIONS)
 CHUNKED_STAGES = ("heatmaps", "ps")
-# What the heatmaps stage may write, by the session's evidence (output_specs("heatmaps")).
-EVIDENCE_ARRAYS = ("heatmaps", "rois", "keypoints2d", "crop_heatmaps", "crop_rois")
-# Stages whose arrays have a person axis: their shapes are known once `persons` has found the people.
-PERSON_STAGES = ("persons", "cubes", "limbs", "ps", "selection")
-
 Progress = Callable[[str, int, int], None]
-# The columns of the round's `persons` table: the person's id and its first and last session frame
-# and the number of frames it is present in.
-PERSON_COLUMNS = ("id", "first_frame", "last_frame", "frames_present")
 
 
 class StageResult(BaseModel):
@@ -58,17 +43,6 @@ class StageResult(BaseModel):
     seconds: float
     figures: dict[str, float] = {}
     cached: bool = False  # answered from the orchestrator's cache, without running
-
-
-@dataclass(frozen=True)
-class ArraySpec:
-    """One output array of a stage, chunked along frames (axis 0) by the round's chunk plan
-    unless `chunk_length` is given."""
-
-    shape: tuple[int, ...]
-    dtype: Any
-    fill_value: Any = 0
-    chunk_length: int | None = None
 
 
 def _key(*parts: object) -> str:
@@ -89,6 +63,11 @@ class HarvestContext:
     def __post_init__(self) -> None:
         frames = self.session.frames
         self.plan = ChunkPlan(frames.start, frames.stop, self.config.chunk_frames)
+
+    @cached_property
+    def evidence(self) -> Evidence:
+        """The adapter of the session's kind of evidence (decided when it loaded)."""
+        return evidence_adapter(self.session.evidence)
 
     @cached_property
     def group(self) -> zarr.Group:
@@ -118,8 +97,10 @@ class HarvestContext:
         return group
 
     def round_attributes(self) -> dict[str, Any]:
-        """What the round group records of the run that writes it: code version and frames."""
-        return {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop}
+        """What the round group records of the run that writes it: code version, frames and the
+        kind of evidence, which every product reads the round's people through."""
+        return {"code_version": __version__, "frame_start": self.plan.start, "frame_stop": self.plan.stop,
+                "evidence": self.session.evidence}
 
     @property
     def uri(self) -> str:
@@ -131,10 +112,8 @@ class HarvestContext:
         if self.precomputed_keys is not None:
             return dict(self.precomputed_keys)
         cfg = self.config
-        model_hash = self.heatmap_model.weights_sha256 if self.session.evidence == "video" else self.session.evidence
-        if self.session.multi_person and self.session.evidence == "heatmaps":  # the stage groups them too
-            model_hash = f"bottom-up {cfg.persons.bottom_up.digest()}"
-        keys = {"heatmaps": _key(self.session.input_digest(), cfg.heatmaps.digest(), model_hash, cfg.chunk_frames,
+        evidence_digest = self.evidence.evidence_digest(self)
+        keys = {"heatmaps": _key(self.session.input_digest(), cfg.heatmaps.digest(), evidence_digest, cfg.chunk_frames,
                                  STAGE_VERSIONS["heatmaps"], self.plan.start, self.plan.stop)}
         keys["persons"] = _key(keys["heatmaps"], cfg.persons.digest(), STAGE_VERSIONS["persons"])
         keys["cubes"] = _key(keys["persons"], cfg.cube.digest(), STAGE_VERSIONS["cubes"])
@@ -146,7 +125,7 @@ class HarvestContext:
     @cached_property
     def heatmap_model(self):
         from harvest_tasks.device import default_device
-        from harvest_tasks.heatmaps.registry import inference_model
+        from harvest_tasks.heatmaps.shared_models import inference_model
 
         return inference_model(self.config.heatmaps.model, default_device())
 
@@ -177,7 +156,7 @@ class HarvestContext:
         people_known = self.num_persons is not None
         if "heatmaps" in stages and not done_flags(self.round, "heatmaps").any():
             # Evidence of another layout (the session's `persons` changed) must not be read as this one's.
-            for name in set(EVIDENCE_ARRAYS) - set(self.output_specs("heatmaps")):
+            for name in every_evidence_array() - set(self.output_specs("heatmaps")):
                 if name in self.round:
                     del self.round[name]
         for stage in stages:
@@ -195,7 +174,7 @@ class HarvestContext:
         """The session's own heatmaps and ROIs of the heatmap chunks this run will compute (read
         only: nothing is written before they pass)."""
         source = self.session.external_heatmaps
-        if self.session.evidence == "video":
+        if self.session.inputs == "video":
             self.check_video_sizes()
         if source is None:
             return
@@ -208,7 +187,7 @@ class HarvestContext:
 
     def check_video_sizes(self) -> None:
         """Warn (never fail) where a camera's video is not the size its calibration is for."""
-        from harvest_tasks.heatmaps.video import open_frames
+        from harvest_tasks.heatmaps.video.opening import open_frames
         from harvest_tasks.session.calibration import check_video_sizes
 
         sizes = {}
@@ -274,41 +253,11 @@ class HarvestContext:
     def output_specs(self, stage: str, persons: int | None = None) -> dict[str, ArraySpec]:
         """The arrays `stage` writes, by name; `persons` people (default: the round's, else 1),
         on axis 1 of every per-person array (docs/formats.md, Store layout)."""
-        frames, cameras, joints = self.plan.num_frames, len(self.session.camera_names), self.session.skeleton.num_joints
-        if stage == "heatmaps":  # the model's heatmap size is only looked up here: loading it is slow
-            views = {"heatmaps": ArraySpec((frames, cameras, joints, *self.heatmap_size()), np.float16),
-                     "rois": ArraySpec((frames, cameras, 2, 3), np.float64)}
-            if not self.session.multi_person:
-                return views
-            most = self.session.max_view_people
-            people2d = {"keypoints2d": ArraySpec((frames, cameras, most, joints, 3), np.float32, np.nan)}
-            if self.session.evidence == "keypoints":
-                return people2d
-            if self.session.evidence == "heatmaps":  # bottom-up: every person's peaks in one map per view
-                return {**views, **people2d}
-            return {**people2d,
-                    "crop_heatmaps": ArraySpec((frames, cameras, most, joints, *self.heatmap_size()), np.float16),
-                    "crop_rois": ArraySpec((frames, cameras, most, 2, 3), np.float64, np.nan)}
-        window = min(self.config.ps.window, self.config.fusion.grid_size)
-        people = persons or self.num_persons or 1
-        return {
-            "persons": {"persons": ArraySpec((people, len(PERSON_COLUMNS)), np.int64, -1, chunk_length=people),
-                        "present": ArraySpec((frames, people), bool),
-                        "members": ArraySpec((frames, people, cameras), np.int16, -1),
-                        "person_joints": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
-                        "person_views": ArraySpec((frames, people, joints), np.int8)},
-            "cubes": {"peaks": ArraySpec((frames, people, cameras, joints, 3), np.float32, np.nan),
-                      "triangulated": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
-                      "triangulated_inliers": ArraySpec((frames, people, joints), np.int8),
-                      "cubes": ArraySpec((frames, people, 4), np.float64, np.nan)},
-            "limbs": {"limb_lengths": ArraySpec((people, joints), np.float64, np.nan, chunk_length=people)},
-            "ps": {"marginals": ArraySpec((frames, people, joints, window, window, window), np.float16),
-                   "marginal_origin": ArraySpec((frames, people, joints, 3), np.int16),
-                   "marginal_mass": ArraySpec((frames, people, joints), np.float32),
-                   "mean": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
-                   "cov": ArraySpec((frames, people, joints, 3, 3), np.float32, np.nan)},
-            "selection": {"selected": ArraySpec((frames, people, joints), bool)},
-        }[stage]
+        if stage == "heatmaps":  # the model's heatmap size is only looked up there: loading it is slow
+            return self.evidence.evidence_arrays(self)
+        return person_stage_arrays(stage, self.plan.num_frames, persons or self.num_persons or 1,
+                                   len(self.session.camera_names), self.session.skeleton.num_joints,
+                                   min(self.config.ps.window, self.config.fusion.grid_size))
 
     def outputs(self, stage: str, replace: bool = False, persons: int | None = None) -> dict[str, zarr.Array]:
         """The output arrays of `stage`, created where missing (see require_array for `replace`)."""

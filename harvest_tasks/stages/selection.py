@@ -8,7 +8,8 @@ import numpy as np
 
 from harvest_tasks.selection.rules import select
 from harvest_tasks.stages.context import HarvestContext, StageResult
-from harvest_tasks.store.layout import mark_done, read_array
+from harvest_tasks.store.done import mark_done
+from harvest_tasks.store.reads import read_array
 
 
 def selection_stage(ctx: HarvestContext) -> StageResult:

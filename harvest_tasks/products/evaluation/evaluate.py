@@ -33,8 +33,14 @@ from harvest_tasks.products.evaluation import metrics
 from harvest_tasks.products.evaluation.no_groundtruth import DEFAULT_MAX_FRAMES, LocoResult, leave_one_camera_out
 from harvest_tasks.products.report import default_report_dir
 from harvest_tasks.products.report._io import join, write_bytes
-from harvest_tasks.products.report.figures import RoundData, align_groundtruth, load_groundtruth, round_figures
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.products.report.figures import (
+    RoundData,
+    align_groundtruth,
+    load_groundtruth_persons,
+    person_truths,
+    round_figures,
+)
+from harvest_tasks.products.rounds import read_finished_persons, read_finished_round
 from storage_schemas.configs import PipelineConfig
 
 EVALUATION_JSON, EVALUATION_MD, EVALUATION_PNG = "evaluation.json", "evaluation.md", "evaluation.png"
@@ -68,6 +74,18 @@ class GroundTruthMetrics(BaseModel):
     mpjpe_selected_per_joint: dict[str, float | None]
 
 
+class PersonEvaluation(BaseModel):
+    """One person's figures, over the frames it is present in."""
+
+    person: int  # its track id (the round's persons table)
+    frames_present: int
+    reprojection_px: float | None
+    reprojection_px_selected: float | None
+    limb_stability_pct_median: float | None
+    loco_median_px: float | None = None
+    groundtruth: GroundTruthMetrics | None = None  # against the true person matched to it
+
+
 class EvaluationResult(BaseModel):
     session_id: str
     round_index: int
@@ -87,6 +105,11 @@ class EvaluationResult(BaseModel):
     groundtruth: GroundTruthMetrics | None = None
     reference: GroundTruthMetrics | None = None  # the ground-truth metrics, against a reference harvest
     reference_source: str | None = None
+    # Several people: each one's figures; the round's own (above) pool every person, the ground-truth
+    # metrics every matched person's frames.
+    persons: list[PersonEvaluation] = []
+    groundtruth_people: int | None = None  # true people in the ground truth
+    matched_people: int | None = None  # of those, matched to a harvested person
     units: str = "3D: world units (metres for Pose2Sim/Qualisys calibrations); 2D: image pixels"
     files: dict[str, str] = {}
 
@@ -106,6 +129,14 @@ class EvaluationResult(BaseModel):
         if g is not None:
             lines.append(f"  MPJPE all / selected: {_fmt(g.mpjpe_all)} / {_fmt(g.mpjpe_selected)}; PA-MPJPE "
                          f"{_fmt(g.pa_mpjpe_all)} / {_fmt(g.pa_mpjpe_selected)}; 3D PCP {_fmt(g.pcp, 3, 100)}%")
+        if self.matched_people is not None and len(self.persons) > 1:
+            lines.append(f"  {self.matched_people} of {self.groundtruth_people} true people matched")
+        for person in self.persons if len(self.persons) > 1 else []:
+            truth = person.groundtruth
+            lines.append(f"  person {person.person} ({person.frames_present} frames): reprojection "
+                         f"{_fmt(person.reprojection_px)} px, leave-one-camera-out {_fmt(person.loco_median_px)} px"
+                         + ("" if truth is None else f", MPJPE {_fmt(truth.mpjpe_all)}, PA-MPJPE "
+                            f"{_fmt(truth.pa_mpjpe_all)}, 3D PCP {_fmt(truth.pcp, 3, 100)}%"))
         r = self.reference
         if r is not None:
             lines.append(f"  against {self.reference_source}: MPJPE all / selected {_fmt(r.mpjpe_all)} / "
@@ -142,6 +173,14 @@ class EvaluationResult(BaseModel):
                       "| camera | held out, all px | held out, selected px | in sample px |", "|---|---|---|---|"]
             lines += [f"| {c.camera} | {_fmt(c.median_px)} | {_fmt(c.median_px_selected)} | {_fmt(c.in_sample_px)} |"
                       for c in self.loco.cameras]
+        if len(self.persons) > 1:
+            lines += ["", "| person | frames | reprojection px | leave-one-camera-out px | MPJPE | PA-MPJPE | 3D PCP % |",
+                      "|---|---|---|---|---|---|---|"]
+            for person in self.persons:
+                truth = person.groundtruth
+                lines.append(f"| {person.person} | {person.frames_present} | {_fmt(person.reprojection_px)} | "
+                             f"{_fmt(person.loco_median_px)} | {_fmt(truth.mpjpe_all if truth else None)} | "
+                             f"{_fmt(truth.pa_mpjpe_all if truth else None)} | {_fmt(truth.pcp if truth else None, 3, 100)} |")
         if g is not None:
             lines += ["", "| joint | MPJPE all | MPJPE selected |", "|---|---|---|"]
             lines += [f"| {j} | {_fmt(v)} | {_fmt(g.mpjpe_selected_per_joint.get(j))} |" for j, v in g.mpjpe_per_joint.items()]
@@ -153,20 +192,28 @@ class EvaluationResult(BaseModel):
 
 def groundtruth_metrics(data: RoundData, groundtruth: np.ndarray, alpha: float = 0.5,
                         limbs: Sequence[tuple[str, str]] | None = None) -> GroundTruthMetrics:
-    """Ground-truth metrics of a round; `groundtruth` (F, J, 3) aligned with the round's frames and
-    joint names (NaN where unknown)."""
-    names = list(data.joint_names)
-    pred, gt, sel = data.mean, np.asarray(groundtruth, np.float64), data.selected
-    limbs = list(limbs) if limbs is not None else metrics.default_pcp_limbs(names, data.skeleton.edges)
-    all_limbs = list(dict.fromkeys([*map(tuple, data.skeleton.edges), *map(tuple, limbs)]))
+    """Ground-truth metrics of one person of a round; `groundtruth` (F, J, 3) aligned with the
+    round's frames and joint names (NaN where unknown)."""
+    return pose_metrics(data.mean, groundtruth, data.selected, data.joint_names, data.skeleton.edges, alpha, limbs)
+
+
+def pose_metrics(pred: np.ndarray, groundtruth: np.ndarray, selected: np.ndarray, names: Sequence[str],
+                 edges: Sequence[tuple[str, str]], alpha: float = 0.5,
+                 limbs: Sequence[tuple[str, str]] | None = None) -> GroundTruthMetrics:
+    """Ground-truth metrics of poses pred (N, J, 3) against groundtruth (N, J, 3) (NaN where
+    unknown), selected (N, J); `names` the joints, `edges` the skeleton's tree."""
+    names = list(names)
+    gt = np.asarray(groundtruth, np.float64)
+    limbs = list(limbs) if limbs is not None else metrics.default_pcp_limbs(names, edges)
+    all_limbs = list(dict.fromkeys([*map(tuple, edges), *map(tuple, limbs)]))
     per_limb = metrics.pcp_per_limb(pred, gt, metrics.limb_indices(names, all_limbs), alpha)
     chosen = metrics.limb_indices(names, limbs)
     per_joint = metrics.mpjpe_per_joint(pred, gt)
-    per_joint_sel = metrics.mpjpe_per_joint(pred, gt, sel)
+    per_joint_sel = metrics.mpjpe_per_joint(pred, gt, selected)
     return GroundTruthMetrics(
-        mpjpe_all=_f(metrics.mpjpe(pred, gt)), mpjpe_selected=_f(metrics.mpjpe(pred, gt, sel)),
-        pa_mpjpe_all=_f(metrics.pa_mpjpe(pred, gt)), pa_mpjpe_selected=_f(metrics.pa_mpjpe(pred, gt, sel)),
-        pcp=_f(metrics.pcp(pred, gt, chosen, alpha)), pcp_selected=_f(metrics.pcp(pred, gt, chosen, alpha, sel)),
+        mpjpe_all=_f(metrics.mpjpe(pred, gt)), mpjpe_selected=_f(metrics.mpjpe(pred, gt, selected)),
+        pa_mpjpe_all=_f(metrics.pa_mpjpe(pred, gt)), pa_mpjpe_selected=_f(metrics.pa_mpjpe(pred, gt, selected)),
+        pcp=_f(metrics.pcp(pred, gt, chosen, alpha)), pcp_selected=_f(metrics.pcp(pred, gt, chosen, alpha, selected)),
         pcp_alpha=float(alpha),
         pcp_per_limb={f"{a}-{b}": _f(v) for (a, b), v in zip(all_limbs, per_limb)},
         pcp_limbs=[f"{a}-{b}" for a, b in limbs],
@@ -175,13 +222,23 @@ def groundtruth_metrics(data: RoundData, groundtruth: np.ndarray, alpha: float =
     )
 
 
-def _session_groundtruth(session, data: RoundData) -> np.ndarray | None:
+def pooled_groundtruth_metrics(persons: Sequence[RoundData], truths: Sequence[np.ndarray | None]) -> GroundTruthMetrics | None:
+    """The metrics over every matched person's frames, pooled (None when no person is matched)."""
+    matched = [(person, truth) for person, truth in zip(persons, truths) if truth is not None]
+    if not matched:
+        return None
+    first = matched[0][0]
+    return pose_metrics(np.concatenate([person.mean for person, _ in matched]),
+                        np.concatenate([truth for _, truth in matched]),
+                        np.concatenate([person.selected for person, _ in matched]),
+                        first.joint_names, first.skeleton.edges)
+
+
+def _groundtruth_path(session) -> Path | None:
     if session.manifest.groundtruth is None:
         return None
     path = session.root / session.manifest.groundtruth
-    if not path.exists():
-        return None
-    return align_groundtruth(load_groundtruth(path, data.joint_names), data.frame_start, data.num_frames)
+    return path if path.exists() else None
 
 
 def evaluation_png(result: EvaluationResult) -> bytes:
@@ -248,6 +305,12 @@ def reference_poses(reference_store: str | os.PathLike, reference_session, refer
     return np.asarray(ref.mean, np.float64)[first:last][:, index]
 
 
+def _truth_people(path: Path, data: RoundData) -> int:
+    """The true people of a groundtruth.npz present in any of the round's frames."""
+    people = align_groundtruth(load_groundtruth_persons(path, data.joint_names), data.frame_start, data.num_frames)
+    return int(np.isfinite(people).all(-1).any(axis=(0, 2)).sum())
+
+
 def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, out: str | os.PathLike | None = None,
                    config: PipelineConfig | None = None, loco: bool = True,
                    max_loco_frames: int | None = DEFAULT_MAX_FRAMES, min_score: float = 0.0, write: bool = True,
@@ -262,19 +325,28 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
 
     if not isinstance(session, Session):
         session = load_session(Path(session))
-    data = read_finished_round(str(store_uri), session.session_id, round_index)
+    persons = read_finished_persons(str(store_uri), session.session_id, round_index)
+    data = persons[0]
     if list(session.camera_names) != list(data.camera_names):
         raise HarvestError(f"session cameras {session.camera_names} do not match the store's {data.camera_names}")
-    groundtruth = _session_groundtruth(session, data)
+    truth_path = _groundtruth_path(session)
+    truths = person_truths(persons, truth_path) if truth_path is not None else [None] * len(persons)
     reference = None if reference_store is None else reference_poses(
         reference_store, session if reference_session is None else reference_session, reference_round, data)
-    figures = round_figures(data, session.rig, groundtruth, min_score=min_score)
+    figures = round_figures(persons, session.rig, truths, min_score=min_score)
     loco_result, skipped = None, None
     if loco and len(data.camera_names) >= 3:
-        loco_result = leave_one_camera_out(data, session.rig, config, max_loco_frames, min_score, figures=figures,
+        loco_result = leave_one_camera_out(persons, session.rig, config, max_loco_frames, min_score, figures=figures,
                                            progress=progress)
     elif loco:
         skipped = f"{len(data.camera_names)} cameras; it needs at least 3"
+    person_results = [PersonEvaluation(
+        person=person.person_id, frames_present=own.frames_present, reprojection_px=_f(own.reprojection_px),
+        reprojection_px_selected=_f(own.reprojection_px_selected),
+        limb_stability_pct_median=_f(own.limb_stability_pct_median),
+        loco_median_px=None if loco_result is None else loco_result.persons.get(str(person.person_id)),
+        groundtruth=None if truth is None else groundtruth_metrics(person, truth),
+    ) for person, own, truth in zip(persons, figures.persons, truths)]
     result = EvaluationResult(
         session_id=data.session_id or session.session_id, round_index=round_index, frame_start=data.frame_start,
         num_frames=data.num_frames, num_cameras=len(data.camera_names), num_joints=data.num_joints,
@@ -285,9 +357,12 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
         limb_stability_pct={k: _f(v) for k, v in figures.limb_stability_pct.items()},
         limb_lengths={k: _f(v) for k, v in figures.limb_lengths.items()},
         loco=loco_result, loco_skipped=skipped,
-        groundtruth=None if groundtruth is None else groundtruth_metrics(data, groundtruth),
+        groundtruth=pooled_groundtruth_metrics(persons, truths),
         reference=None if reference is None else groundtruth_metrics(data, reference),
         reference_source=None if reference is None else f"{reference_store} round {reference_round}",
+        persons=person_results,
+        groundtruth_people=None if truth_path is None else int(_truth_people(truth_path, data)),
+        matched_people=None if truth_path is None else sum(truth is not None for truth in truths),
     )
     if write:
         out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)

@@ -1,8 +1,8 @@
 """Checks of a round without ground truth.
 
-* Leave-one-camera-out (LOCO): for each camera h, the round is harvested again from the other
-  cameras only (fusion and exact PS via `harvest_tasks.ps.frame.harvest_frame` on the stored
-  heatmaps, ROIs and cubes, with the stored limb lengths), the new means are projected into h and
+* Leave-one-camera-out (LOCO): for each camera h, each person of the round is harvested again
+  from the other cameras only (fusion and exact PS via `harvest_tasks.ps.frame.harvest_frame` on
+  the person's own views, as its PS saw them, its stored cube and limb lengths), the new means are projected into h and
   compared with h's own heatmap peaks (the store's `peaks`). The median pixel distance says how
   well the other views predict a view they never saw: an error that a view's own evidence cannot
   hide. The cube and the limb lengths were estimated with every camera, so they are not held out.
@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -23,8 +24,9 @@ from harvest_tasks.device import default_device
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.products.report.figures import RoundData, RoundFigures, round_figures
+from harvest_tasks.products.rounds import as_persons
 from harvest_tasks.ps.frame import harvest_frame
-from harvest_tasks.store.rounds import read_subject
+from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import PipelineConfig
 
 DEFAULT_MAX_FRAMES = 64
@@ -53,8 +55,19 @@ class LocoResult(BaseModel):
     cameras: list[CameraLoco]
     median_px: float | None  # pooled over every held-out camera
     median_px_selected: float | None
-    frames: list[int]  # store frames evaluated
+    frames: list[int]  # store frames evaluated (of the first person; each person's are its own present ones)
     min_score: float
+    persons: dict[str, float | None] = {}  # track id -> the median over its held-out cameras
+
+
+@dataclass
+class LocoViews:
+    """One person's own views on the rows of a frame list it is present in with a cube."""
+
+    rows: np.ndarray  # (N,) indices into the frame list
+    heatmaps: np.ndarray  # (N, C, J, H, W) float32
+    rois: np.ndarray  # (N, C, 2, 3)
+    cubes: np.ndarray  # (N, 4)
 
 
 def sample_frames(num_frames: int, max_frames: int | None) -> np.ndarray:
@@ -64,44 +77,53 @@ def sample_frames(num_frames: int, max_frames: int | None) -> np.ndarray:
     return np.unique(np.linspace(0, num_frames - 1, max_frames).round().astype(int))
 
 
-def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], config: PipelineConfig = PipelineConfig(),
-               device: torch.device | None = None, progress: Callable[[int, int], None] | None = None) -> np.ndarray:
-    """(len(frames), J, 3) means harvested from every camera but `held_out`."""
-    if data.group is None or "heatmaps" not in data.group or data.rois is None:
-        raise HarvestError(f"round {data.round_index} of {data.session_id} has no heatmaps or rois to harvest again")
-    if "cubes" not in data.group or data.limb_lengths is None:
+def loco_views(data: RoundData, frames: Sequence[int], config: PipelineConfig = PipelineConfig()) -> LocoViews:
+    """The person's own views (its round's adapter's, as its PS saw them) and cubes on the frames
+    of `frames` it is present in with a cube, read once for every held-out camera."""
+    if data.group is None or "cubes" not in data.group or data.limb_lengths is None:
         raise HarvestError(f"round {data.round_index} of {data.session_id} has no cubes or limb lengths")
+    frames = np.asarray(frames, dtype=int)
+    cubes = np.asarray(read_array(data.group["cubes"], frames))[:, data.person_index]
+    rows = np.flatnonzero(data.present[frames] & np.isfinite(cubes).all(-1))
+    if not len(rows):
+        return LocoViews(rows, np.zeros((0,)), np.zeros((0,)), cubes[rows])
+    heatmaps, rois = data.views(frames[rows], config.persons)
+    return LocoViews(rows, heatmaps, rois, cubes[rows])
+
+
+def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], config: PipelineConfig = PipelineConfig(),
+               device: torch.device | None = None, progress: Callable[[int, int], None] | None = None,
+               views: LocoViews | None = None) -> np.ndarray:
+    """(len(frames), J, 3) means harvested from every camera but `held_out` (NaN in a frame the
+    person is absent from); `views`: loco_views of `frames`, read here when None."""
+    views = loco_views(data, frames, config) if views is None else views
     device = default_device(device)
     others = [c for c in data.camera_names if c != held_out]
     index = [data.camera_names.index(c) for c in others]
     cameras = fusion_cameras(rig.subset(others), device)
-    frames = np.asarray(frames, dtype=int)
-    heatmaps = data.group["heatmaps"].get_orthogonal_selection((frames, np.asarray(index)))
-    cubes = np.asarray(read_subject(data.group, "cubes", frames))
-    rois = data.rois[frames][:, index]
-    parents = data.skeleton.parents
-    out = np.empty((len(frames), data.num_joints, 3))
-    for i in range(len(frames)):
+    out = np.full((len(frames), data.num_joints, 3), np.nan)
+    for n, row in enumerate(views.rows):
         result = harvest_frame(
-            torch.as_tensor(heatmaps[i], device=device).float(),
-            torch.as_tensor(rois[i], dtype=torch.float32, device=device),
-            cameras, torch.as_tensor(cubes[i], dtype=torch.float32, device=device),
-            parents, data.limb_lengths, config.fusion, config.ps,
+            torch.as_tensor(views.heatmaps[n][index], device=device),
+            torch.as_tensor(views.rois[n][index], dtype=torch.float32, device=device),
+            cameras, torch.as_tensor(views.cubes[n], dtype=torch.float32, device=device),
+            data.skeleton.parents, data.limb_lengths, config.fusion, config.ps,
         )
-        out[i] = result.mean
+        out[row] = result.mean
         if progress is not None:
-            progress(i + 1, len(frames))
+            progress(n + 1, len(views.rows))
     return out
 
 
 def loco_errors(data: RoundData, rig, held_out: str, frames: Sequence[int], config: PipelineConfig = PipelineConfig(),
-                min_score: float = 0.0, device: torch.device | None = None, progress=None) -> np.ndarray:
+                min_score: float = 0.0, device: torch.device | None = None, progress=None,
+                views: LocoViews | None = None) -> np.ndarray:
     """(len(frames), J) pixel distance in `held_out` between the other cameras' harvest projected
     into it and its own heatmap peaks; NaN where a mean is missing or behind the camera, or the
     peak's score is below `min_score`."""
     if data.peaks is None:
         raise HarvestError(f"round {data.round_index} of {data.session_id} has no heatmap peaks (run the cubes stage)")
-    means = loco_means(data, rig, held_out, frames, config, device, progress)
+    means = loco_means(data, rig, held_out, frames, config, device, progress, views)
     finite = np.isfinite(means).all(-1)
     pixels, depth = rig[held_out].project_with_depth(np.where(finite[..., None], means, 0.0))
     peaks = data.peaks[np.asarray(frames, dtype=int), data.camera_names.index(held_out)]  # (F', J, 3)
@@ -110,31 +132,49 @@ def loco_errors(data: RoundData, rig, held_out: str, frames: Sequence[int], conf
     return np.where(bad, np.nan, error)
 
 
-def leave_one_camera_out(data: RoundData, rig, config: PipelineConfig | None = None,
+def leave_one_camera_out(data: RoundData | Sequence[RoundData], rig, config: PipelineConfig | None = None,
                          max_frames: int | None = DEFAULT_MAX_FRAMES, min_score: float = 0.0,
                          device: torch.device | None = None, figures: RoundFigures | None = None,
                          progress: Callable[[str, int, int], None] | None = None) -> LocoResult:
-    """LOCO for every camera (see the module doc) over at most `max_frames` evenly spaced frames.
-    `figures` (the round's own figures) give each camera's in-sample error; computed when None.
-    progress(stage, done, total)."""
-    if len(data.camera_names) < 3:
-        raise HarvestError(f"leave-one-camera-out needs at least 3 cameras, session {data.session_id} has "
-                         f"{len(data.camera_names)}")
+    """LOCO for every camera (see the module doc) of one person, or of every person pooled, over
+    at most `max_frames` evenly spaced frames of each person's own. `figures` (the round's own
+    figures) give each camera's in-sample error; computed when None. progress(stage, done, total)."""
+    persons = as_persons(data)
+    first = persons[0]
+    if len(first.camera_names) < 3:
+        raise HarvestError(f"leave-one-camera-out needs at least 3 cameras, session {first.session_id} has "
+                         f"{len(first.camera_names)}")
     config = config or PipelineConfig()
-    frames = sample_frames(data.num_frames, max_frames)
-    figures = figures or round_figures(data, rig, min_score=min_score)
-    selected = data.selected[frames]
+    figures = figures or round_figures(persons, rig, min_score=min_score)
+    errors: dict[str, list[np.ndarray]] = {camera: [] for camera in first.camera_names}
+    selected: list[np.ndarray] = []
+    per_person: dict[str, float | None] = {}
+    evaluated_frames = None
+    for person in persons:
+        present = np.flatnonzero(person.present)
+        frames = present[sample_frames(len(present), max_frames)]
+        evaluated_frames = frames if evaluated_frames is None else evaluated_frames
+        views = loco_views(person, frames, config)
+        own = []
+        for camera in first.camera_names:
+            label = f"loco without {camera}" + (f", person {person.person_id}" if len(persons) > 1 else "")
+            report = (lambda d, t, label=label: progress(label, d, t)) if progress else None
+            camera_errors = loco_errors(person, rig, camera, frames, config, min_score, device, report, views)
+            errors[camera].append(camera_errors)
+            own.append(camera_errors.ravel())
+        selected.append(person.selected[frames])
+        per_person[str(person.person_id)] = _median(np.concatenate(own))
+    selected_all = np.concatenate(selected)
     results, pooled, pooled_selected = [], [], []
-    for camera in data.camera_names:
-        report = (lambda d, t, camera=camera: progress(f"loco without {camera}", d, t)) if progress else None
-        errors = loco_errors(data, rig, camera, frames, config, min_score, device, report)
-        pooled.append(errors.ravel())
-        pooled_selected.append(errors[selected])
+    for camera in first.camera_names:
+        camera_errors = np.concatenate(errors[camera])
+        pooled.append(camera_errors.ravel())
+        pooled_selected.append(camera_errors[selected_all])
         results.append(CameraLoco(
-            camera=camera, median_px=_median(errors), median_px_selected=_median(errors[selected]),
-            count=int(np.isfinite(errors).sum()),
+            camera=camera, median_px=_median(camera_errors), median_px_selected=_median(camera_errors[selected_all]),
+            count=int(np.isfinite(camera_errors).sum()),
             in_sample_px=_float(figures.reprojection_px_per_camera.get(camera, float("nan"))),
         ))
     return LocoResult(cameras=results, median_px=_median(np.concatenate(pooled)),
                       median_px_selected=_median(np.concatenate(pooled_selected)),
-                      frames=[int(f) for f in frames], min_score=float(min_score))
+                      frames=[int(f) for f in evaluated_frames], min_score=float(min_score), persons=per_person)

@@ -39,7 +39,7 @@ def export_round(fmt: str, store_uri: str | os.PathLike, session, out: str | os.
     path written (the folder for coco), or for trc of several people the list of their files."""
     from harvest_tasks.session.loading import Session
     from harvest_tasks.store.layout import open_session
-    from harvest_tasks.store.rounds import finished_round_group
+    from harvest_tasks.products.rounds import finished_round_group
 
     session_id = session.session_id if isinstance(session, Session) else str(session)
     if fmt not in EXPORT_FORMATS:

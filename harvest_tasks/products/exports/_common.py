@@ -16,8 +16,8 @@ import numpy as np
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.store.atomic import atomic_file  # noqa: F401  (re-exported for the exports)
-from harvest_tasks.store.layout import local_path
-from harvest_tasks.store.rounds import RoundData
+from harvest_tasks.store.uris import local_path
+from harvest_tasks.products.rounds import RoundData
 
 
 class ExportError(HarvestError):

@@ -53,7 +53,7 @@ from harvest_tasks.products.exports._common import (
     project_means,
 )
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.rounds import RoundData, as_persons, read_finished_persons
+from harvest_tasks.products.rounds import RoundData, as_persons, read_finished_persons
 
 MARKER = "harvest_export.json"
 IMAGE_MODES = (None, "full", "crops")
@@ -158,7 +158,7 @@ def _check_target(out: Path) -> None:
 
 def _write_images(session: Session, datasets: dict[str, dict], root: Path, crops: bool, quality: int,
                   block: int = 32) -> None:
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
 
     for camera, dataset in datasets.items():
         folder = root / "images" / safe_file_name("camera", camera)

@@ -52,8 +52,8 @@ from harvest_tasks.products.exports._common import (
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.targets import every_person_rois, person_rows, project_to_heatmaps
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.layout import read_array
-from harvest_tasks.store.rounds import read_finished_round
+from harvest_tasks.store.reads import read_array
+from harvest_tasks.products.rounds import read_finished_round
 
 FORMAT_VERSION = 2
 DEFAULT_OFFSET = 0.5
@@ -109,16 +109,14 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
     out = local_target(out, "training-set")
     data = read_finished_round(str(store_uri), session.session_id, round_index)
     check_session(session, data)
-    if session.evidence == "keypoints":
-        raise ExportError(f"the training set needs video crops; keypoint session {session.session_id} has none")
     if not has_video(session):
         raise ExportError(f"session {session.session_id} has no video: a training set needs images")
+    if data.rois is None:
+        raise ExportError(f"the training set needs image crops; session {session.session_id} round {round_index} "
+                          f"has {data.evidence.kind} evidence without any")
     group = data.group
-    heatmaps = next((group[name] for name in ("heatmaps", "crop_heatmaps") if name in group), None)
-    if data.rois is None or heatmaps is None:
-        raise ExportError(f"session {session.session_id} round {round_index} has no heatmaps/rois")
     _check_target(out)
-    heatmap_size = int(heatmaps.shape[-1])
+    heatmap_size = int(data.heatmaps(0).shape[-1])
     size = int(input_size or 4 * heatmap_size)
     model_id = group.attrs.get("heatmap_model")
     offset = float(model_heatmap_offset(model_id) if heatmap_offset is None else heatmap_offset)
@@ -138,7 +136,7 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
     table = read_array(group["persons"]) if "persons" in group else None
     person_ids = np.arange(num_persons, dtype=np.int64) if table is None else np.asarray(table[:, 0], np.int64)
 
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
 
     with atomic_dir(out) as root:
         written = zarr.open_group(str(root), mode="w")

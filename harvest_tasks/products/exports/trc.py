@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from harvest_tasks.products.exports._common import ExportError, atomic_file, local_target
-from harvest_tasks.store.rounds import RoundData, read_finished_persons
+from harvest_tasks.products.rounds import RoundData, read_finished_persons
 
 AXES = ("pose2sim", "world")
 # TRC (X, Y, Z) = world[PERMUTATION]

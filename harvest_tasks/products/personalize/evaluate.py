@@ -24,9 +24,9 @@ import torch
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.evaluation import no_groundtruth
-from harvest_tasks.products.report.figures import RoundData
+from harvest_tasks.products.rounds import RoundData, finished_round_group, read_finished_persons
 from harvest_tasks.session.loading import Session
-from harvest_tasks.store.rounds import finished_round_group, read_subject
+from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import PipelineConfig
 
 __all__ = ["loco_errors", "reprojection_errors", "heldout_figures", "target_agreement", "round_crop_heatmaps",
@@ -45,57 +45,81 @@ def _stats(errors: np.ndarray, prefix: str) -> dict[str, float]:
             f"{prefix}_within_20px": round(float((e <= 20).mean()), 4), f"{prefix}_count": int(len(e))}
 
 
-def reprojection_errors(session: Session, group, frames: np.ndarray) -> np.ndarray:
-    """(F, C, J) pixel distance between the round's pose projected into each view and its peaks."""
+def reprojection_errors(session: Session, data: RoundData, frames: np.ndarray) -> np.ndarray:
+    """(F, C, J) pixel distance between one person's pose projected into each view and its own
+    peaks there, on store-local `frames`; NaN where the person or its pose is missing."""
     frames = np.asarray(frames)
-    mean = np.asarray(read_subject(group, "mean", frames), np.float64)
-    peaks = np.asarray(read_subject(group, "peaks", frames), np.float64)
+    mean, peaks = data.mean[frames], np.asarray(data.peaks[frames], np.float64)
     projected = np.moveaxis(session.rig.project(np.nan_to_num(mean)), 0, 1)  # (F, C, J, 2)
     error = np.linalg.norm(projected - peaks[..., :2], axis=-1)
     return np.where(np.isfinite(mean).all(-1)[:, None], error, np.nan)
 
 
-def loco_errors(session: Session, group, frames: np.ndarray, config: PipelineConfig,
+def loco_errors(session: Session, data: RoundData, frames: np.ndarray, config: PipelineConfig,
                 progress: Callable[[str, int, int], None] | None = None,
                 device: torch.device | str | None = None) -> np.ndarray:
-    """(F, C, J) leave-one-camera-out 2D error in image pixels (module doc), one camera at a time
-    through harvest_tasks.products.evaluation's LOCO."""
-    data = RoundData.from_group(group)
+    """(F, C, J) one person's leave-one-camera-out 2D error in image pixels (module doc), one
+    camera at a time through harvest_tasks.products.evaluation's LOCO, its views read once."""
     if len(session.camera_names) < 3:
         raise HarvestError(f"leave-one-camera-out needs at least 3 cameras, session {session.session_id} has "
                          f"{len(session.camera_names)}")
     device = torch.device(device) if device is not None else None
+    views = no_groundtruth.loco_views(data, frames, config)
     per_camera = []
     for camera in session.camera_names:
         report = (lambda d, t, camera=camera: progress(f"leave-one-camera-out ({camera})", d, t)) if progress else None
         per_camera.append(no_groundtruth.loco_errors(data, session.rig, camera, frames, config, device=device,
-                                                     progress=report))
+                                                     progress=report, views=views))
     return np.stack(per_camera, axis=1)
+
+
+def _error_figures(session: Session, reprojection: np.ndarray, selected: np.ndarray,
+                   loco: np.ndarray | None) -> dict:
+    """The figures of reprojection errors (F, C, J), selection (F, J) and LOCO errors (F, C, J)."""
+    figures = {**_stats(reprojection, "reprojection"),
+               **_stats(np.where(selected[:, None], reprojection, np.nan), "reprojection_selected"),
+               "selected_fraction": round(float(selected.mean()), 4) if selected.size else 0.0}
+    if loco is not None:
+        figures.update(_stats(loco, "loco"))
+        figures["loco_median_px_per_camera"] = {
+            name: _median_or_none(loco[:, c]) for c, name in enumerate(session.camera_names)}
+    return figures
+
+
+def _median_or_none(errors: np.ndarray) -> float | None:
+    finite = errors[np.isfinite(errors)]
+    return round(float(np.median(finite)), 3) if finite.size else None
 
 
 def heldout_figures(session: Session, store_uri: str, round_index: int, frames: np.ndarray,
                     config: PipelineConfig | None = None, loco: bool = True,
                     progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Figures of a finished round on store-local `frames` (module doc): LOCO 2D error (all joints,
+    """Figures of a finished round on store-local `frames` (module doc), over every person and, in
+    `persons`, per person (its track id, the frames it is present in): LOCO 2D error (all joints,
     and per camera; skipped, saying why, with fewer than 3 cameras), reprojection error (all joints
     and selected ones)."""
     config = config or PipelineConfig()
     group = finished_round_group(store_uri, session.session_id, round_index)
     frames = np.asarray(frames, dtype=np.int64)
-    figures: dict = {"round": round_index, "frames": int(len(frames)),
-                     "model": group.attrs.get("heatmap_model")}
-    reprojection = reprojection_errors(session, group, frames)
-    selected = np.asarray(read_subject(group, "selected", frames), bool)
-    figures.update(_stats(reprojection, "reprojection"))
-    figures.update(_stats(np.where(selected[:, None], reprojection, np.nan), "reprojection_selected"))
-    figures["selected_fraction"] = round(float(selected.mean()), 4)
-    if loco and len(session.camera_names) < 3:
+    figures: dict = {"round": round_index, "frames": int(len(frames)), "model": group.attrs.get("heatmap_model")}
+    with_loco = loco and len(session.camera_names) >= 3
+    if loco and not with_loco:
         figures["loco_skipped"] = f"{len(session.camera_names)} cameras; leave-one-camera-out needs at least 3"
-    elif loco:
-        errors = loco_errors(session, group, frames, config, progress)
-        figures.update(_stats(errors, "loco"))
-        figures["loco_median_px_per_camera"] = {
-            name: round(float(np.nanmedian(errors[:, c])), 3) for c, name in enumerate(session.camera_names)}
+    every: dict[str, list[np.ndarray]] = {"reprojection": [], "selected": [], "loco": []}
+    per_person = []
+    for data in read_finished_persons(store_uri, session.session_id, round_index):
+        present = frames[data.present[frames]]
+        report = (lambda s, d, t, who=data.person_id: progress(f"person {who}: {s}", d, t)) if progress else None
+        errors = {"reprojection": reprojection_errors(session, data, present), "selected": data.selected[present],
+                  "loco": loco_errors(session, data, present, config, report) if with_loco else None}
+        per_person.append({"person": data.person_id, "frames": int(len(present)),
+                           **_error_figures(session, errors["reprojection"], errors["selected"], errors["loco"])})
+        for name, values in errors.items():
+            if values is not None:
+                every[name].append(values)
+    joined = {name: np.concatenate(values) if values else None for name, values in every.items()}
+    figures.update(_error_figures(session, joined["reprojection"], joined["selected"], joined["loco"]))
+    figures["persons"] = per_person
     return figures
 
 
@@ -105,7 +129,7 @@ def round_crop_heatmaps(model, session: Session, group, frames: np.ndarray, came
     `frames`; `cameras` of the session that harvested the round, all by default), joints in the
     session skeleton's order; or on the crops of `rois` (F, C, 2, 3) (a person's, NaN: a zero crop)."""
     from harvest_tasks.geometry.crops import crop_affine
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
     from harvest_tasks.products.personalize.crops import read_context_crops
 
     frames = np.asarray(frames, np.int64)
@@ -156,6 +180,12 @@ def target_agreement(model, session: Session, group, frames: np.ndarray, arm: st
             "peak_to_target_mean_hm_px": round(float(d.mean()), 3), "joints": int(len(d))}
 
 
+def first_person(group, name: str, frames: np.ndarray) -> np.ndarray:
+    """The first person's values of per-person array `name` on store-local `frames`: the reference
+    comparisons are of one subject's harvests."""
+    return read_array(group[name], frames)[:, 0]
+
+
 def reference_joint_errors(group, reference_group, frames: np.ndarray) -> np.ndarray:
     """(F, J) distance (world units) between a round's PS means and a reference round's, on
     store-local `frames` of both (the two stores must cover the same frame range)."""
@@ -167,7 +197,7 @@ def reference_joint_errors(group, reference_group, frames: np.ndarray) -> np.nda
                              f"{reference_group.attrs.get('frame_stop')}, the round {group.attrs.get('frame_start')}:"
                              f"{group.attrs.get('frame_stop')}: harvest both over the same frames")
     frames = np.asarray(frames, np.int64)
-    return joint_errors(read_subject(group, "mean", frames), read_subject(reference_group, "mean", frames))
+    return joint_errors(first_person(group, "mean", frames), first_person(reference_group, "mean", frames))
 
 
 def unseen_camera_errors(model, reference_session: Session, reference_group, cameras: list[str],
@@ -181,7 +211,7 @@ def unseen_camera_errors(model, reference_session: Session, reference_group, cam
     scores = round_crop_heatmaps(model, reference_session, reference_group, frames, cameras)
     rois = np.asarray(reference_group["rois"].get_orthogonal_selection((frames, columns)), np.float64)
     peaks, _ = heatmap_peaks(scores, rois)
-    mean = np.asarray(read_subject(reference_group, "mean", frames), np.float64)
+    mean = np.asarray(first_person(reference_group, "mean", frames), np.float64)
     projected = np.moveaxis(reference_session.rig.subset(cameras).project(np.nan_to_num(mean)), 0, 1)
     error = np.linalg.norm(peaks - projected, axis=-1)
     return np.where(np.isfinite(mean).all(-1)[:, None], error, np.nan)
@@ -194,7 +224,7 @@ def reference_figures(session: Session, group, reference_session: Session, refer
     0.05 and 0.1 world units (5 and 10 cm on metric rigs); and, given the round's `model`, the 2D
     error in the reference's cameras that the round's session left out (image px)."""
     errors = reference_joint_errors(group, reference_group, frames)
-    selected = np.asarray(read_subject(reference_group, "selected", np.asarray(frames, np.int64)), bool)
+    selected = np.asarray(first_person(reference_group, "selected", np.asarray(frames, np.int64)), bool)
     figures: dict = {}
     for name, e in (("reference_3d", errors), ("reference_3d_selected", np.where(selected, errors, np.nan))):
         e = e[np.isfinite(e)]

@@ -30,7 +30,8 @@ from pydantic import BaseModel
 from harvest_tasks.device import default_device
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.crops import crop_affine
-from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec, state_dict_sha256
+from harvest_tasks.heatmaps.checkpoints import state_dict_sha256
+from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec
 from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.personalize.config import PersonalizeConfig
 from harvest_tasks.products.personalize.crops import read_context_crops
@@ -38,8 +39,9 @@ from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune
 from harvest_tasks.products.personalize.targets import view_annotations
 from harvest_tasks.products.report._io import join, read_bytes, write_bytes
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.store.layout import local_path, stage_record
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.store.done import stage_record
+from harvest_tasks.store.uris import local_path
+from harvest_tasks.products.rounds import finished_round_group
 from storage_schemas.configs import PipelineConfig
 
 __all__ = [
@@ -98,10 +100,10 @@ def next_round_config(config: PipelineConfig, model_spec: str) -> PipelineConfig
 
 
 def check_personalizable(session: Session) -> None:
-    if session.evidence != "video":
+    if session.inputs != "video":
         given = session.manifest.heatmaps or session.manifest.keypoints
         raise SessionError(
-            f"session {session.session_id} brings its own {session.evidence} ({given}) and no videos: "
+            f"session {session.session_id} brings its own {session.inputs} ({given}) and no videos: "
             "personalisation fine-tunes the 2D model on the video frames, so it needs videos/<camera>.mp4")
 
 
@@ -190,7 +192,7 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
     started = time.perf_counter()
     frames = frame_start + annotations.frames  # a frame once per person in it: its crops are the person's
     affines = crop_affine(annotations.rois, model.input_size, model.heatmap_size, model.heatmap_offset)
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
 
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     try:

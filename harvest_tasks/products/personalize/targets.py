@@ -11,7 +11,7 @@ In every arm a joint that is behind the camera or projects outside the heatmap i
 Targets are Gaussians with std `sigma` heatmap pixels centred on those points (peak 1).
 
 Every person of the round is annotated: one row per (frame, person) where the person is present,
-in the heatmaps of that person's own crops (`person_rois`); a view the person is not in has no
+in the heatmaps of that person's own crops (its round's adapter's `person_rois`); a view the person is not in has no
 target. A one-subject round has one row per frame.
 """
 
@@ -27,8 +27,9 @@ from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.personalize.config import ARMS
 from harvest_tasks.selection.rules import select_most_confident
-from harvest_tasks.store.layout import read_array
-from harvest_tasks.store.rounds import RoundData, person_rois
+from harvest_tasks.store.reads import read_array
+from harvest_tasks.evidence import round_evidence
+from harvest_tasks.products.rounds import RoundData
 
 __all__ = ["ViewAnnotations", "every_person_rois", "gaussian_heatmaps", "person_rows", "project_to_heatmaps",
            "view_annotations"]
@@ -74,10 +75,12 @@ def person_rows(round_group: zarr.Group, frames: np.ndarray) -> tuple[np.ndarray
 
 
 def every_person_rois(round_group: zarr.Group, frames: np.ndarray) -> np.ndarray:
-    """(F, P, C, 2, 3) image -> heatmap affines of each person's crops (`person_rois`) on store-local
-    `frames`, NaN in a view the person is not in; a round without crops (keypoints) is refused."""
+    """(F, P, C, 2, 3) image -> heatmap affines of each person's crops (its round's adapter's
+    `person_rois`) on store-local `frames`, NaN in a view the person is not in; a round without
+    image crops (keypoints) is refused."""
     frames = np.asarray(frames, np.int64)
-    rois = [person_rois(round_group, p, frames) for p in range(RoundData.num_persons(round_group))]
+    evidence = round_evidence(round_group)
+    rois = [evidence.person_rois(round_group, p, frames) for p in range(RoundData.num_persons(round_group))]
     if rois[0] is None:
         raise HarvestError(f"round {round_group.path} has no crops (rois): it was harvested from keypoints")
     return np.stack(rois, axis=1)

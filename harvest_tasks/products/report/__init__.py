@@ -43,7 +43,7 @@ from harvest_tasks.products.report.pictures import (
     video_backgrounds,
     write_pictures,
 )
-from harvest_tasks.store.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons
 
 __all__ = [
     "JointFigures", "PERSON_PALETTE", "PersonFigures", "Report", "RoundData", "RoundFigures", "align_groundtruth",

@@ -7,7 +7,7 @@ import os
 import fsspec
 
 from harvest_tasks.store.atomic import atomic_write_bytes
-from harvest_tasks.store.layout import local_path, storage_options
+from harvest_tasks.store.uris import local_path, storage_options
 
 
 def join(base: str | os.PathLike, name: str) -> str:

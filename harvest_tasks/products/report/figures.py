@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from harvest_tasks.errors import HarvestError
-from harvest_tasks.store.rounds import RoundData, as_persons
+from harvest_tasks.products.rounds import RoundData, as_persons
 
 
 def load_groundtruth_persons(path: str | os.PathLike, joint_names: Iterable[str]) -> np.ndarray:

@@ -17,7 +17,7 @@ import numpy as np
 from harvest_tasks.products.report._io import write_bytes
 from harvest_tasks.products.report.figures import JointFigures, RoundData, RoundFigures
 from harvest_tasks.products.report.pictures import joint_side, person_hex
-from harvest_tasks.store.rounds import as_persons
+from harvest_tasks.products.rounds import as_persons
 
 DATA_ELEMENT_ID = "harvest-data"
 

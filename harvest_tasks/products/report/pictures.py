@@ -19,7 +19,7 @@ import numpy as np
 from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
 from harvest_tasks.products.report.figures import RoundData
-from harvest_tasks.store.rounds import as_persons
+from harvest_tasks.products.rounds import as_persons
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -172,7 +172,8 @@ def video_backgrounds(session, frame: int) -> dict[str, np.ndarray]:
     videos = getattr(session.manifest, "videos", None) or {}
     if session.manifest.heatmaps is not None or not videos:
         return {}
-    from harvest_tasks.heatmaps.video import VideoError, open_frames
+    from harvest_tasks.heatmaps.video.frame_source import VideoError
+    from harvest_tasks.heatmaps.video.opening import open_frames
 
     def read(camera: str) -> np.ndarray | None:
         try:

@@ -17,8 +17,8 @@ from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.targets import every_person_rois, person_rows
 from harvest_tasks.session.loading import Session, SessionError
-from harvest_tasks.store.layout import read_array
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.products.rounds import finished_round_group
+from harvest_tasks.store.reads import read_array
 
 __all__ = ["SingleViewSet", "root_indices", "camera_targets", "single_view_samples", "latest_round"]
 
@@ -26,7 +26,8 @@ __all__ = ["SingleViewSet", "root_indices", "camera_targets", "single_view_sampl
 @dataclass
 class SingleViewSet:
     """contexts (N, Sc, Sc, 3) uint8 RGB centred on each crop; xyz (N, J, 3): x, y crop pixel
-    indices, z relative depth in world units; mask (N, J); frames (N,) and cameras (N,) where from."""
+    indices, z relative depth in world units; mask (N, J); frames (N,), cameras (N,), sessions (N,)
+    and persons (N,) (the person's track id in its round; 0 when not given) where from."""
 
     contexts: np.ndarray
     xyz: np.ndarray
@@ -36,13 +37,19 @@ class SingleViewSet:
     sessions: np.ndarray
     input_size: int
     joint_names: tuple[str, ...]
+    persons: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.persons is None:
+            self.persons = np.zeros(len(self.contexts), np.int64)
 
     def __len__(self) -> int:
         return len(self.contexts)
 
     def subset(self, index: np.ndarray) -> "SingleViewSet":
         return SingleViewSet(self.contexts[index], self.xyz[index], self.mask[index], self.frames[index],
-                             self.cameras[index], self.sessions[index], self.input_size, self.joint_names)
+                             self.cameras[index], self.sessions[index], self.input_size, self.joint_names,
+                             self.persons[index])
 
     @staticmethod
     def concatenate(parts: Sequence["SingleViewSet"]) -> "SingleViewSet":
@@ -51,7 +58,7 @@ class SingleViewSet:
             raise HarvestError("sessions with different skeletons or crop sizes cannot be trained together")
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
         return SingleViewSet(cat("contexts"), cat("xyz"), cat("mask"), cat("frames"), cat("cameras"), cat("sessions"),
-                             first.input_size, first.joint_names)
+                             first.input_size, first.joint_names, cat("persons"))
 
 
 def root_indices(joint_names: Sequence[str], root_joints: Sequence[str] = ("left_hip", "right_hip")) -> list[int]:
@@ -104,11 +111,11 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     """Samples of a session's harvested round (default: the latest finished) on store-local `frames`
     (default all), every present person's views in its own crops (one row per frame and person,
     `person_rows`); views without any selected joint are left out."""
-    if session.evidence != "video":
-        raise SessionError(f"session {session.session_id} has {session.evidence} but no videos: the single-view network "
+    if session.inputs != "video":
+        raise SessionError(f"session {session.session_id} has {session.inputs} but no videos: the single-view network "
                            "trains on the video frames, so it needs videos/<camera>.mp4")
     from harvest_tasks.heatmaps.registry import load_heatmap_model
-    from harvest_tasks.heatmaps.video import open_frames
+    from harvest_tasks.heatmaps.video.opening import open_frames
 
     k = latest_round(store_uri, session.session_id) if round_index is None else round_index
     group = finished_round_group(store_uri, session.session_id, k)
@@ -117,6 +124,8 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     spec = group.attrs.get("heatmap_model", "blazepose-full")
     geometry = load_heatmap_model(spec, "cpu")  # the crop geometry the round's ROIs were made with
     rows, persons = person_rows(group, frames)
+    track_ids = np.asarray(read_array(group["persons"])[:, 0], np.int64) if "persons" in group \
+        else np.arange(group["mean"].shape[1])
     mean = np.asarray(read_array(group["mean"], frames), np.float64)[rows, persons]
     selected = np.asarray(read_array(group["selected"], frames), bool)[rows, persons]
     rois = every_person_rois(group, frames)[rows, persons]
@@ -141,4 +150,5 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     return SingleViewSet(
         contexts=flat(contexts), xyz=flat(np.nan_to_num(xyz)), mask=flat(mask),
         frames=np.repeat(row_frames, num_cameras)[keep], cameras=np.tile(np.arange(num_cameras), len(rows))[keep],
-        sessions=np.full(int(keep.sum()), session_index), input_size=input_size, joint_names=tuple(names))
+        sessions=np.full(int(keep.sum()), session_index), input_size=input_size, joint_names=tuple(names),
+        persons=np.repeat(track_ids[persons], num_cameras)[keep])

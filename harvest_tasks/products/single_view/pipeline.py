@@ -18,7 +18,7 @@ from harvest_tasks.products.single_view.train import (
     save_single_view,
     train_single_view,
 )
-from harvest_tasks.store.rounds import finished_round_group
+from harvest_tasks.products.rounds import finished_round_group
 
 __all__ = ["train3d", "heldout_mask"]
 

@@ -41,7 +41,7 @@ def predict_image_file(image_path: str | Path, model_path: str | Path, roi: Roi 
         raise HarvestError(f"cannot read image {image_path}")
     rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if roi is None:
-        from harvest_tasks.heatmaps.tracking import load_detector
+        from harvest_tasks.heatmaps.shared_models import load_detector
 
         detections = load_detector().detect(rgb)
         if not detections:

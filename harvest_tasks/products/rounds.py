@@ -1,7 +1,8 @@
-"""The one reader of a round: one person's small arrays (means, covariances, selection, peaks,
-ROIs, limb lengths) read once into a RoundData, with a handle on the group for per-frame heatmaps,
-every person's (read_finished_persons), and the check that a round has finished before anything
-is exported or reported from it."""
+"""The one reader of a round for the products: one person's small arrays (means, covariances,
+selection, peaks, ROIs, limb lengths) read once into a RoundData, with a handle on the group and
+the round's evidence adapter for the person's own views frame by frame, every person's
+(read_finished_persons), and the check that a round has finished before anything is exported or
+reported from it."""
 
 from __future__ import annotations
 
@@ -13,8 +14,13 @@ from typing import Any
 import numpy as np
 import zarr
 
+from harvest_tasks.evidence import Evidence, round_evidence
 from harvest_tasks.selection.rules import covariance_uncertainty
-from harvest_tasks.store.layout import StoreError, check_readable, done_flags, open_session, read_array, round_group
+from harvest_tasks.store.done import done_flags
+from harvest_tasks.store.errors import StoreError
+from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.store.reads import check_readable, read_array
+from storage_schemas.configs import PersonsConfig
 from storage_schemas.skeleton import Skeleton
 
 # The round's big arrays, a heatmap or a marginal window per joint and frame: too big to decode
@@ -43,6 +49,7 @@ class RoundData:
     limb_lengths: np.ndarray | None  # (J,) limb from each joint's parent
     present: np.ndarray  # (F,) bool: the frames the person is in
     group: zarr.Group | None = None
+    evidence: Evidence | None = None  # the round's kind of evidence (its adapter)
     person_index: int = 0  # along the store's person axis
     person_id: int = 0  # the track's id (the persons table)
 
@@ -65,12 +72,19 @@ class RoundData:
         det = covariance_uncertainty(np.where(valid[..., None, None], self.cov, np.eye(3)))
         return np.where(valid, np.log(np.maximum(det, LOG_DET_FLOOR)), np.nan)
 
+    def views(self, frames: np.ndarray, config: PersonsConfig = PersonsConfig()) -> tuple[np.ndarray, np.ndarray]:
+        """The person's own views on store-local `frames`, as its PS saw them (the round's adapter's
+        `person_views`): heatmaps (F, C, J, H, W) float32 and rois (F, C, 2, 3)."""
+        if self.group is None or self.evidence is None:
+            raise StoreError(f"round {self.round_index} of {self.session_id} was not read from a store")
+        return self.evidence.read_person_views(self.group, frames, self.person_index, config)
+
     def heatmaps(self, frame: int) -> np.ndarray | None:
-        """(C, J, H, W) float32 heatmaps of the person in store frame `frame` (`person_heatmaps`),
-        or None if the round has none."""
-        if self.group is None:
+        """(C, J, H, W) float32 heatmaps of the person's own views in store frame `frame`, or None
+        for a round not read from a store."""
+        if self.group is None or self.evidence is None:
             return None
-        return person_heatmaps(self.group, frame, self.person_index)
+        return self.views(np.array([frame]))[0][0]
 
     @classmethod
     def from_group(cls, group: zarr.Group, session_attrs: Mapping[str, Any] | None = None,
@@ -96,6 +110,7 @@ class RoundData:
             # each person's own copy: the arrays are shared between the people of the round
             return np.array(values[:, person]) if person_axis else np.array(values)
 
+        evidence = round_evidence(group)
         table = read("persons", person_axis=False)
         limb_lengths = read("limb_lengths", np.float64, person_axis=False)
         mean = read("mean", np.float64)
@@ -113,9 +128,10 @@ class RoundData:
             cov=read("cov", np.float64),
             selected=read("selected", bool),
             peaks=read("peaks", np.float64),
-            rois=person_rois(group, person),
+            rois=evidence.person_rois(group, person),
             limb_lengths=None if limb_lengths is None else limb_lengths[person],
             group=group,
+            evidence=evidence,
             person_index=person,
             person_id=int(table[person, 0]) if table is not None else person,
             # a round without a persons stage (written by hand) is one subject in every frame
@@ -134,53 +150,6 @@ def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
     if not persons:
         raise ValueError("a round without any person")
     return persons
-
-
-def person_rois(group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
-    """(F, C, 2, 3) image -> heatmap affines of person `person`'s crop in each view, store-local
-    `frames`: a multi-person video round's `crop_rois` of the person's member crop (`members`), NaN
-    in a view the person is not in; a one-subject round's `rois` (also a bottom-up heatmap round's
-    full-frame ones); None for a round without crops (keypoint sessions)."""
-    if "crop_rois" in group:
-        crops = np.asarray(read_array(group["crop_rois"], frames), np.float64)  # (F, C, K, 2, 3)
-        members = read_array(group["members"], frames)[:, person]  # (F, C)
-        picked = np.take_along_axis(crops, np.maximum(members, 0)[:, :, None, None, None].astype(np.int64), axis=2)
-        return np.where((members >= 0)[:, :, None, None], picked[:, :, 0], np.nan)
-    if "rois" in group:
-        return np.asarray(read_array(group["rois"], frames), np.float64)
-    return None
-
-
-def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
-                 members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One person's own crops of one frame of a multi-person video round: crop_heatmaps
-    (C, K, J, H, W), crop_rois (C, K, 2, 3), members (C,) the person's crop per view (-1: not in
-    it) -> heatmaps (C, J, H, W) float32, zero in a view the person is not in, and rois (C, 2, 3),
-    the identity there (the heatmaps are blank: no say)."""
-    views = np.arange(len(members))
-    inside = members >= 0
-    picked = np.maximum(members, 0)
-    heatmaps = np.where(inside[:, None, None, None], crop_heatmaps[views, picked].astype(np.float32), np.float32(0))
-    rois = np.where(inside[:, None, None], crop_rois[views, picked], np.eye(2, 3))
-    return heatmaps, rois
-
-
-def person_heatmaps(group: zarr.Group, frame: int, person: int) -> np.ndarray | None:
-    """(C, J, H, W) float32 heatmaps of person `person` in store frame `frame`: a multi-person video
-    round's heatmaps of its own crop per view (`member_crops`); a one-subject round's `heatmaps`;
-    None for a round without heatmaps."""
-    if "crop_heatmaps" in group:
-        return member_crops(read_array(group["crop_heatmaps"], frame), read_array(group["crop_rois"], frame),
-                            read_array(group["members"], frame)[person])[0]
-    if "heatmaps" in group:
-        return read_array(group["heatmaps"], frame).astype(np.float32)
-    return None
-
-
-def read_subject(group: zarr.Group, name: str, frames=slice(None)) -> np.ndarray:
-    """Person 0's values of per-person array `name` (frames on axis 0, people on axis 1) for
-    store-local `frames`: the one subject of a heatmap or video session."""
-    return read_array(group[name], frames)[:, 0]
 
 
 def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> zarr.Group:

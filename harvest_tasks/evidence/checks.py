@@ -10,7 +10,8 @@ import numpy as np
 import zarr
 
 from harvest_tasks.errors import HarvestError
-from harvest_tasks.store.layout import ChunkPlan, read_array
+from harvest_tasks.chunk_plan import ChunkPlan
+from harvest_tasks.store.reads import read_array
 
 # An image -> heatmap affine this ill-conditioned maps the image onto (nearly) a line: no point of
 # the heatmap can be located in the image. A person crop is a similarity, condition number 1.

@@ -1,0 +1,65 @@
+"""Evidence `full-frame`: the session's own full-frame heatmaps, every person's peaks in one map
+per view, as bottom-up models give them. The first stage also groups each view's peaks into 2D
+people by the rig's geometry (`keypoints2d`, multiperson/bottom_up.py). A person's views are the
+full-frame heatmaps cut to the cells nearer its own joints than anyone else's."""
+
+from __future__ import annotations
+
+import numpy as np
+import zarr
+
+from harvest_tasks.evidence.base import RoundContext
+from harvest_tasks.evidence.heatmap_sources import write_heatmap_chunks
+from harvest_tasks.evidence.people import SeveralPeople, keypoints2d_array, other_people
+from harvest_tasks.evidence.subject import heatmap_arrays
+from harvest_tasks.store.schema import ArraySpec
+from storage_schemas.configs import PersonsConfig
+
+
+class FullFrame(SeveralPeople):
+    kind = "full-frame"
+    evidence_names = ("heatmaps", "rois", "keypoints2d")
+    view_inputs = ("heatmaps", "rois", "peaks", "members", "keypoints2d")
+
+    def evidence_arrays(self, ctx: RoundContext) -> dict[str, ArraySpec]:
+        return {**heatmap_arrays(ctx), **keypoints2d_array(ctx)}
+
+    def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
+        most = ctx.session.max_view_people
+        write_heatmap_chunks(ctx, todo, lambda heatmaps, rois: grouped_people(ctx, heatmaps, rois, most))
+
+    def evidence_digest(self, ctx: RoundContext) -> str:
+        return f"bottom-up {ctx.config.persons.bottom_up.digest()}"
+
+    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+        from harvest_tasks.multiperson.bottom_up import person_masked_heatmaps
+
+        others = other_people(arrays["keypoints2d"][i], arrays["members"][i, person])
+        return person_masked_heatmaps(arrays["heatmaps"][i], arrays["rois"][i], arrays["peaks"][i, person], others,
+                                      config.bottom_up), arrays["rois"][i]
+
+    def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
+        from harvest_tasks.store.reads import read_array
+
+        return np.asarray(read_array(group["rois"], frames), np.float64)
+
+
+def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, most: int) -> np.ndarray:
+    """(F, C, K, J, 3) each view's 2D people of full-frame heatmaps (F, C, J, H, W) and their rois
+    (F, C, 2, 3), grouped by the rig's geometry; at most `most` per view, those with the most joints."""
+    from harvest_tasks.multiperson.bottom_up import bottom_up_people, joint_candidates
+
+    cfg = ctx.config.persons.bottom_up
+    session = ctx.session
+    people2d = np.full((*heatmaps.shape[:2], most, heatmaps.shape[2], 3), np.nan, np.float32)
+    for f in range(len(heatmaps)):
+        candidates = [joint_candidates(heatmaps[f, c].astype(np.float32), rois[f, c], cfg.min_score, cfg.nms_radius)
+                      for c in range(heatmaps.shape[1])]
+        for view, people in enumerate(bottom_up_people(candidates, session.rig, session.skeleton, cfg)):
+            order = np.argsort(-np.isfinite(people[..., 0]).sum(-1), kind="stable")[:most]
+            people2d[f, view, :len(order)] = people[order]
+    return people2d
+
+
+EVIDENCE = FullFrame()

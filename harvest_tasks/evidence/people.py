@@ -1,0 +1,113 @@
+"""What the kinds of evidence of several people share: each view's 2D people (`keypoints2d`) are
+associated across views frame by frame and tracked (harvest_tasks/multiperson); session.toml's
+`persons = N` keeps the N longest tracks. Each person's cube is centred on its triangulated
+joints, its limb lengths are medians over its track of the limbs the association triangulated."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harvest_tasks.evidence.base import Evidence, RoundContext
+from harvest_tasks.session.loading import SessionError
+from harvest_tasks.store.schema import ArraySpec
+
+
+def keypoints2d_array(ctx: RoundContext) -> dict[str, ArraySpec]:
+    """`keypoints2d` (F, C, K, J, 3): each view's 2D people (x, y image px, score), NaN past its people."""
+    session = ctx.session
+    return {"keypoints2d": ArraySpec((ctx.plan.num_frames, len(session.camera_names), session.max_view_people,
+                                      session.skeleton.num_joints, 3), np.float32, np.nan)}
+
+
+def associate_stored_frame(ctx: RoundContext, views: np.ndarray) -> list:
+    """The 3D people (association.Person3D) of one frame's stored 2D people `views` (C, K, J, 3)
+    (`keypoints2d`: a view's people come first along K, then rows all NaN)."""
+    from harvest_tasks.multiperson.association import associate_frame
+
+    people2d = [view[:int((~np.isnan(view).all(axis=(-1, -2))).sum())].astype(np.float64) for view in views]
+    return associate_frame(people2d, ctx.session.rig, ctx.session.skeleton.edge_indices,
+                           ctx.config.persons.association)
+
+
+def other_people(people2d: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """(C, K, J, 3) a frame's stored 2D people `people2d` (keypoints2d) without one person's own,
+    members (C,) (its row per view, -1: none): those rows NaN."""
+    others = np.array(people2d, dtype=np.float64)
+    views = np.flatnonzero(members >= 0)
+    others[views, members[views]] = np.nan
+    return others
+
+
+class SeveralPeople(Evidence):
+    """The people, cubes and limbs of a round of several people, whatever gave its 2D people."""
+
+    several_people = True
+
+    def find_people(self, ctx: RoundContext) -> dict[str, np.ndarray]:
+        from harvest_tasks.multiperson.tracking import keep_longest, track_people
+        from harvest_tasks.store.reads import read_array
+
+        cfg = ctx.config.persons
+        keypoints2d = read_array(ctx.round["keypoints2d"])  # (F, C, K, J, 3)
+        found = []
+        for f in range(ctx.plan.num_frames):
+            found.append(associate_stored_frame(ctx, keypoints2d[f]))
+            if f % 25 == 24 or f == ctx.plan.num_frames - 1:
+                ctx.progress("persons (association)", f + 1, ctx.plan.num_frames)
+        num_joints = keypoints2d.shape[3]
+        tracks = track_people([np.stack([p.joints for p in people]) if people else np.zeros((0, num_joints, 3))
+                               for people in found], cfg.tracking)
+        if ctx.session.manifest.persons is not None:
+            tracks = keep_longest(tracks, ctx.session.manifest.persons)
+        if not tracks.persons:
+            raise SessionError(f"session {ctx.session.session_id}: no person found in any frame of its "
+                               f"{self.kind} evidence (two views must agree on one: {self.no_person_hint})")
+        return _person_arrays(found, tracks, keypoints2d.shape[1], num_joints, ctx.plan.start)
+
+    def place_cubes(self, ctx: RoundContext) -> dict[str, np.ndarray]:
+        from harvest_tasks.multiperson.person_ps import person_cube
+        from harvest_tasks.store.reads import read_array
+
+        keypoints2d = read_array(ctx.round["keypoints2d"])  # (F, C, K, J, 3)
+        members = read_array(ctx.round["members"]).astype(np.int64)  # (F, P, C)
+        joints = read_array(ctx.round["person_joints"]).astype(np.float64)
+        present = read_array(ctx.round["present"])
+        frames, cameras = np.meshgrid(np.arange(members.shape[0]), np.arange(members.shape[2]), indexing="ij")
+        peaks = keypoints2d[frames[:, None], cameras[:, None], np.maximum(members, 0)]  # (F, P, C, J, 3)
+        peaks[members < 0] = np.nan
+        side = ctx.config.persons.person_heatmaps.cube_side
+        cubes = np.full(present.shape + (4,), np.nan)
+        for f, p in zip(*np.nonzero(present)):
+            cubes[f, p] = person_cube(joints[f, p], side)
+        return {"peaks": peaks, "triangulated": joints, "triangulated_inliers": read_array(ctx.round["person_views"]),
+                "cubes": cubes}
+
+    def limb_lengths(self, ctx: RoundContext) -> tuple[np.ndarray, float]:
+        from harvest_tasks.multiperson.person_ps import person_limb_lengths
+        from harvest_tasks.store.reads import read_array
+
+        points = read_array(ctx.round["triangulated"]).astype(np.float64)  # (F, P, J, 3)
+        lengths = person_limb_lengths(points, ctx.session.skeleton.parents)
+        return lengths, float(read_array(ctx.round["present"]).sum(axis=0).min())
+
+
+def _person_arrays(found: list, tracks, num_cameras: int, num_joints: int, first_frame: int) -> dict[str, np.ndarray]:
+    """The persons stage's arrays from each frame's 3D people (`associate_frame`) and their tracks."""
+    column = {person.id: index for index, person in enumerate(tracks.persons)}
+    frames, people = len(found), len(column)
+    present = np.zeros((frames, people), bool)
+    members = np.full((frames, people, num_cameras), -1, np.int16)
+    joints = np.full((frames, people, num_joints, 3), np.nan, np.float32)
+    views = np.zeros((frames, people, num_joints), np.int8)
+    for f, (frame_people, ids) in enumerate(zip(found, tracks.ids)):
+        for person, person_id in zip(frame_people, ids):
+            if person_id not in column:
+                continue
+            p = column[person_id]
+            present[f, p] = True
+            joints[f, p], views[f, p] = person.joints, person.view_counts
+            for view, index in person.members.items():
+                members[f, p, view] = index
+    table = np.array([[t.id, first_frame + t.first, first_frame + t.last, t.frames] for t in tracks.persons])
+    return {"persons": table, "present": present, "members": members, "person_joints": joints,
+            "person_views": views}

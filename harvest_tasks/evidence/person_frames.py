@@ -1,0 +1,62 @@
+"""Exact PS of every person present in a block of a round's frames, each from its own views alone
+(its round's adapter's `person_views`), for the ps stage and one subject's limb refinement."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+
+from harvest_tasks.evidence.base import RoundContext
+from harvest_tasks.fusion.unaries import fusion_cameras
+from harvest_tasks.ps.batched import harvest_frames_dense
+from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
+from harvest_tasks.store.reads import read_array
+
+
+def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: np.ndarray,
+                          device: torch.device) -> Iterator[tuple[int, int, FrameMarginals]]:
+    """Yield (local frame, person, FrameMarginals) for the store-local frame indices `frames` and
+    every person present in each with a cube, reading the inputs once; limb_lengths (P, J).
+
+    With `ps.batch_frames` > 1 each person's frames are solved that many at a time by exact dense
+    inference (harvest_tasks/ps/batched.py, the GPU path), person by person.
+    """
+    evidence = ctx.evidence
+    cameras = fusion_cameras(ctx.session.rig, device)
+    frames = np.asarray(frames)
+    group = ctx.round
+    cubes, present = read_array(group["cubes"], frames), read_array(group["present"], frames)
+    arrays = evidence.read_view_inputs(group, frames)
+    parents = ctx.session.skeleton.parents
+    fusion, ps = ctx.config.fusion, ctx.config.ps
+    jobs = [(i, int(person)) for i in range(len(frames))
+            for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1))]
+
+    def inputs(rows: list[int], person: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        views = [evidence.person_views(arrays, i, person, ctx.config.persons) for i in rows]
+        return (torch.as_tensor(np.stack([v for v, _ in views]), device=device).float(),
+                torch.as_tensor(np.stack([r for _, r in views]), dtype=torch.float32, device=device),
+                torch.as_tensor(cubes[rows, person], dtype=torch.float32, device=device))
+
+    if ps.batch_frames == 1:
+        for i, person in jobs:
+            views, view_rois, cube = inputs([i], person)
+            yield int(frames[i]), person, harvest_frame(views[0], view_rois[0], cameras, cube[0], parents,
+                                                        limb_lengths[person], fusion, ps)
+        return
+    for person in sorted({person for _, person in jobs}):
+        rows = [i for i, p in jobs if p == person]
+        # One batch holds frames of one voxel size (the shells are measured in voxels).
+        by_side: dict[float, list[int]] = {}
+        for i in rows:
+            by_side.setdefault(float(cubes[i, person, 3]), []).append(i)
+        for same_side in by_side.values():
+            for start in range(0, len(same_side), ps.batch_frames):
+                batch = same_side[start:start + ps.batch_frames]
+                views, view_rois, batch_cubes = inputs(batch, person)
+                solved = harvest_frames_dense(views, view_rois, cameras, batch_cubes, parents, limb_lengths[person],
+                                              fusion, ps)
+                for i, frame in zip(batch, solved):
+                    yield int(frames[i]), person, frame

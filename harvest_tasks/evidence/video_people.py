@@ -1,0 +1,122 @@
+"""Evidence `video-people`: a video of several people. Each view's 2D people are the detector's and
+the previous frame's people projected from 3D where it missed them, one crop each, with the 2D
+model's heatmaps, ROI and peaks of every crop (heatmaps/people.py). A person's views are the
+heatmaps of its own crop in each view it is in."""
+
+from __future__ import annotations
+
+import numpy as np
+import zarr
+
+from harvest_tasks.evidence.base import RoundContext
+from harvest_tasks.evidence.checks import check_heatmap_values
+from harvest_tasks.evidence.heatmap_sources import model_joints, pending_video_frames, record_model
+from harvest_tasks.evidence.people import SeveralPeople, associate_stored_frame, keypoints2d_array
+from harvest_tasks.store.schema import ArraySpec
+from storage_schemas.configs import PersonsConfig
+
+# Frames (session frame indices divisible by this) on which the detector also searches tiles of
+# each image for people too small for it whole (heatmaps/people.py, tile_detections).
+SEARCH_EVERY = 25
+
+
+class VideoPeople(SeveralPeople):
+    kind = "video-people"
+    evidence_names = ("keypoints2d", "crop_heatmaps", "crop_rois")
+    view_inputs = ("crop_heatmaps", "crop_rois", "members")
+
+    def evidence_arrays(self, ctx: RoundContext) -> dict[str, ArraySpec]:
+        session = ctx.session
+        frames, cameras, most = ctx.plan.num_frames, len(session.camera_names), session.max_view_people
+        return {**keypoints2d_array(ctx),
+                "crop_heatmaps": ArraySpec((frames, cameras, most, session.skeleton.num_joints, *ctx.heatmap_size()),
+                                           np.float16),
+                "crop_rois": ArraySpec((frames, cameras, most, 2, 3), np.float64, np.nan)}
+
+    def evidence_digest(self, ctx: RoundContext) -> str:
+        return ctx.heatmap_model.weights_sha256
+
+    def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
+        from harvest_tasks.heatmaps.people import frame_people
+        from harvest_tasks.heatmaps.shared_models import load_detector
+        from harvest_tasks.store.done import done_flags, mark_done
+        from harvest_tasks.store.reads import read_array
+
+        session, model = ctx.session, ctx.heatmap_model
+        record_model(ctx, model)
+        joints = model_joints(session, model)
+        names = list(session.skeleton.joint_names)
+        up_joints = tuple([names.index(j) for j in pair if j in names]
+                          for pair in (("left_hip", "right_hip"), ("left_shoulder", "right_shoulder")))
+        detector = load_detector(str(model.device))
+        outputs = ctx.outputs("heatmaps")
+        keypoints2d, crop_heatmaps, crop_rois = outputs["keypoints2d"], outputs["crop_heatmaps"], outputs["crop_rois"]
+        most = session.max_view_people
+        floor = ctx.config.heatmaps.noise_floor
+        done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
+        with pending_video_frames(ctx, todo, depth=2) as (_, prefetch):
+            for n, chunk in enumerate(todo):
+                local, frames = ctx.plan.chunk(chunk), ctx.plan.session_frames(chunk)
+                block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
+                block_heatmaps = np.zeros((len(frames), *crop_heatmaps.shape[1:]), np.float16)
+                block_rois = np.full((len(frames), *crop_rois.shape[1:]), np.nan)
+                # The previous frame's people guide this one's crops; a chunk after a done one starts
+                # from its stored last frame, so a resumed run crops as an uninterrupted one.
+                expected = None
+                if chunk > 0 and done[chunk - 1]:
+                    expected = expected_people(ctx, read_array(keypoints2d, local.start - 1))
+                for i, frame in enumerate(frames):
+                    found = frame_people(prefetch.get(frame), detector, model, joints, most, expected=expected,
+                                         up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
+                    for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
+                        check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
+                                             session.skeleton.joint_names)
+                        block[i, view, :len(people)] = people
+                        block_heatmaps[i, view, :len(people)] = np.where(maps < floor, 0, maps)
+                        block_rois[i, view, :len(people)] = rois
+                    expected = expected_people(ctx, block[i])
+                    ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
+                crop_heatmaps[local], crop_rois[local], keypoints2d[local] = block_heatmaps, block_rois, block
+                mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+                done[chunk] = True
+                ctx.progress("heatmaps", n + 1, len(todo))
+
+    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+        return member_crops(arrays["crop_heatmaps"][i], arrays["crop_rois"][i], arrays["members"][i, person])
+
+    def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
+        from harvest_tasks.store.reads import read_array
+
+        crops = np.asarray(read_array(group["crop_rois"], frames), np.float64)  # (F, C, K, 2, 3)
+        members = read_array(group["members"], frames)[:, person]  # (F, C)
+        picked = np.take_along_axis(crops, np.maximum(members, 0)[:, :, None, None, None].astype(np.int64), axis=2)
+        return np.where((members >= 0)[:, :, None, None], picked[:, :, 0], np.nan)
+
+
+def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
+                 members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One person's own crops of one frame: crop_heatmaps (C, K, J, H, W), crop_rois (C, K, 2, 3),
+    members (C,) the person's crop per view (-1: not in it) -> heatmaps (C, J, H, W) float32, zero
+    in a view the person is not in, and rois (C, 2, 3), the identity there (the heatmaps are blank:
+    no say)."""
+    views = np.arange(len(members))
+    inside = members >= 0
+    picked = np.maximum(members, 0)
+    heatmaps = np.where(inside[:, None, None, None], crop_heatmaps[views, picked].astype(np.float32), np.float32(0))
+    rois = np.where(inside[:, None, None], crop_rois[views, picked], np.eye(2, 3))
+    return heatmaps, rois
+
+
+def expected_people(ctx: RoundContext, views: np.ndarray) -> list[np.ndarray]:
+    """Per view (P, J, 2), the 3D people of one frame's stored 2D people (C, K, J, 3) projected into it."""
+    found = associate_stored_frame(ctx, views)
+    if not found:
+        return [np.zeros((0, views.shape[2], 2)) for _ in views]
+    joints3d = np.stack([person.joints for person in found])  # (P, J, 3)
+    pixels, depth = ctx.session.rig.project_with_depth(np.nan_to_num(joints3d))
+    visible = (depth > 0) & np.isfinite(joints3d).all(-1)[None]
+    return list(np.where(visible[..., None], pixels, np.nan))
+
+
+EVIDENCE = VideoPeople()
