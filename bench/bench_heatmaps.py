@@ -39,7 +39,7 @@ def _cpu_seconds() -> float:
 
 def write_to_store(heatmaps: np.ndarray, rois: np.ndarray, noise_floor: float, chunk_frames: int) -> float:
     """Seconds to write heatmaps (F, C, J, H, W) and rois into a local zarr group chunk by chunk, as
-    the heatmaps stage does."""
+    the evidence stage does."""
     import zarr
 
     from harvest_tasks.store.layout import require_array

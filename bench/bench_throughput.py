@@ -143,7 +143,7 @@ def report_seconds(session: Path, store: Path) -> float:
 def breakdown(run: dict, startup: dict, store_io_s: float, report_s: float, frames: int, chunk_frames: int) -> dict:
     """A run's wall time by part: its stages (the PS stage's store I/O measured apart), the
     report, Prefect's start-up, and the rest per task run (the flow engine: plan, a task per chunk
-    of `heatmaps` and `ps`, one per other stage, the report)."""
+    of `evidence` and `ps`, one per other stage, the report)."""
     stage_total = sum(run["stage_s"].values())
     chunks = -(-frames // chunk_frames)
     task_runs = 1 + 2 * chunks + 3 + 1
@@ -217,7 +217,7 @@ def demo_run(root: Path) -> dict:
     pull_models()
     session = build_demo_session(root / "demo")
     run = harvest_run(session, root / "demo-store")
-    # The heatmaps stage by part (decode, convert, detect, track, crop, model, store write).
+    # The evidence stage of a video by part (decode, convert, detect, track, crop, model, store write).
     parts = subprocess.run([sys.executable, str(Path(__file__).with_name("bench_heatmaps.py")), "--frames", "100",
                             "--workdir", str(root / "demo-heatmaps")], capture_output=True, text=True, check=True)
     return {"frames": 100, "wall_s": run["wall_s"], "frames_per_s": round(100 / run["wall_s"], 2),

@@ -23,6 +23,7 @@ from flows.progress import report as report_progress
 from flows.progress import report_within_chunk
 from flows.runners import tasks_at_once
 from harvest_tasks import stages
+from harvest_tasks.chunk_plan import ChunkPlan
 from harvest_tasks.session.loading import SessionError, infer_manifest, load_session
 from harvest_tasks.store.lock import SessionLock
 from harvest_tasks.threads import threads_for_tasks
@@ -70,7 +71,7 @@ class HarvestRequest(BaseModel):
     frame_start: int
     frame_stop: int
     num_chunks: int
-    sequential_heatmaps: bool = False
+    sequential_evidence: bool = False
     sequential_ps: bool = False
     parallel_tasks: int | None = None  # the flow's thread pool size; None: tasks run in other processes
     model_timeout_s: float = 3600.0  # per chunk of frames
@@ -93,23 +94,20 @@ class HarvestRequest(BaseModel):
                                      progress=progress, precomputed_keys=self.stage_keys)
 
     def call(self, stage: str, chunk: int | None = None) -> StageCall:
-        if chunk is None:
-            first, stop = self.frame_start, self.frame_stop
-        else:
-            first = self.frame_start + chunk * self.config.chunk_frames
-            stop = min(first + self.config.chunk_frames, self.frame_stop)
+        frames = range(self.frame_start, self.frame_stop) if chunk is None else ChunkPlan(
+            self.frame_start, self.frame_stop, self.config.chunk_frames).session_frames(chunk)
         return StageCall(stage=stage, key=self.stage_keys[stage], store_instance=self.store_instance,
-                         round_index=self.round_index, chunk=chunk, frames=(first, stop - 1))
+                         round_index=self.round_index, chunk=chunk, frames=(frames.start, frames.stop - 1))
 
     def sequential(self, stage: str) -> bool:
         """Whether the chunks of `stage` run one after the other."""
-        return (stage == "heatmaps" and self.sequential_heatmaps) or (stage == "ps" and self.sequential_ps)
+        return (stage == "evidence" and self.sequential_evidence) or (stage == "ps" and self.sequential_ps)
 
     def whole_stage(self, stage: str) -> bool:
         """Whether the chunked `stage` runs as one task over its chunks: video heatmaps, whose
         decoder, model and tracker then go on from one chunk to the next in one pipeline (a task per
         chunk restarted them, and the model waited for every chunk's first frames to decode)."""
-        return stage == "heatmaps" and self.sequential_heatmaps
+        return stage == "evidence" and self.sequential_evidence
 
     def tasks_at_once(self, stage: str) -> int:
         """Tasks of `stage` running at the same time in one process."""
@@ -152,7 +150,7 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
     return HarvestRequest(session_path=session_path, store_uri=store_uri, config=config, frames=frames,
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
-                          sequential_heatmaps=ctx.evidence.runs_model(ctx.session),
+                          sequential_evidence=ctx.evidence.runs_model(ctx.session),
                           sequential_ps=ctx.evidence.several_people, parallel_tasks=parallel_tasks)
 
 

@@ -7,7 +7,7 @@ stage modules are imported there (torch with them: 1.5-2 s that the first task p
 whatever the session's kind of evidence), the 2D model and the person detector are loaded and run once
 on blank input (the first pass through a network also prepares its kernels), and the report's
 plotting library draws one tiny figure (imports, 3D axes, fonts). The models are the process-wide
-shared ones (`shared_models.inference_model`, `shared_models.load_detector`): the heatmaps stage then finds
+shared ones (`shared_models.inference_model`, `shared_models.load_detector`): the evidence stage then finds
 them ready, or waits on their loading lock.
 
 Nothing here may fail a run: an error (a missing download, a broken checkpoint) is left for the

@@ -35,7 +35,8 @@ class HeatmapConfig(StageConfig):
 
 
 class CubeConfig(StageConfig):
-    """Where the voxel cube goes, from robust triangulation of heatmap peaks (no ground truth)."""
+    """Where each person's voxel cube goes: one subject's from robust triangulation of its heatmap
+    peaks (no ground truth), each of several people's around its triangulated joints."""
 
     peak_threshold: float = Field(0.2, ge=0.0, le=1.0, description="peaks below this score are ignored")
     ransac_threshold_px: float = Field(4.0, gt=0, description="inlier threshold in heatmap pixels")
@@ -47,6 +48,8 @@ class CubeConfig(StageConfig):
     min_side: float = Field(1.0, gt=0, le=10.0, description="smallest cube side, world units")
     max_jump: float = Field(0.3, gt=0, description="largest plausible centre move between frames, world units")
     smoothing_frames: int = Field(5, ge=1, description="odd window of the running median over cube centres")
+    # Each of several people: a cube of this side centred on the person's triangulated joints.
+    person_side: float = Field(2.2, gt=0, le=10, description="world units: a standing person with the arms up")
 
     @field_validator("smoothing_frames")
     @classmethod
@@ -136,7 +139,6 @@ class PersonPSConfig(StageConfig):
     heatmap_size: int = Field(64, ge=8, le=256, description="heatmap pixels per side of a person's crop")
     heatmap_sigma: float = Field(1.5, gt=0, description="heatmap pixels: about 2 % of the crop, a 2D detector's spread")
     crop_margin: float = Field(0.25, ge=0, le=2, description="of the 2D joints' extent, on each side")
-    cube_side: float = Field(2.2, gt=0, le=10, description="world units: a standing person with the arms up")
 
 
 # Generic adult limb lengths (metres, joint centres), widened to cover small and tall adults and

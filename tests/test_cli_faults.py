@@ -138,7 +138,7 @@ def test_full_disk_while_writing_chunks(session_dir, tmp_path, capfd, monkeypatc
     assert_one_line_error(code, err, f"{store}: no space left on device")
     monkeypatch.undo()
     done = zarr.open_group(str(store / "walk.zarr" / "round-0"), mode="r")
-    assert "done/heatmaps" not in done or not done["done/heatmaps"][:].any()  # no chunk claims to be written
+    assert "done/evidence" not in done or not done["done/evidence"][:].any()  # no chunk claims to be written
 
 
 # --------------------------------------------------------------------------- --out

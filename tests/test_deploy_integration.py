@@ -276,7 +276,7 @@ def test_run_deployment_harvests_into_s3(deployment):
     assert np.isfinite(error).all()
     assert error.mean() < 0.06
     assert arrays["selected"].any()
-    assert set(attrs["stages"]) >= {"heatmaps", "persons", "cubes", "limbs", "ps", "selection"}
+    assert set(attrs["stages"]) >= {"evidence", "persons", "cubes", "limbs", "ps", "selection"}
 
 
 def test_scan_sessions_deployment_harvests_new_sessions(deployment):

@@ -36,7 +36,7 @@ def harvested(tmp_path_factory):
     for name in stages.STAGES:
         getattr(stages, f"{name}_stage")(ctx)
     unfinished = stages.HarvestContext(session, str(root / "unfinished"), PipelineConfig(chunk_frames=NUM_FRAMES))
-    for name in ("heatmaps", "persons", "cubes"):
+    for name in ("evidence", "persons", "cubes"):
         getattr(stages, f"{name}_stage")(unfinished)
     return {"session": session, "path": synthetic.path, "store": str(root / "store"),
             "unfinished": str(root / "unfinished"), "truth": synthetic.joints3d}

@@ -66,7 +66,7 @@ def test_each_kind_writes_only_arrays_it_declares(sessions):
     assert set(KIND_MODULES) == {"subject", "video-people", "full-frame", "keypoints"}
     for kind, ctx in sessions.items():
         adapter = evidence_adapter(kind)
-        written = set(ctx.output_specs("heatmaps"))
+        written = set(ctx.output_specs("evidence"))
         assert written == set(adapter.evidence_names)
         assert written <= every_evidence_array()
         # The round holds this kind's evidence arrays and none of another kind's.

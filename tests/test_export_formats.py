@@ -49,7 +49,7 @@ def finished(tmp_path_factory):
     synthetic = make_synthetic_session(root / "walk", num_frames=NUM_FRAMES, seed=0)
     harvest(synthetic.path, root / "store")
     unfinished = root / "unfinished"
-    harvest(synthetic.path, unfinished, upto=("heatmaps", "persons", "cubes"))
+    harvest(synthetic.path, unfinished, upto=("evidence", "persons", "cubes"))
     return {"session": load_session(synthetic.path), "store": str(root / "store"), "unfinished": str(unfinished),
             "path": synthetic.path}
 

@@ -42,7 +42,7 @@ def test_second_run_is_all_cache_hits_and_a_ps_change_recomputes_from_ps(session
     assert all(r.cached for r in second), [(r.stage, r.cached) for r in second]
     changed = CONFIG.model_copy(update={"ps": CONFIG.ps.model_copy(update={"eps_voxels": 1.5})})
     third = {r.stage: r for r in harvest_session(str(session_dir), store, changed, report=False)}
-    assert third["heatmaps"].cached
+    assert third["evidence"].cached
     assert third["cubes"].cached
     assert not third["ps"].cached
     assert third["ps"].chunks_computed == 2

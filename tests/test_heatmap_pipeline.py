@@ -157,7 +157,7 @@ def test_prefetch_starts_no_read_while_paused(tmp_path):
 
 
 def test_one_prefetch_through_several_blocks_gives_what_each_block_gives_alone(tmp_path):
-    """The heatmaps stage runs one decoder thread through all its pending chunks: each chunk's
+    """The evidence stage of a video runs one decoder thread through all its pending chunks: each chunk's
     inference from the shared prefetch equals a call with a prefetch of its own, the frames it
     skips are not decoded, and the shared thread ends with its `with`."""
     sources = [open_frames(f) for f in _write_folders(tmp_path, 2, NUM_FRAMES)]

@@ -10,7 +10,7 @@ from harvest_tasks.multiperson.association import associate_frame
 from harvest_tasks.multiperson.person_ps import keypoint_heatmaps, person_cube, person_limb_lengths
 from harvest_tasks.ps.frame import harvest_frame
 from harvest_tasks.synthetic.scenes import body_frame_pose
-from storage_schemas.configs import FusionConfig, PersonPSConfig, PSConfig
+from storage_schemas.configs import CubeConfig, FusionConfig, PSConfig
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
@@ -87,7 +87,7 @@ def test_ps_of_a_person_next_to_another_is_close_to_its_truth(ring):
         heatmaps, rois = keypoint_heatmaps(own_views(person, views))
         dtype = cameras[0].params.matrix.dtype
         marginals = harvest_frame(torch.as_tensor(heatmaps, dtype=dtype), torch.as_tensor(rois, dtype=dtype), cameras,
-                                  torch.as_tensor(person_cube(person.joints, PersonPSConfig().cube_side), dtype=dtype), SKELETON.parents,
+                                  torch.as_tensor(person_cube(person.joints, CubeConfig().person_side), dtype=dtype), SKELETON.parents,
                                   true_limb_lengths(truth), FUSION, PSConfig())
         errors = np.linalg.norm(marginals.mean - truth, axis=-1)
         assert np.isfinite(marginals.mean).all()

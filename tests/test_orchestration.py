@@ -103,27 +103,27 @@ def test_tasks_at_once_follows_the_thread_pool_and_the_chunks():
     assert request(parallel_tasks=4).tasks_at_once("ps") == 2  # only 2 chunks
     assert request(parallel_tasks=1).tasks_at_once("ps") == 1
     assert request(parallel_tasks=4).tasks_at_once("cubes") == 1  # one task for the stage
-    assert request(parallel_tasks=4, sequential_heatmaps=True).tasks_at_once("heatmaps") == 1
+    assert request(parallel_tasks=4, sequential_evidence=True).tasks_at_once("evidence") == 1
     assert request(parallel_tasks=4, sequential_ps=True).tasks_at_once("ps") == 1
     assert request(parallel_tasks=None).tasks_at_once("ps") == 1  # Dask: decided in the worker
 
 
-def test_video_heatmaps_run_as_one_task_that_reports_its_chunks(monkeypatch):
+def test_video_evidence_runs_as_one_task_that_reports_its_chunks(monkeypatch):
     from flows import harvest_session
 
-    assert request(sequential_heatmaps=True).whole_stage("heatmaps")
-    assert not request().whole_stage("heatmaps")  # heatmaps.zarr sessions: a task per chunk
-    assert not request(sequential_heatmaps=True, sequential_ps=True).whole_stage("ps")
+    assert request(sequential_evidence=True).whole_stage("evidence")
+    assert not request().whole_stage("evidence")  # heatmaps.zarr sessions: a task per chunk
+    assert not request(sequential_evidence=True, sequential_ps=True).whole_stage("ps")
     # The whole stage's task forwards its chunk counts to the run's printer, which a chunk task
     # leaves to the flow.
     seen = []
     monkeypatch.setattr(harvest_session, "report_progress", lambda *args: seen.append(args))
     monkeypatch.setattr(harvest_session, "load_session", lambda *args: None)
     monkeypatch.setattr(harvest_session.stages, "HarvestContext", lambda *args, progress, **kwargs: progress)
-    progress = request(sequential_heatmaps=True).context(whole_stage=True)
-    progress("heatmaps", 2, 7)
+    progress = request(sequential_evidence=True).context(whole_stage=True)
+    progress("evidence", 2, 7)
     progress("heatmaps frames 16-31", 4, 16)
-    assert seen == [("heatmaps", 2, 7), ("heatmaps frames 16-31", 4, 16)]
+    assert seen == [("evidence", 2, 7), ("heatmaps frames 16-31", 4, 16)]
     assert request().context() is harvest_session.report_within_chunk
 
 
@@ -225,7 +225,7 @@ def test_runs_are_named_after_session_round_stage_and_frames(two_rounds):
     with get_client(sync_client=True) as client:
         assert client.read_flow_run(flow_run_id).name == "walk round 1"
         names = {t.name for t in client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))}
-    assert {"plan round 1", "heatmaps frames 0-3", "heatmaps frames 4-7", "cubes frames 0-7", "limbs frames 0-7",
+    assert {"plan round 1", "evidence frames 0-3", "evidence frames 4-7", "cubes frames 0-7", "limbs frames 0-7",
             "ps frames 0-3", "ps frames 4-7", "selection frames 0-7"} <= names
 
 

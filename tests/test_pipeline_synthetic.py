@@ -86,7 +86,7 @@ def test_changed_ps_config_recomputes_ps_not_heatmaps(tmp_path):
     assert computed["limbs"] == 1
     assert computed["ps"] == 1
     assert computed["selection"] == 1
-    assert {r.stage: r.key for r in first}["heatmaps"] == {r.stage: r.key for r in second}["heatmaps"]
+    assert {r.stage: r.key for r in first}["evidence"] == {r.stage: r.key for r in second}["evidence"]
 
 
 def test_resume_after_interruption_matches_uninterrupted(tmp_path):
@@ -94,7 +94,7 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path):
     ctx_full, _ = run_all(synthetic.path, tmp_path / "full")
 
     ctx = stages.HarvestContext(load_session(synthetic.path), str(tmp_path / "resumed"), CONFIG)
-    for stage in ("heatmaps", "persons", "cubes", "limbs"):
+    for stage in ("evidence", "persons", "cubes", "limbs"):
         getattr(stages, f"{stage}_stage")(ctx)
     partial = stages.ps_stage(ctx, chunks=[1])  # as if killed after the second chunk
     assert partial.chunks_computed == 1

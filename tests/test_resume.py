@@ -49,7 +49,7 @@ def done_chunks(store, stage):
         return 0
 
 
-@pytest.mark.parametrize("stage, kill_after", [("heatmaps", 2), ("ps", 2)])
+@pytest.mark.parametrize("stage, kill_after", [("evidence", 2), ("ps", 2)])
 def test_sigkill_then_resume(reference, tmp_path, stage, kill_after):
     session_path, expected = reference
     store = tmp_path / "store"

@@ -76,7 +76,7 @@ def test_limb_refinement_solves_refine_frames_evenly_spaced_frames(tmp_path, mon
 
     harvest_person_frames = person_frames.harvest_person_frames
     monkeypatch.setattr(person_frames, "harvest_person_frames", counting)
-    for stage in ("heatmaps", "persons", "cubes", "limbs"):
+    for stage in ("evidence", "persons", "cubes", "limbs"):
         stages.STAGE_FUNCTIONS[stage](ctx)
     assert solved == np.linspace(0, 11, refine_frames).round().astype(int).tolist()
     limbs = np.array(ctx.session.skeleton.parents) >= 0

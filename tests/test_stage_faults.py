@@ -166,7 +166,7 @@ def test_frame_whose_evidence_cannot_fit_the_limbs_is_empty_and_the_rest_goes_on
     synthetic = make_synthetic_session(tmp_path / "walk", num_frames=8, seed=6, heatmap_size=32)
     ctx = context(synthetic.path, tmp_path / "store", CONFIG.model_copy(update={"chunk_frames": 8}))
     ctx.begin_all()
-    for stage in ("heatmaps", "persons", "cubes", "limbs"):
+    for stage in ("evidence", "persons", "cubes", "limbs"):
         stages.STAGE_FUNCTIONS[stage](ctx)
     # A 0.2 m cube for frame 3: its thighs (0.45 m) are longer than the cube's diagonal, so no
     # pose has a non-zero posterior there.
@@ -206,7 +206,7 @@ def test_corrupt_round_chunk_read_by_a_stage_is_named(finished_copy):
 
 
 @pytest.mark.parametrize(("array", "block", "recomputed"), [
-    ("mean", 1, {"ps": 1}), ("selected", 2, {"selection": 1}), ("heatmaps", 3, {"heatmaps": 1}),
+    ("mean", 1, {"ps": 1}), ("selected", 2, {"selection": 1}), ("heatmaps", 3, {"evidence": 1}),
     ("cubes", 0, {"cubes": 1}),
 ])
 def test_corrupt_output_chunk_is_recomputed_by_a_rerun(finished, finished_copy, array, block, recomputed):
@@ -321,4 +321,4 @@ def test_arrays_of_a_failed_first_run_are_recreated_for_the_corrected_one(tmp_pa
     make_synthetic_session(tmp_path / "walk", num_frames=8, seed=5, heatmap_size=32)
     ctx, results = run_all(synthetic.path, store)
     assert ctx.round["heatmaps"].shape[-2:] == (32, 32)
-    assert results["heatmaps"].chunks_computed == 2
+    assert results["evidence"].chunks_computed == 2

@@ -1,5 +1,5 @@
 """The warm-up of `harvest run`: while the command waits for its Prefect server it loads the
-session's 2D model and detector into the process-wide caches the heatmaps stage uses, and it never
+session's 2D model and detector into the process-wide caches the evidence stage uses, and it never
 fails a run (a model that cannot load is left for the stage to report)."""
 
 from __future__ import annotations

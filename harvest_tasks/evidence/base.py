@@ -44,7 +44,7 @@ class Evidence(ABC):
     kind: ClassVar[str]
     # Every array the first stage of this kind may write (so a change of kind can drop the others).
     evidence_names: ClassVar[tuple[str, ...]]
-    # The round arrays a person's views are made from (person_views), read once per block of frames.
+    # The round arrays a person's views are made from (own_views), read once per block of frames.
     view_inputs: ClassVar[tuple[str, ...]]
     # Whether the round holds several people to find, associate and track (else one subject, in
     # every frame). Their PS chunks run one after another: many small per-person solves, whose
@@ -91,7 +91,7 @@ class Evidence(ABC):
     # A person's own views.
 
     @abstractmethod
-    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
                      config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps (C, J, H, W) float32 and rois (C, 2, 3) of person `person`'s own evidence in
         row `i` of `arrays` (the `view_inputs`, read for a block of frames): no other person's
@@ -109,13 +109,13 @@ class Evidence(ABC):
 
         return {name: read_array(group[name], frames) for name in self.view_inputs}
 
-    def read_person_views(self, group: zarr.Group, frames: np.ndarray, person: int,
+    def read_own_views(self, group: zarr.Group, frames: np.ndarray, person: int,
                           config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps (F, C, J, H, W) float32 and rois (F, C, 2, 3) of one person's own views on
-        store-local `frames` (person_views), for the products."""
+        store-local `frames` (own_views), for the products."""
         frames = np.asarray(frames, np.int64)
         arrays = self.read_view_inputs(group, frames)
-        views = [self.person_views(arrays, i, person, config) for i in range(len(frames))]
+        views = [self.own_views(arrays, i, person, config) for i in range(len(frames))]
         if not views:
             raise ValueError("no frames to read a person's views of")
         return (np.stack([np.asarray(v, np.float32) for v, _ in views]),

@@ -31,7 +31,7 @@ class FullFrame(SeveralPeople):
     def evidence_digest(self, ctx: RoundContext) -> str:
         return f"bottom-up {ctx.config.persons.bottom_up.digest()}"
 
-    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
                      config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         from harvest_tasks.multiperson.bottom_up import person_masked_heatmaps
 

@@ -35,7 +35,7 @@ def write_heatmap_chunks(ctx: RoundContext, todo: list[int],
                          people2d: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> None:
     """The round's `heatmaps` and `rois` of the chunks `todo`, each chunk marked done once stored;
     `people2d(heatmaps, rois)`, when given, also stores each view's 2D people (`keypoints2d`)."""
-    outputs = ctx.outputs("heatmaps")
+    outputs = ctx.outputs("evidence")
     heatmaps, rois = outputs["heatmaps"], outputs["rois"]
     with heatmap_chunk_reader(ctx, todo) as read_chunk:
         for n, chunk in enumerate(todo):
@@ -46,8 +46,8 @@ def write_heatmap_chunks(ctx: RoundContext, todo: list[int],
             block = np.where(block < ctx.config.heatmaps.noise_floor, 0, block).astype(np.float16)
             heatmaps[local] = block
             rois[local] = block_rois
-            mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
-            ctx.progress("heatmaps", n + 1, len(todo))
+            mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
+            ctx.progress("evidence", n + 1, len(todo))
 
 
 def record_model(ctx: RoundContext, model) -> None:
@@ -84,7 +84,7 @@ def _model_heatmap_reader(ctx: RoundContext, model, todo: list[int]) -> Iterator
 
     session = ctx.session
     joints = model_joints(session, model)
-    done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
+    done = done_flags(ctx.round, "evidence", ctx.plan.num_chunks)
 
     def read(chunk: int, heatmaps: zarr.Array, rois: zarr.Array) -> tuple[np.ndarray, np.ndarray]:
         # A chunk after a done one starts the tracker from that chunk's stored last frame, and a

@@ -26,17 +26,17 @@ class Keypoints(SeveralPeople):
     def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
         from harvest_tasks.store.done import mark_done
 
-        keypoints2d = ctx.outputs("heatmaps")["keypoints2d"]
+        keypoints2d = ctx.outputs("evidence")["keypoints2d"]
         for n, chunk in enumerate(todo):
             local = ctx.plan.chunk(chunk)
             keypoints2d[local] = ctx.session.keypoints[ctx.plan.start + local.start:ctx.plan.start + local.stop]
-            mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+            mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
             ctx.progress("keypoints", n + 1, len(todo))
 
     def evidence_digest(self, ctx: RoundContext) -> str:
         return "keypoints"
 
-    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
                      config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         from harvest_tasks.multiperson.person_ps import keypoint_heatmaps
 

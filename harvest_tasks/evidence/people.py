@@ -75,7 +75,7 @@ class SeveralPeople(Evidence):
         frames, cameras = np.meshgrid(np.arange(members.shape[0]), np.arange(members.shape[2]), indexing="ij")
         peaks = keypoints2d[frames[:, None], cameras[:, None], np.maximum(members, 0)]  # (F, P, C, J, 3)
         peaks[members < 0] = np.nan
-        side = ctx.config.persons.person_heatmaps.cube_side
+        side = ctx.config.cube.person_side
         cubes = np.full(present.shape + (4,), np.nan)
         for f, p in zip(*np.nonzero(present)):
             cubes[f, p] = person_cube(joints[f, p], side)

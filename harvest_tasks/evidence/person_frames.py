@@ -1,5 +1,5 @@
 """Exact PS of every person present in a block of a round's frames, each from its own views alone
-(its round's adapter's `person_views`), for the ps stage and one subject's limb refinement."""
+(its round's adapter's `own_views`), for the ps stage and one subject's limb refinement."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: n
             for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1))]
 
     def inputs(rows: list[int], person: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        views = [evidence.person_views(arrays, i, person, ctx.config.persons) for i in rows]
+        views = [evidence.own_views(arrays, i, person, ctx.config.persons) for i in rows]
         return (torch.as_tensor(np.stack([v for v, _ in views]), device=device).float(),
                 torch.as_tensor(np.stack([r for _, r in views]), dtype=torch.float32, device=device),
                 torch.as_tensor(cubes[rows, person], dtype=torch.float32, device=device))

@@ -100,7 +100,7 @@ class OneSubject(Evidence):
                                                     min(ctx.config.limbs.min_confident_frames, len(sample)))
         return lengths[None], float(counts[counts > 0].min())
 
-    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
                      config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(arrays["heatmaps"][i], np.float32), arrays["rois"][i]
 

@@ -49,11 +49,11 @@ class VideoPeople(SeveralPeople):
         up_joints = tuple([names.index(j) for j in pair if j in names]
                           for pair in (("left_hip", "right_hip"), ("left_shoulder", "right_shoulder")))
         detector = load_detector(str(model.device))
-        outputs = ctx.outputs("heatmaps")
+        outputs = ctx.outputs("evidence")
         keypoints2d, crop_heatmaps, crop_rois = outputs["keypoints2d"], outputs["crop_heatmaps"], outputs["crop_rois"]
         most = session.max_view_people
         floor = ctx.config.heatmaps.noise_floor
-        done = done_flags(ctx.round, "heatmaps", ctx.plan.num_chunks)
+        done = done_flags(ctx.round, "evidence", ctx.plan.num_chunks)
         with pending_video_frames(ctx, todo, depth=2) as (_, prefetch):
             for n, chunk in enumerate(todo):
                 local, frames = ctx.plan.chunk(chunk), ctx.plan.session_frames(chunk)
@@ -77,11 +77,11 @@ class VideoPeople(SeveralPeople):
                     expected = expected_people(ctx, block[i])
                     ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
                 crop_heatmaps[local], crop_rois[local], keypoints2d[local] = block_heatmaps, block_rois, block
-                mark_done(ctx.round, "heatmaps", ctx.plan.num_chunks, chunk)
+                mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
                 done[chunk] = True
-                ctx.progress("heatmaps", n + 1, len(todo))
+                ctx.progress("evidence", n + 1, len(todo))
 
-    def person_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
                      config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         return member_crops(arrays["crop_heatmaps"][i], arrays["crop_rois"][i], arrays["members"][i, person])
 

@@ -74,10 +74,10 @@ class RoundData:
 
     def views(self, frames: np.ndarray, config: PersonsConfig = PersonsConfig()) -> tuple[np.ndarray, np.ndarray]:
         """The person's own views on store-local `frames`, as its PS saw them (the round's adapter's
-        `person_views`): heatmaps (F, C, J, H, W) float32 and rois (F, C, 2, 3)."""
+        `own_views`): heatmaps (F, C, J, H, W) float32 and rois (F, C, 2, 3)."""
         if self.group is None or self.evidence is None:
             raise StoreError(f"round {self.round_index} of {self.session_id} was not read from a store")
-        return self.evidence.read_person_views(self.group, frames, self.person_index, config)
+        return self.evidence.read_own_views(self.group, frames, self.person_index, config)
 
     def heatmaps(self, frame: int) -> np.ndarray | None:
         """(C, J, H, W) float32 heatmaps of the person's own views in store frame `frame`, or None

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 # Where each stage function lives. The stage modules (and torch with them) are imported on first
 # use: a run that finds its session finished in the store needs the context only.
 _STAGE_FUNCTIONS = {
-    "heatmaps": ("harvest_tasks.stages.heatmaps", "heatmaps_stage"),
+    "evidence": ("harvest_tasks.stages.evidence", "evidence_stage"),
     "persons": ("harvest_tasks.stages.persons", "persons_stage"),
     "cubes": ("harvest_tasks.stages.cubes", "cubes_stage"),
     "limbs": ("harvest_tasks.stages.limbs", "limbs_stage"),
@@ -67,6 +67,6 @@ def run_all_stages(ctx: HarvestContext) -> list[StageResult]:
 
 __all__ = [
     "CHUNKED_STAGES", "STAGES", "STAGE_FUNCTIONS", "STAGE_VERSIONS", "HarvestContext", "HeatmapError", "Progress",
-    "StageResult", "cubes_stage", "heatmaps_stage", "limbs_stage", "persons_stage", "ps_stage", "run_all_stages",
+    "StageResult", "cubes_stage", "evidence_stage", "limbs_stage", "persons_stage", "ps_stage", "run_all_stages",
     "selection_stage", "stage_functions",
 ]

@@ -28,9 +28,9 @@ from harvest_tasks.store.uris import session_uri
 from harvest_tasks.store.schema import PERSON_STAGES, ArraySpec, person_stage_arrays
 from storage_schemas.configs import PipelineConfig
 
-STAGE_VERSIONS = {"heatmaps": 2, "persons": 1, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
+STAGE_VERSIONS = {"evidence": 2, "persons": 1, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
 STAGES = tuple(STAGE_VERSIONS)
-CHUNKED_STAGES = ("heatmaps", "ps")
+CHUNKED_STAGES = ("evidence", "ps")
 Progress = Callable[[str, int, int], None]
 
 
@@ -113,9 +113,9 @@ class HarvestContext:
             return dict(self.precomputed_keys)
         cfg = self.config
         evidence_digest = self.evidence.evidence_digest(self)
-        keys = {"heatmaps": _key(self.session.input_digest(), cfg.heatmaps.digest(), evidence_digest, cfg.chunk_frames,
-                                 STAGE_VERSIONS["heatmaps"], self.plan.start, self.plan.stop)}
-        keys["persons"] = _key(keys["heatmaps"], cfg.persons.digest(), STAGE_VERSIONS["persons"])
+        keys = {"evidence": _key(self.session.input_digest(), cfg.heatmaps.digest(), evidence_digest, cfg.chunk_frames,
+                                 STAGE_VERSIONS["evidence"], self.plan.start, self.plan.stop)}
+        keys["persons"] = _key(keys["evidence"], cfg.persons.digest(), STAGE_VERSIONS["persons"])
         keys["cubes"] = _key(keys["persons"], cfg.cube.digest(), STAGE_VERSIONS["cubes"])
         keys["limbs"] = _key(keys["cubes"], cfg.fusion.digest(), cfg.ps.digest(), cfg.limbs.digest(), STAGE_VERSIONS["limbs"])
         keys["ps"] = _key(keys["limbs"], cfg.fusion.digest(), cfg.ps.digest(), STAGE_VERSIONS["ps"])
@@ -154,9 +154,9 @@ class HarvestContext:
         """The output arrays of `stages`, replacing those of another shape where nothing of their
         stage is done; the person stages' only once the people are known (num_persons)."""
         people_known = self.num_persons is not None
-        if "heatmaps" in stages and not done_flags(self.round, "heatmaps").any():
+        if "evidence" in stages and not done_flags(self.round, "evidence").any():
             # Evidence of another layout (the session's `persons` changed) must not be read as this one's.
-            for name in every_evidence_array() - set(self.output_specs("heatmaps")):
+            for name in every_evidence_array() - set(self.output_specs("evidence")):
                 if name in self.round:
                     del self.round[name]
         for stage in stages:
@@ -178,8 +178,8 @@ class HarvestContext:
             self.check_video_sizes()
         if source is None:
             return
-        chunks = pending_chunks_read_only(self.store_uri, self.session.session_id, self.round_index, "heatmaps",
-                                          self.record("heatmaps"), self.plan.num_chunks)
+        chunks = pending_chunks_read_only(self.store_uri, self.session.session_id, self.round_index, "evidence",
+                                          self.record("evidence"), self.plan.num_chunks)
         check_external_heatmaps(source, str(self.session.manifest.heatmaps), self.plan, chunks,
                                 self.session.external_camera_map, self.session.camera_names,
                                 self.session.external_joint_map, self.session.skeleton.joint_names,
@@ -253,7 +253,7 @@ class HarvestContext:
     def output_specs(self, stage: str, persons: int | None = None) -> dict[str, ArraySpec]:
         """The arrays `stage` writes, by name; `persons` people (default: the round's, else 1),
         on axis 1 of every per-person array (docs/formats.md, Store layout)."""
-        if stage == "heatmaps":  # the model's heatmap size is only looked up there: loading it is slow
+        if stage == "evidence":  # the model's heatmap size is only looked up there: loading it is slow
             return self.evidence.evidence_arrays(self)
         return person_stage_arrays(stage, self.plan.num_frames, persons or self.num_persons or 1,
                                    len(self.session.camera_names), self.session.skeleton.num_joints,

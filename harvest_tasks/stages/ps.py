@@ -1,5 +1,5 @@
 """Stage `ps`: unaries and exact pictorial-structures inference for every person in every frame
-it is present in, each from its own views alone (its round's evidence adapter's `person_views`),
+it is present in, each from its own views alone (its round's evidence adapter's `own_views`),
 so no other person's joints can pull its PS; marginal windows, means and covariances to the store."""
 
 from __future__ import annotations

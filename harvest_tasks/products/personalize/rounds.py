@@ -116,7 +116,7 @@ def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, 
     for name in (n for n in ANNOTATION_ARRAYS if n in group):
         digest.update(name.encode())
         digest.update(np.ascontiguousarray(np.asarray(group[name][:])).tobytes())
-    for stage in ("heatmaps", "selection"):
+    for stage in ("evidence", "selection"):
         digest.update(json.dumps(stage_record(group, stage), sort_keys=True).encode())
     digest.update(np.asarray(frames_train, np.int64).tobytes())
     digest.update(f"{config.digest()}|{lr!r}|{base_sha}|{PERSONALIZE_VERSION}".encode())

@@ -27,7 +27,7 @@ def demo_root(tmp_path_factory):
 
 def _stage_outputs(root, store, chunks_per_call):
     from harvest_tasks.session.loading import load_session
-    from harvest_tasks.stages import HarvestContext, heatmaps_stage
+    from harvest_tasks.stages import HarvestContext, evidence_stage
     from storage_schemas.configs import PipelineConfig
     from storage_schemas.manifest import FrameRange
 
@@ -38,7 +38,7 @@ def _stage_outputs(root, store, chunks_per_call):
     ctx = context()
     ctx.begin_all()
     chunks = list(range(ctx.plan.num_chunks))
-    results = [heatmaps_stage(context(), chunks=chunks[i:i + chunks_per_call])
+    results = [evidence_stage(context(), chunks=chunks[i:i + chunks_per_call])
                for i in range(0, len(chunks), chunks_per_call)]
     assert sum(r.chunks_computed for r in results) == len(chunks)
     group = context().round
