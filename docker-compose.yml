@@ -118,6 +118,9 @@ services:
       <<: *harvest-env
       HARVEST_PROJECT_DIR: /opt/harvest
       HARVEST_CACHE: /home/harvest/.cache/harvest
+      # Each flow run the worker starts claims its share of the worker's cores (harvest_tasks/claims.py):
+      # runs at once split the cores instead of each taking all of them.
+      HARVEST_SHARE_CORES: "1"
       PREFECT_WORKER_WEBSERVER_PORT: "8080"
     volumes:
       - model-cache:/home/harvest/.cache/harvest

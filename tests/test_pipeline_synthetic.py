@@ -75,13 +75,13 @@ def test_rerun_is_all_cached(harvested):
     assert [r.chunks_computed for r in results] == [0] * len(results)
 
 
-def test_changed_ps_config_recomputes_ps_not_heatmaps(tmp_path):
+def test_changed_ps_config_recomputes_ps_not_evidence(tmp_path):
     synthetic = make_synthetic_session(tmp_path / "s", num_frames=8, seed=1)
     _, first = run_all(synthetic.path, tmp_path / "store")
     changed = CONFIG.model_copy(update={"ps": CONFIG.ps.model_copy(update={"eps_voxels": 1.5})})
     _, second = run_all(synthetic.path, tmp_path / "store", changed)
     computed = {r.stage: r.chunks_computed for r in second}
-    assert computed["heatmaps"] == 0
+    assert computed["evidence"] == 0
     assert computed["cubes"] == 0
     assert computed["limbs"] == 1
     assert computed["ps"] == 1
