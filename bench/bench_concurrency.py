@@ -29,16 +29,16 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from harvest_tasks.threads import WAIT_POLICY_ENV, available_cores, thread_env
+from harvest_tasks.threads import available_cores, thread_env
 
 NUM_FRAMES = 8  # distinct synthetic frames, harvested over and over for the window
 
 # OpenMP's wait policies, as the environment of a run sets them (OpenMP reads it once, when torch
 # loads it). "default" is libgomp's own, made explicit (its spin count when no policy is set,
-# about 3 ms before a waiting thread sleeps) so that harvest_tasks.threads.share_cores, which
-# makes "passive" the harvest's default, keeps it.
+# about 3 ms before a waiting thread sleeps), the harvest's.
 WAIT_POLICIES = {"default": {"GOMP_SPINCOUNT": "300000"}, "passive": {"OMP_WAIT_POLICY": "PASSIVE"},
                  "active": {"OMP_WAIT_POLICY": "ACTIVE"}}
+WAIT_POLICY_ENV = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
 
 PS_TARGET, RUN_TARGET = 0.9, 0.95
 
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="measured window of each ps run")
     parser.add_argument("--threads", type=int, help="threads of every ps run, fixed instead of decided by the claims "
                         "(processes that do not know of each other)")
-    parser.add_argument("--wait-policies", nargs="+", choices=list(WAIT_POLICIES), default=["passive", "default"],
+    parser.add_argument("--wait-policies", nargs="+", choices=list(WAIT_POLICIES), default=["default", "passive"],
                         help="OpenMP wait policies to measure the ps runs under (passive: the harvest's own)")
     parser.add_argument("--frames", type=int, default=120, help="frames of each harvest run's session")
     parser.add_argument("--repeats", type=int, default=1, help="harvest run: measurements of each way, alternating")

@@ -26,6 +26,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from harvest_tasks.cache_dir import cache_root
+
 CLAIMS_FOLDER = "running-harvests"
 SUFFIX = ".claim"
 
@@ -42,12 +44,9 @@ class Claim:
 
 
 def claims_dir() -> Path:
-    """The folder of the claims, in the cache directory of the models and demo data
-    ($HARVEST_CACHE, default ~/.cache/harvest: harvest_tasks.heatmaps.models.cache.cache_root).
-    That function is not imported: its package loads torch (3 s), and claims are taken at
-    process start, before torch loads and for commands that never load it."""
-    cache = os.environ.get("HARVEST_CACHE") or Path.home() / ".cache" / "harvest"
-    return Path(cache).expanduser() / CLAIMS_FOLDER
+    """The folder of the claims, in Harvest's cache directory (not created here: a process that
+    cannot write it holds no claim)."""
+    return cache_root(create=False) / CLAIMS_FOLDER
 
 
 def process_stat(pid: int) -> list[str] | None:

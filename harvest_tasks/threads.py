@@ -47,24 +47,16 @@ def threads_per_task(concurrent_tasks: int, cores: int | None = None, processes:
     return max(1, cores // (max(1, int(concurrent_tasks)) * max(1, int(processes))))
 
 
-# OpenMP's wait policy, read once, when torch loads OpenMP. By default libgomp's threads spin for
-# some 3 ms at the end of each parallel region before they sleep: on cores that other processes
-# also want, a spinning thread holds the core its partner needs to finish. Passive threads sleep
-# at once. On a 2-core VM under other jobs' load (bench_concurrency, medians of six alternating
-# 10 s tries), passive against the default: one run at 2 threads 1.30 against 0.24 frames/s, two
-# runs at 1 thread each 2.24 against 1.64 together, two at 2 threads each 1.02 against 0.16.
-WAIT_POLICY_ENV = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
-
-
 def share_cores() -> None:
     """Make this process, and the processes it starts, harvests that share the machine's cores:
-    claim its place now, and have OpenMP's threads wait passively unless the environment says
-    otherwise. Call it at process start, before torch loads: OpenMP reads its policy once, and a
-    process that claimed only once it computes could count before a neighbour started a moment
-    later has claimed."""
+    claim its place now. Call it at process start: a process that claimed only once it computes
+    could count before a neighbour started a moment later has claimed.
+
+    OpenMP's wait policy is left as it is. With the claims, runs side by side get one thread each,
+    which never spin; a passive wait only slowed a run alone (idle 2-core VM, bench_concurrency
+    --only ps: one run 5.12 frames/s passive against 6.72 with libgomp's spinning, two runs at one
+    thread each 9.27 against 9.48 together; docs/measurements.md, Runs side by side)."""
     os.environ[SHARE_ENV] = "1"
-    if not any(name in os.environ for name in WAIT_POLICY_ENV):  # a policy of the user's own stands
-        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
     claims.take_claim()
 
 

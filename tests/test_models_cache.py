@@ -12,7 +12,8 @@ import torch
 
 from conftest import skip_or_fail
 from harvest_tasks.heatmaps.models import cache as cache_mod
-from harvest_tasks.heatmaps.models.cache import FetchError, IntegrityError, ModelError, cache_root
+from harvest_tasks.cache_dir import cache_root
+from harvest_tasks.heatmaps.models.cache import FetchError, IntegrityError, ModelError
 from harvest_tasks.heatmaps.models.fetch import MODEL_MEMBERS, pull_models
 
 

@@ -29,7 +29,7 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("HARVEST_CACHE", str(tmp_path / "cache"))
     # Set first so that each is restored after the test (unset where it was), whatever it sets.
     monkeypatch.setenv(threads.SHARE_ENV, "0")
-    for name in threads.WAIT_POLICY_ENV:
+    for name in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT"):
         monkeypatch.setenv(name, "")
         monkeypatch.delenv(name)
     yield claims.claims_dir()
@@ -187,16 +187,10 @@ def test_a_process_started_by_one_that_takes_part_claims_when_it_decides_its_thr
     assert claims.holds_claim()
 
 
-def test_a_harvest_has_openmp_wait_passively_unless_its_environment_says(cache, monkeypatch):
+def test_a_harvest_leaves_openmps_wait_policy_as_it_finds_it(cache, monkeypatch):
+    threads.share_cores()
+    assert "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ
+    claims.release_claim()
+    monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
     threads.share_cores()
     assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
-    claims.release_claim()
-    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
-    threads.share_cores()
-    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
-
-
-def test_libgomps_own_spinning_stays_where_the_environment_asks_for_it(cache, monkeypatch):
-    monkeypatch.setenv("GOMP_SPINCOUNT", "300000")
-    threads.share_cores()
-    assert "OMP_WAIT_POLICY" not in os.environ

@@ -18,10 +18,10 @@ import os
 import shutil
 from pathlib import Path
 
+from harvest_tasks.cache_dir import cache_root
 from harvest_tasks.heatmaps.models.cache import (
     WheelMember,
     atomic_write_bytes,
-    cache_root,
     ensure_wheel_members,
     sha256_file,
 )

@@ -28,7 +28,9 @@ from .blazepose import (
     to_input_tensor,
 )
 from .blazepose_detector import BlazePoseDetector, PoseDetection, letterbox, ssd_anchors, weighted_nms
-from .cache import FetchError, IntegrityError, ModelError, cache_root
+from harvest_tasks.cache_dir import cache_root
+
+from .cache import FetchError, IntegrityError, ModelError
 from .fetch import ModelFiles, load_spec, load_state_dict, pull_demo_video, pull_models
 from .tflite_torch import TFLiteModule
 

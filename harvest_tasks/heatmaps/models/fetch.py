@@ -20,13 +20,14 @@ from pathlib import Path
 
 import torch
 
+from harvest_tasks.cache_dir import cache_root
+
 from .cache import (
     IntegrityError,
     ModelError,
     WheelMember,
     atomic_write_bytes,
     cache_lock,
-    cache_root,
     ensure_wheel_members,
     sha256_file,
 )

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvest_tasks.heatmaps.models.cache import cache_root
+from harvest_tasks.cache_dir import cache_root
 from harvest_tasks.store.atomic import atomic_write_bytes
 
 logger = logging.getLogger(__name__)

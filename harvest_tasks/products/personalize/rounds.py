@@ -128,7 +128,7 @@ def _local_checkpoint(store_uri: str, session_id: str, name: str, sha: str) -> s
     target = join(models_dir(store_uri, session_id), name)
     if local_path(store_uri) is not None:
         return str(local_path(target).resolve())
-    from harvest_tasks.heatmaps.models.cache import cache_root
+    from harvest_tasks.cache_dir import cache_root
 
     path = cache_root() / "personalized" / safe_file_name("session", session_id) / f"{sha[:16]}.pt"
     if not path.is_file():
