@@ -138,3 +138,33 @@ def test_evaluate_scores_every_person_against_multi_person_ground_truth(sessions
     lines = "\n".join(result.summary_lines())
     assert "2 of 2 true people matched" in lines and f"person {result.persons[1].person}" in lines
     assert "| person | frames |" in result.markdown()
+
+
+def test_a_round_written_before_the_evidence_model_is_completed_by_the_next_run(tmp_path):
+    """A round of the layout before the evidence model (no `evidence` attribute, its first stage
+    called `heatmaps`) is refused by the products in one line; the next run records its kind and
+    computes its evidence again, bit for bit the same, and nothing after it."""
+    import zarr
+
+    session = make_synthetic_session(tmp_path / "walk", num_frames=8).path
+    ctx = HarvestContext(load_session(session), str(tmp_path / "store"), CONFIG)
+    run_all_stages(ctx)
+    heatmaps_before = ctx.round["heatmaps"][:]
+    # The old layout: the same arrays and keys, the first stage under its old name.
+    stages = dict(ctx.round.attrs["stages"])
+    stages["heatmaps"] = stages.pop("evidence")
+    attrs = {k: v for k, v in ctx.round.attrs.items() if k != "evidence"}
+    ctx.round.attrs.clear()
+    ctx.round.update_attributes({**attrs, "stages": stages})
+    old_done = zarr.open_group(store=ctx.round.store, path=f"{ctx.round.path}/done")
+    old_done.create_array("heatmaps", data=old_done["evidence"][:], chunks=(1,))
+    del old_done["evidence"]
+    with pytest.raises(StoreError, match="does not record its kind of evidence"):
+        read_finished_persons(ctx.store_uri, ctx.session.session_id)
+
+    again = HarvestContext(load_session(session), str(tmp_path / "store"), CONFIG)
+    computed = {result.stage: result.chunks_computed for result in run_all_stages(again)}
+    assert computed == {"evidence": again.plan.num_chunks, "persons": 0, "cubes": 0, "limbs": 0, "ps": 0,
+                        "selection": 0}
+    np.testing.assert_array_equal(again.round["heatmaps"][:], heatmaps_before)
+    assert [p.evidence.kind for p in read_finished_persons(again.store_uri, again.session.session_id)] == ["subject"]
