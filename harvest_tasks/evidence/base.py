@@ -92,7 +92,7 @@ class Evidence(ABC):
 
     @abstractmethod
     def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps (C, J, H, W) float32 and rois (C, 2, 3) of person `person`'s own evidence in
         row `i` of `arrays` (the `view_inputs`, read for a block of frames): no other person's
         joints may pull its PS. A view without its evidence is blank (no say)."""
@@ -110,7 +110,7 @@ class Evidence(ABC):
         return {name: read_array(group[name], frames) for name in self.view_inputs}
 
     def read_own_views(self, group: zarr.Group, frames: np.ndarray, person: int,
-                          config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+                       config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps (F, C, J, H, W) float32 and rois (F, C, 2, 3) of one person's own views on
         store-local `frames` (own_views), for the products."""
         frames = np.asarray(frames, np.int64)

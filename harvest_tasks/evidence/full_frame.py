@@ -32,7 +32,7 @@ class FullFrame(SeveralPeople):
         return f"bottom-up {ctx.config.persons.bottom_up.digest()}"
 
     def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         from harvest_tasks.multiperson.bottom_up import person_masked_heatmaps
 
         others = other_people(arrays["keypoints2d"][i], arrays["members"][i, person])

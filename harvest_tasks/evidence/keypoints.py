@@ -37,7 +37,7 @@ class Keypoints(SeveralPeople):
         return "keypoints"
 
     def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         from harvest_tasks.multiperson.person_ps import keypoint_heatmaps
 
         return keypoint_heatmaps(arrays["peaks"][i, person], config.person_heatmaps)

@@ -101,7 +101,7 @@ class OneSubject(Evidence):
         return lengths[None], float(counts[counts > 0].min())
 
     def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(arrays["heatmaps"][i], np.float32), arrays["rois"][i]
 
     def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:

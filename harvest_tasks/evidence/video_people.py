@@ -82,7 +82,7 @@ class VideoPeople(SeveralPeople):
                 ctx.progress("evidence", n + 1, len(todo))
 
     def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                     config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
         return member_crops(arrays["crop_heatmaps"][i], arrays["crop_rois"][i], arrays["members"][i, person])
 
     def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:

@@ -305,12 +305,6 @@ def reference_poses(reference_store: str | os.PathLike, reference_session, refer
     return np.asarray(ref.mean, np.float64)[first:last][:, index]
 
 
-def _truth_people(path: Path, data: RoundData) -> int:
-    """The true people of a groundtruth.npz present in any of the round's frames."""
-    people = align_groundtruth(load_groundtruth_persons(path, data.joint_names), data.frame_start, data.num_frames)
-    return int(np.isfinite(people).all(-1).any(axis=(0, 2)).sum())
-
-
 def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, out: str | os.PathLike | None = None,
                    config: PipelineConfig | None = None, loco: bool = True,
                    max_loco_frames: int | None = DEFAULT_MAX_FRAMES, min_score: float = 0.0, write: bool = True,
@@ -330,7 +324,10 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
     if list(session.camera_names) != list(data.camera_names):
         raise HarvestError(f"session cameras {session.camera_names} do not match the store's {data.camera_names}")
     truth_path = _groundtruth_path(session)
-    truths = person_truths(persons, truth_path) if truth_path is not None else [None] * len(persons)
+    # (F, T, J, 3) every true person on the round's frames, read once for the matching and the count
+    true_people = None if truth_path is None else align_groundtruth(
+        load_groundtruth_persons(truth_path, data.joint_names), data.frame_start, data.num_frames)
+    truths = [None] * len(persons) if true_people is None else person_truths(persons, true_people)
     reference = None if reference_store is None else reference_poses(
         reference_store, session if reference_session is None else reference_session, reference_round, data)
     figures = round_figures(persons, session.rig, truths, min_score=min_score)
@@ -361,8 +358,8 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
         reference=None if reference is None else groundtruth_metrics(data, reference),
         reference_source=None if reference is None else f"{reference_store} round {reference_round}",
         persons=person_results,
-        groundtruth_people=None if truth_path is None else int(_truth_people(truth_path, data)),
-        matched_people=None if truth_path is None else sum(truth is not None for truth in truths),
+        groundtruth_people=None if true_people is None else int(np.isfinite(true_people).all(-1).any(axis=(0, 2)).sum()),
+        matched_people=None if true_people is None else sum(truth is not None for truth in truths),
     )
     if write:
         out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)

@@ -24,7 +24,7 @@ import torch
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.products.evaluation import no_groundtruth
-from harvest_tasks.products.rounds import RoundData, finished_round_group, read_finished_persons
+from harvest_tasks.products.rounds import RoundData, read_finished_persons
 from harvest_tasks.session.loading import Session
 from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import PipelineConfig
@@ -99,15 +99,16 @@ def heldout_figures(session: Session, store_uri: str, round_index: int, frames: 
     and per camera; skipped, saying why, with fewer than 3 cameras), reprojection error (all joints
     and selected ones)."""
     config = config or PipelineConfig()
-    group = finished_round_group(store_uri, session.session_id, round_index)
+    persons = read_finished_persons(store_uri, session.session_id, round_index)  # opened and checked once
     frames = np.asarray(frames, dtype=np.int64)
-    figures: dict = {"round": round_index, "frames": int(len(frames)), "model": group.attrs.get("heatmap_model")}
+    figures: dict = {"round": round_index, "frames": int(len(frames)),
+                     "model": persons[0].group.attrs.get("heatmap_model")}
     with_loco = loco and len(session.camera_names) >= 3
     if loco and not with_loco:
         figures["loco_skipped"] = f"{len(session.camera_names)} cameras; leave-one-camera-out needs at least 3"
     every: dict[str, list[np.ndarray]] = {"reprojection": [], "selected": [], "loco": []}
     per_person = []
-    for data in read_finished_persons(store_uri, session.session_id, round_index):
+    for data in persons:
         present = frames[data.present[frames]]
         report = (lambda s, d, t, who=data.person_id: progress(f"person {who}: {s}", d, t)) if progress else None
         errors = {"reprojection": reprojection_errors(session, data, present), "selected": data.selected[present],
