@@ -13,6 +13,9 @@ time on a shared machine.
 
     python bench/bench_heatmaps.py [--which Demo_SinglePerson] [--frames 100] [--batch-size 16]
                                    [--model blazepose-full] [--device cpu|cuda] [--threads N]
+
+`--model` takes any heatmap model spec (`blazepose-lite`, `blazepose-heavy`, `hourglass@ckpt.pt`...):
+`model_ms_per_crop` compares them.
 """
 
 from __future__ import annotations

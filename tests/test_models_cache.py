@@ -101,7 +101,7 @@ def test_hash_mismatch_is_an_integrity_error(tmp_path, monkeypatch):
 def test_tampered_cached_file_is_refetched(warm, tmp_path, monkeypatch):
     d = _seed(tmp_path, warm)
     (d / "pose_detection.tflite").write_bytes(b"tampered")
-    good = {m.member: Path(warm[k].tflite).read_bytes() for k, m in MODEL_MEMBERS.items()}
+    good = {MODEL_MEMBERS[k].member: Path(files.tflite).read_bytes() for k, files in warm.items()}
     calls = []
     fake = _fake_wheel(good)
     monkeypatch.setattr(cache_mod, "pip_download", lambda *a, **k: calls.append(a) or fake(*a, **k))

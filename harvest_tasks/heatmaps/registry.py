@@ -2,8 +2,10 @@
 
 Model specs (`HeatmapConfig.model`)::
 
-    blazepose-full                       BlazePose-Full landmark network (MediaPipe 0.10.21), default
+    blazepose-full                       BlazePose GHUM full landmark network (mediapipe==0.10.21 wheel), default
     blazepose-full@/path/finetuned.pt    the same architecture with weights of our own (e.g. fine-tuned)
+    blazepose-heavy[@/path/ckpt.pt]      BlazePose GHUM heavy (npm @mediapipe/pose@0.5.1675469404), 4.3x the weights
+    blazepose-lite[@/path/ckpt.pt]       BlazePose GHUM lite (the same npm package), 0.43x the weights
     hourglass                            our small stacked hourglass, randomly initialised (seed 0)
     hourglass@/path/ckpt.pt              ... with trained weights
     torch:my_pkg.net:Net@/path/ckpt.pt   a user's own torch.nn.Module class, built as `Net()`, with weights
@@ -29,7 +31,7 @@ from torch import nn
 from harvest_tasks.device import default_device
 from harvest_tasks.heatmaps.checkpoints import load_checkpoint_into
 from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
-from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES, BlazePoseHeatmaps
+from harvest_tasks.heatmaps.models.blazepose import BLAZEPOSE_VARIANTS, COCO17_NAMES, BlazePoseHeatmaps
 from harvest_tasks.heatmaps.models.cache import ModelError
 from harvest_tasks.heatmaps.models.hourglass import StackedHourglass
 
@@ -70,12 +72,17 @@ def parse_model_spec(spec: str) -> ModelSpec:
 
 
 def _load_blazepose(spec: ModelSpec, device) -> HeatmapModel:
+    """Any variant of BLAZEPOSE_VARIANTS: fetched and converted into the cache on first use."""
     from harvest_tasks.heatmaps.models.fetch import load_spec, load_state_dict, pull_models
 
-    files = pull_models(names=("pose_landmark_full",))["pose_landmark_full"]
+    cached_name = BLAZEPOSE_VARIANTS[spec.name]
+    try:
+        files = pull_models(names=(cached_name,))[cached_name]
+    except ModelError as err:  # the same class, its one line prefixed by the model the user asked for
+        raise type(err)(f"heatmap model {spec.name}: {err}") from None
     module = BlazePoseHeatmaps(load_spec(files.spec), load_state_dict(files.state_dict))
     if spec.checkpoint is not None:
-        load_checkpoint_into(module, spec.checkpoint, "blazepose-full")
+        load_checkpoint_into(module, spec.checkpoint, spec.name)
     return HeatmapModel(_spec_text(spec), module, heatmap_offset=0.0, device=device)
 
 
@@ -123,7 +130,7 @@ def _spec_text(spec: ModelSpec) -> str:
 
 
 _REGISTRY: dict[str, Callable[[ModelSpec, torch.device | None], HeatmapModel]] = {
-    "blazepose-full": _load_blazepose,
+    **dict.fromkeys(BLAZEPOSE_VARIANTS, _load_blazepose),
     "hourglass": _load_hourglass,
 }
 

@@ -1,4 +1,7 @@
-"""BlazePose (MediaPipe ``pose_landmark_full``) as a fine-tunable PyTorch module.
+"""BlazePose (MediaPipe ``pose_landmark_{lite,full,heavy}``) as a fine-tunable PyTorch module.
+
+The three variants (:data:`BLAZEPOSE_VARIANTS`) are one family at three sizes with the same
+input, outputs and output tensor names; only the converted graph and its weights differ.
 
 The network is the original TFLite graph executed by
 :class:`~harvest_tasks.heatmaps.models.tflite_torch.TFLiteModule` (weights converted
@@ -19,7 +22,7 @@ Outputs of :meth:`BlazePoseLandmark.forward` (dict):
 * ``pose_presence`` ``(B,)`` probability (already through a sigmoid in the graph).
 
 :class:`BlazePoseHeatmaps` is the same network returning only its COCO-17 heatmap logits
-``(B, 17, 64, 64)``: the heatmap model the pipeline runs (``blazepose-full``).
+``(B, 17, 64, 64)``: the heatmap model the pipeline runs (``blazepose-full`` by default).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from .tflite_torch import TFLiteModule
 
 __all__ = [
     "BLAZEPOSE_LANDMARK_NAMES",
+    "BLAZEPOSE_VARIANTS",
     "COCO17_FROM_BLAZEPOSE",
     "COCO17_NAMES",
     "NUM_LANDMARKS",
@@ -68,7 +72,15 @@ COCO17_NAMES = (
 # BlazePose landmark index of each COCO-17 keypoint (COCO order)
 COCO17_FROM_BLAZEPOSE = (0, 2, 5, 7, 8, 11, 12, 13, 14, 15, 16, 23, 24, 25, 26, 27, 28)
 
-# friendly name -> TFLite output tensor name of pose_landmark_full.tflite
+# Registry spec -> its converted landmark model in the cache (a key of fetch.MODEL_MEMBERS).
+# Lite 2.8 MB, full 6.4 MB, heavy 27.7 MB of .tflite; see docs/method.md for their cost per crop.
+BLAZEPOSE_VARIANTS = {
+    "blazepose-lite": "pose_landmark_lite",
+    "blazepose-full": "pose_landmark_full",
+    "blazepose-heavy": "pose_landmark_heavy",
+}
+
+# friendly name -> TFLite output tensor name, the same in every variant's .tflite
 _OUTPUTS = {
     "landmarks": "Identity",
     "pose_presence": "Identity_1",
@@ -79,7 +91,8 @@ _OUTPUTS = {
 
 
 class BlazePoseLandmark(TFLiteModule):
-    """BlazePose-Full landmark network; its state dict is the converted ``.pt`` as is."""
+    """A BlazePose landmark network (full unless built from another variant's files, see
+    ``from_pretrained``); its state dict is the converted ``.pt`` as is."""
 
     cached_name = "pose_landmark_full"
 
@@ -112,7 +125,7 @@ class BlazePoseLandmark(TFLiteModule):
 
 
 class BlazePoseHeatmaps(BlazePoseLandmark):
-    """BlazePose-Full whose forward returns its COCO-17 heatmap logits (B, 17, 64, 64).
+    """A BlazePose landmark network whose forward returns its COCO-17 heatmap logits (B, 17, 64, 64).
 
     Same parameters (and state-dict keys) as `BlazePoseLandmark`, so fine-tuned weights saved from
     either load into the other."""

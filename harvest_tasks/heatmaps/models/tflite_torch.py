@@ -117,11 +117,13 @@ class TFLiteModule(nn.Module):
         return cls(load_spec(spec_path), load_state_dict(state_dict_path))
 
     @classmethod
-    def from_pretrained(cls, cache_dir: str | os.PathLike | None = None):
-        """Build from the cache, fetching and converting ``mediapipe==0.10.21`` on first use."""
-        if cls.cached_name is None:
+    def from_pretrained(cls, cache_dir: str | os.PathLike | None = None, cached_name: str | None = None):
+        """Build from the cache, fetching and converting the model on first use: ``cached_name``
+        (a key of ``fetch.MODEL_MEMBERS``, e.g. ``pose_landmark_heavy``), else the class's own."""
+        name = cached_name or cls.cached_name
+        if name is None:
             raise TypeError(f"{cls.__name__} has no converted model in the cache")
-        files = pull_models(cache_dir, names=(cls.cached_name,))[cls.cached_name]
+        files = pull_models(cache_dir, names=(name,))[name]
         return cls.from_files(files.spec, files.state_dict)
 
     def __init__(self, spec: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor] | None = None):
