@@ -113,6 +113,12 @@ def test_heatmap_offset_of_a_model_spec_without_loading_it():
     assert model_heatmap_offset(None) == 0.5
 
 
+@pytest.mark.parametrize("spec", ["blazepose-heavy", "blazepose-lite", "blazepose-heavy@ckpt.pt", "blazepose-lite@/a/b.pt"])
+def test_every_blazepose_variant_has_full_heatmap_offset(spec):
+    # a round harvested with heavy or lite exports like one of full (no "unknown heatmap offset")
+    assert model_heatmap_offset(spec) == model_heatmap_offset("blazepose-full") == 0.0
+
+
 def test_coco_full_frames_and_crops_from_videos(video_session, tmp_path):
     session = video_session["session"]
     camera = session.camera_names[0]

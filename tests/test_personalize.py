@@ -219,6 +219,12 @@ def test_spec_with_checkpoint():
     assert PersonalizeConfig(learning_rate=1e-3).learning_rate_for("blazepose-full") == 1e-3
 
 
+@pytest.mark.parametrize("spec", ["blazepose-heavy", "blazepose-lite", "blazepose-heavy@ckpt.pt", " blazepose-lite@/a/b.pt"])
+def test_every_blazepose_variant_gets_full_learning_rate(spec):
+    # heavy and lite are fine-tuned at full's rate, never the paper's (which collapses BlazePose heatmaps)
+    assert PersonalizeConfig().learning_rate_for(spec) == PersonalizeConfig().learning_rate_for("blazepose-full") == 2.5e-6
+
+
 # --------------------------------------------------------------------------- checkpoints
 
 @pytest.fixture(scope="module")

@@ -42,6 +42,7 @@ import numpy as np
 import zarr
 
 from harvest_tasks.geometry.crops import crop_affine
+from harvest_tasks.heatmaps.models.blazepose import BLAZEPOSE_VARIANTS
 from harvest_tasks.products.exports._common import (
     ExportError,
     atomic_dir,
@@ -64,8 +65,8 @@ def model_heatmap_offset(model_id: str | None) -> float:
     round's heatmaps came from the user's heatmaps.zarr)."""
     if not model_id:
         return DEFAULT_OFFSET
-    head = model_id.partition("@")[0]
-    if head == "blazepose-full":
+    head = model_id.strip().partition("@")[0]
+    if head in BLAZEPOSE_VARIANTS:  # lite, full, heavy: offset 0, as the registry loads them
         return 0.0
     if head == "hourglass":
         return 0.5

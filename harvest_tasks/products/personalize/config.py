@@ -9,12 +9,16 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from harvest_tasks.heatmaps.models.blazepose import BLAZEPOSE_VARIANTS
+
 PAPER_LEARNING_RATE = 2.5e-4
 # The paper's 2.5e-4 is for its stacked hourglass, trained with RMSprop at that rate. The converted
 # BlazePose-Full is far more sensitive: one RMSprop step at 2.5e-5 (PyTorch's RMSprop starts its
 # square average at zero, so the first steps are ~10x the rate) already collapses every heatmap to
-# zero on the demo session, while 2.5e-6 lowers the loss steadily.
-MODEL_LEARNING_RATES = {"blazepose-full": 2.5e-6}
+# zero on the demo session, while 2.5e-6 lowers the loss steadily. Every variant of BLAZEPOSE_VARIANTS
+# gets full's rate: lite and heavy are the same family (same input and outputs, other sizes), their
+# rate not measured on its own.
+MODEL_LEARNING_RATES = dict.fromkeys(BLAZEPOSE_VARIANTS, 2.5e-6)
 
 Arm = Literal["ps-sel", "ps", "hm-sel", "hm"]
 ARMS: tuple[str, ...] = ("ps-sel", "ps", "hm-sel", "hm")
