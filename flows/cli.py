@@ -15,24 +15,6 @@ from harvest_tasks.errors import HarvestError, user_error
 from harvest_tasks.store.uris import DEFAULT_STORE
 
 
-class ProgressPrinter:
-    """One line per update on a terminal (carriage return), a line per step otherwise."""
-
-    def __init__(self, stream=None) -> None:
-        self.stream = stream or sys.stderr
-        self.tty = self.stream.isatty()
-        self.started = time.perf_counter()
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        elapsed = time.perf_counter() - self.started
-        line = f"{stage}: {done}/{total} ({elapsed:.1f} s)"
-        if self.tty:
-            self.stream.write("\r" + line + ("\n" if done == total else ""))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-
 def _import_flow() -> None:
     """Import the harvest flow once the API is set (with none, importing it hooks Prefect's own
     temporary server, which costs seconds to import), while our server is still starting."""
@@ -72,10 +54,11 @@ def _run_session(args: argparse.Namespace, server) -> int:
         # the user, not against the temporary server that its remote workers could not reach.
         runner = task_runner(args.runner, args.workers, args.dask_address)
         with prefect_api(server, prepare=_import_flow):
+            from flows.display import prefect_console, stage_progress
             from flows.harvest_session import harvest_session
             from flows.progress import reporting_to
 
-            with reporting_to(ProgressPrinter()):
+            with prefect_console(args.verbose), stage_progress() as progress, reporting_to(progress):
                 results = harvest_session.with_options(task_runner=runner)(str(args.session), args.store, config, frames)
     for result in results:
         figures = " ".join(f"{k}={v:.4g}" for k, v in result.figures.items())
@@ -89,6 +72,7 @@ def _run_session(args: argparse.Namespace, server) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from flows.display import prefect_console, stage_progress
     from flows.prefect_api import early_server, prefect_api
     from flows.progress import reporting_to
     from flows.warm_up import warm_up
@@ -98,7 +82,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import PipelineConfig
 
-    printer = ProgressPrinter()
+    started = time.perf_counter()
     with early_server() as server:  # starts while the model and the session are fetched
         print("harvest: fetching the generic 2D model and the demo session (cached after the first time)",
               file=sys.stderr)
@@ -107,13 +91,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
         session_path = build_demo_session(args.workdir, which=which)
         store = args.store or str(Path(args.workdir) / "store")
         warm_up(load_session(session_path), PipelineConfig())  # see _run_session
-        with prefect_api(server, prepare=_import_flow), reporting_to(printer):
+        with prefect_api(server, prepare=_import_flow):
             from flows.harvest_session import harvest_session
 
-            results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
+            with prefect_console(args.verbose), stage_progress() as progress, reporting_to(progress):
+                results = harvest_session(str(session_path), store, PipelineConfig(), report=False)
     report = build_report(store, load_session(session_path), stage_results=results)
     figures = report.figures
-    print(f"demo session {session_path.name}: harvested in {time.perf_counter() - printer.started:.1f} s")
+    print(f"demo session {session_path.name}: harvested in {time.perf_counter() - started:.1f} s")
     for person in figures.persons if len(figures.persons) > 1 else []:
         print(f"  person {person.person_id}: frames {person.first_frame}-{person.last_frame} ({person.frames_present} present), "
               f"{100 * person.selected_fraction:.0f}% selected, reprojection {person.reprojection_px:.1f} px")
@@ -132,8 +117,14 @@ def load_session_id(path: Path) -> str:
 
 def cmd_models_pull(args: argparse.Namespace) -> int:
     from harvest_tasks.heatmaps.models import pull_models
+    from harvest_tasks.heatmaps.models.blazepose import BLAZEPOSE_VARIANTS
+    from harvest_tasks.heatmaps.registry import DEFAULT_MODEL, parse_model_spec
 
-    for name, files in pull_models().items():
+    spec = parse_model_spec(args.model or DEFAULT_MODEL)  # an unknown id: one line listing the known ones
+    # The person detector always; a BlazePose variant's landmark network too (its @checkpoint, like
+    # a torch: class, is the user's file; hourglass is built here): nothing else is fetched.
+    names = (BLAZEPOSE_VARIANTS[spec.name],) if spec.name in BLAZEPOSE_VARIANTS else ()
+    for name, files in pull_models(names=(*names, "pose_detection")).items():
         print(f"{name}: {files.state_dict}")
     return 0
 
@@ -168,6 +159,7 @@ def check_out(out: str | Path | None, folder: bool) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from flows.display import stage_progress
     from harvest_tasks.products.evaluation import evaluate_round
     from harvest_tasks.session.loading import load_session
 
@@ -175,13 +167,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise HarvestError(f"harvest evaluate needs the session directory (for its calibration), got {args.session}")
     check_out(args.out, folder=True)
     session = load_session(args.session)
-    printer = ProgressPrinter()
     if args.reference_session is not None and args.reference_store is None:
         raise HarvestError("--reference-session names the reference's session; give its store with --reference-store")
-    result = evaluate_round(args.store, session, args.round, out=args.out,
-                            progress=lambda stage, done, total: printer(stage, done, total) if done == total else None,
-                            reference_store=args.reference_store, reference_session=args.reference_session,
-                            reference_round=args.reference_round)
+    with stage_progress() as progress:
+        result = evaluate_round(args.store, session, args.round, out=args.out, progress=progress,
+                                reference_store=args.reference_store, reference_session=args.reference_session,
+                                reference_round=args.reference_round)
     print("\n".join(result.summary_lines()))
     print(f"evaluation: {result.files['evaluation.json']}")
     return 0
@@ -232,6 +223,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_personalize(args: argparse.Namespace) -> int:
+    from flows.display import prefect_console, stage_progress
     from flows.prefect_api import early_server, prefect_api
     from flows.progress import reporting_to
     from harvest_tasks.products.personalize import PersonalizeConfig
@@ -240,11 +232,12 @@ def cmd_personalize(args: argparse.Namespace) -> int:
     with early_server() as server:
         config = load_config(args.config)
         pconfig = config_from_options(PersonalizeConfig, arm=args.arm, epochs=args.epochs)
-        with prefect_api(server), reporting_to(ProgressPrinter()):
+        with prefect_api(server):
             from flows.personalize import personalize  # once the API is set (see _run_session)
 
-            summaries = personalize([str(s) for s in args.sessions], args.store, args.rounds, args.arm, config,
-                                    pconfig, loco=not args.no_loco)
+            with prefect_console(args.verbose), stage_progress() as progress, reporting_to(progress):
+                summaries = personalize([str(s) for s in args.sessions], args.store, args.rounds, args.arm, config,
+                                        pconfig, loco=not args.no_loco)
     for summary in summaries:
         for model in summary["models"]:
             print(f"{summary['session_id']} round {model['round_index']}: {model['model_spec']}"
@@ -276,15 +269,15 @@ def config_from_options(model: type, **options):
 
 
 def cmd_train3d(args: argparse.Namespace) -> int:
+    from flows.display import stage_progress
     from harvest_tasks.products.single_view import SingleViewConfig, train3d
 
-    printer = ProgressPrinter()
     config = config_from_options(SingleViewConfig, epochs=args.epochs, input_size=args.input_size,
                                  learning_rate=args.learning_rate)
     check_out(args.out, folder=False)
-    figures = train3d([str(s) for s in args.sessions], args.store, args.out, config,
-                      round_index=args.round, progress=lambda stage, done, total: printer(stage, done, total)
-                      if done == total else None)
+    with stage_progress() as progress:
+        figures = train3d([str(s) for s in args.sessions], args.store, args.out, config,
+                          round_index=args.round, progress=progress)
     print(json.dumps(figures, indent=1))
     return 0
 
@@ -301,6 +294,12 @@ def add_runner_arguments(parser: argparse.ArgumentParser) -> None:
                         help="threads in this process, or a Dask cluster (local unless --dask-address)")
     parser.add_argument("--workers", type=int, default=2, help="parallel chunk tasks (threads or local Dask workers)")
     parser.add_argument("--dask-address", help="scheduler of an existing Dask cluster, e.g. tcp://10.0.0.5:8786")
+
+
+def add_verbose_argument(parser: argparse.ArgumentParser) -> None:
+    """For the commands that run flows: Prefect's per-state log lines are in its UI; this shows them here too."""
+    parser.add_argument("--verbose", action="store_true",
+                        help="also print Prefect's log lines of every flow and task run (always in the Prefect UI)")
 
 
 def scan_deployment(sessions_root: str, store: str, cron: str, config: Path | None):
@@ -340,6 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", type=Path)
     run.add_argument("--frames", help="A:B, session frames to process")
     add_runner_arguments(run)
+    add_verbose_argument(run)
     run.set_defaults(func=cmd_run)
 
     serve = sub.add_parser("serve", help="serve the scheduled scan of a root of sessions (Prefect deployment)")
@@ -376,11 +376,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--which", choices=["Demo_SinglePerson", "Demo_MultiPerson"], default="Demo_SinglePerson")
     demo.add_argument("--multi-person", action="store_true",
                       help="harvest every person of Demo_MultiPerson (the same as --which Demo_MultiPerson)")
+    add_verbose_argument(demo)
     demo.set_defaults(func=cmd_demo)
 
     models = sub.add_parser("models", help="the generic 2D model")
     models_sub = models.add_subparsers(dest="models_command", required=True)
     pull = models_sub.add_parser("pull", help="fetch and convert the generic 2D model into the cache")
+    pull.add_argument("--model", metavar="SPEC", default=None,
+                      help="the heatmap model to fetch, e.g. blazepose-heavy or blazepose-lite, ahead of an "
+                           "offline run (default: the default model, blazepose-full); the person detector comes too")
     pull.set_defaults(func=cmd_models_pull)
 
     bench = sub.add_parser("bench", help="benchmarks, printed as JSON")
@@ -403,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     personalize.add_argument("--epochs", type=int, help="fine-tuning epochs (default 4)")
     personalize.add_argument("--config", type=Path)
     personalize.add_argument("--no-loco", action="store_true", help="skip the leave-one-camera-out evaluation")
+    add_verbose_argument(personalize)
     personalize.set_defaults(func=cmd_personalize)
 
     train3d = sub.add_parser("train3d", help="train the single-view 3D network on harvested annotations")

@@ -194,6 +194,7 @@ def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) 
         return _outcome(task(request.call(stage), request, return_state=True))
     started = time.perf_counter()
     calls = [request.call(stage, chunk) for chunk in range(request.num_chunks)]
+    report_progress(stage, 0, len(calls))  # the terminal's bar starts with the stage, not at its first chunk
     results: list[stages.StageResult] = []
     if request.sequential(stage):
         # Multi-person PS: see plan_session.
@@ -241,6 +242,7 @@ def harvest_session(session_path: str, store_uri: str, config: PipelineConfig | 
             if stage in stages.CHUNKED_STAGES:
                 result = _run_chunks(stage, request, progress)
             else:
+                report_progress(stage, 0, 1)  # the terminal's bar runs while the stage does
                 result = _outcome(run_stage(request.call(stage), request, return_state=True))
                 progress(stage, 1, 1)
             results.append(result)
