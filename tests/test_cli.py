@@ -278,3 +278,28 @@ def test_the_command_s_fast_exit_keeps_its_code_its_traceback_and_the_exit_handl
     assert stderr in done.stderr
     assert marker.read_text() == "ran"
     assert (tmp_path / "handler-ran.thread").exists()  # a non-daemon thread was joined first
+
+
+def test_models_pull_takes_a_model_spec(capfd, monkeypatch):
+    from flows.cli import build_parser
+    from harvest_tasks.heatmaps import models
+
+    assert build_parser().parse_args(["models", "pull"]).model is None  # the default model
+    assert build_parser().parse_args(["models", "pull", "--model", "blazepose-heavy"]).model == "blazepose-heavy"
+    pulled = []
+
+    def pull_models(names):
+        pulled.append(names)
+        return {n: models.ModelFiles(f"/c/{n}.tflite", f"/c/{n}.pt", f"/c/{n}.json") for n in names}
+
+    monkeypatch.setattr(models, "pull_models", pull_models)  # no network: only what would be fetched
+    for spec, landmark in [(None, "pose_landmark_full"), ("blazepose-heavy", "pose_landmark_heavy"),
+                           ("blazepose-lite@/a/ckpt.pt", "pose_landmark_lite")]:
+        code, out, _ = run_cli(capfd, "models", "pull", *(["--model", spec] if spec else []))
+        assert code == 0 and pulled[-1] == (landmark, "pose_detection")
+        assert out.splitlines() == [f"{n}: /c/{n}.pt" for n in pulled[-1]]
+    assert run_cli(capfd, "models", "pull", "--model", "hourglass")[0] == 0
+    assert pulled[-1] == ("pose_detection",)  # built here: only the detector to fetch
+    code, _, err = run_cli(capfd, "models", "pull", "--model", "blazepose-heavyy")
+    assert_one_line_error(code, err, "blazepose-heavyy")
+    assert len(pulled) == 4
