@@ -8,8 +8,10 @@ of them passing 0.5 m apart, one entering late and leaving early, 15 % of the 2D
 15 % of the people occluded in a view, false 2D people. Each true person is matched to the track
 nearest to it; figures: tracks found, MPJPE and its 95th percentile, PCK at 10 cm, and the share of
 a person's frames with a joint the association could not triangulate. The same scenes are also
-written as full-frame bottom-up heatmaps (one map holds every person's peaks) and harvested
-through the bottom-up grouping (harvest_tasks/multiperson/bottom_up.py).
+written as full-frame bottom-up heatmaps (one map holds every person's peaks), once clean and once
+with a real detector's faults (`DETECTOR_FAULTS`), and harvested through the people found in 3D
+(harvest_tasks/multiperson/bottom_up.py). Per person: its MPJPE and its identity switches (how
+often the track nearest it changes).
 
     harvest bench multiperson [--json]
 """
@@ -17,6 +19,7 @@ through the bottom-up grouping (harvest_tasks/multiperson/bottom_up.py).
 from __future__ import annotations
 
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +31,25 @@ from harvest_tasks.synthetic.multiperson import ViewNoise, make_multiperson_sess
 from storage_schemas.configs import AssociationConfig, FusionConfig, PersonsConfig, PipelineConfig
 
 NOISE = ViewNoise(drop=0.15, occlusion=0.15)
+# A real bottom-up detector's faults on top (the heatmaps form only): duplicate and spurious peaks,
+# low scores on true joints; merged peaks and close passes come with the scenes.
+DETECTOR_FAULTS = replace(NOISE, low_score=0.15, duplicate=0.1, spurious=1.0)
+
+
+def identity_switches(truth: np.ndarray, poses: np.ndarray, gate: float = 0.5) -> int:
+    """How often the track nearest a true person (mean joint distance, within `gate`) changes over
+    the frames it is present in: truth (F, J, 3), poses (F, P, J, 3)."""
+    nearest = []
+    for frame in np.flatnonzero(np.isfinite(truth).all(-1).all(-1)):
+        distance = np.nanmean(np.linalg.norm(poses[frame] - truth[frame], axis=-1), axis=-1)  # (P,)
+        if np.isfinite(distance).any() and np.nanmin(distance) < gate:
+            nearest.append(int(np.nanargmin(distance)))
+    return int(sum(a != b for a, b in zip(nearest, nearest[1:])))
 
 
 def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray) -> dict:
     """truth (F, T, J, 3) and harvested poses and triangulated joints (F, P, J, 3), NaN where absent."""
-    errors, incomplete = [], []
+    errors, incomplete, per_person, switches = [], [], [], []
     for person in range(truth.shape[1]):
         present = np.isfinite(truth[:, person]).all(-1).all(-1)
         distance = [np.nanmean(np.linalg.norm(poses[present, p] - truth[present, person], axis=-1))
@@ -40,11 +57,14 @@ def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray
         track = int(np.nanargmin(distance))
         errors.append(np.linalg.norm(poses[present, track] - truth[present, person], axis=-1).ravel())
         incomplete.append(np.isnan(triangulated[present, track]).any(-1).any(-1).mean())
+        per_person.append(round(float(np.nanmean(errors[-1])) * 1000, 1))
+        switches.append(identity_switches(truth[:, person], poses))
     error = np.concatenate(errors)
     return {"tracks": int(poses.shape[1]), "mpjpe_mm": round(float(np.nanmean(error)) * 1000, 1),
             "p95_mm": round(float(np.nanpercentile(error, 95)) * 1000, 1),
             "pck_10cm": round(float(np.mean(np.nan_to_num(error, nan=1.0) < 0.1)), 4),
-            "frames_with_untriangulated_joint": round(float(np.mean(incomplete)), 4)}
+            "frames_with_untriangulated_joint": round(float(np.mean(incomplete)), 4),
+            "person_mpjpe_mm": per_person, "identity_switches": switches}
 
 
 def bench_multiperson(num_frames: int = 40, num_people: int = 4, seeds: tuple[int, ...] = (0, 1)) -> dict:
@@ -55,8 +75,11 @@ def bench_multiperson(num_frames: int = 40, num_people: int = 4, seeds: tuple[in
                                              num_people=num_people, seed=seed, noise=NOISE)
             bottom_up = make_multiperson_session(Path(scratch) / f"bottom-up{seed}", num_frames=num_frames,
                                                  num_people=num_people, seed=seed, noise=NOISE, form="heatmaps")
+            faulty = make_multiperson_session(Path(scratch) / f"faulty{seed}", num_frames=num_frames,
+                                              num_people=num_people, seed=seed, noise=DETECTOR_FAULTS, form="heatmaps")
             for name, path, complete in (("keypoints", scene.path, True), ("keypoints", scene.path, False),
-                                         ("bottom-up heatmaps", bottom_up.path, True)):
+                                         ("bottom-up heatmaps", bottom_up.path, True),
+                                         ("bottom-up heatmaps with detector faults", faulty.path, True)):
                 config = PipelineConfig(fusion=FusionConfig(grid_size=32), persons=PersonsConfig(
                     association=AssociationConfig(complete_from_one_view=complete)))
                 store = Path(scratch) / f"store-{seed}-{name}-{complete}"
@@ -68,4 +91,6 @@ def bench_multiperson(num_frames: int = 40, num_people: int = 4, seeds: tuple[in
                     scene.truth, poses, ctx.round["person_joints"][:].astype(np.float64))
     return {"benchmark": "multiperson", "frames": num_frames, "people": num_people, "ps_grid": 32,
             "noise": {"drop": NOISE.drop, "occlusion": NOISE.occlusion, "pixel_noise": NOISE.pixel_noise},
+            "detector_faults": {"low_score": DETECTOR_FAULTS.low_score, "duplicate": DETECTOR_FAULTS.duplicate,
+                                "spurious_per_view_and_joint": DETECTOR_FAULTS.spurious},
             "figures": figures}

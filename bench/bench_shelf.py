@@ -1,21 +1,29 @@
-"""`harvest bench shelf --data DIR`: every person on the Shelf test range (301 frames, 5 cameras),
-harvested by `harvest run` as a user runs it, scored against the ground truth.
+"""`harvest bench shelf --data DIR [--evidence keypoints|heatmaps]`: every person on the Shelf test
+range (301 frames, 5 cameras), harvested by `harvest run` as a user runs it, scored against the
+ground truth.
 
-The session is built from the distribution's OpenPose BODY_25 candidates as a keypoint session
-(Pose2Sim's layout: pose/<camera>/<camera>_<frame>.json): per view and frame the candidates are
-grouped into 2D people by their part affinities, as OpenPose itself groups them, and written as
-its JSON. Harvest then finds the people across views, tracks them and solves each one's exact PS
-from its own 2D joints (docs/method.md, Several people). Nothing here reads the ground truth
-before the scoring, and nothing is fitted to it: the one setting the benchmark chooses is the PS
-grid (`GRID_SIZE` voxels over the 2.2 m cube), for speed. The scores follow the data's README:
-PCP per actor (1-3) and average, under the published protocol (each actor against the closest
-prediction) and one-to-one (each prediction to one actor, a missed actor scores zero), and MPJPE.
+The session is built from the distribution's OpenPose BODY_25 candidates in one of two forms:
 
-    harvest bench shelf --data ../shared/data/shelf [--json]
+* `keypoints` (the default): a keypoint session (Pose2Sim's layout: pose/<camera>/<camera>_<frame>.json),
+  the candidates of each view and frame grouped into 2D people by their part affinities, as
+  OpenPose itself groups them. Harvest then finds the people across views, tracks them and solves
+  each one's exact PS from its own 2D joints.
+* `heatmaps`: full-frame heatmaps (bench/shelf_heatmaps.py), one map per joint holding every
+  candidate, as a bottom-up detector without part affinity fields gives them. Harvest finds the
+  people in 3D from the maps alone (docs/method.md, Several people).
+
+Nothing here reads the ground truth before the scoring, and nothing is fitted to it: the one
+setting the benchmark chooses is the PS grid (`GRID_SIZE` voxels over the 2.2 m cube), for speed.
+The scores follow the data's README: PCP per actor (1-3) and average, under the published protocol
+(each actor against the closest prediction) and one-to-one (each prediction to one actor, a missed
+actor scores zero), and MPJPE. The JSON also gives each stage's seconds and the run's peak memory.
+
+    harvest bench shelf --data ../shared/data/shelf [--evidence heatmaps] [--json]
 """
 
 from __future__ import annotations
 
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -24,7 +32,8 @@ import numpy as np
 
 from bench.bench_throughput import harvest_run
 from bench.paf_grouping import group_people
-from bench.shelf_data import BODY25_PAF_PAIRS, read_shelf
+from bench.shelf_data import BODY25_PAF_PAIRS, ShelfData, read_shelf
+from bench.shelf_heatmaps import write_shelf_heatmaps
 from bench.shelf_scoring import coco17_to_shelf, score_shelf_protocols
 from harvest_tasks.session.calibration import save_calibration_toml
 from harvest_tasks.session.keypoints import write_pose_folders
@@ -32,23 +41,36 @@ from harvest_tasks.products.rounds import read_finished_persons
 
 GRID_SIZE = 32  # 6.9 cm voxels over a person's 2.2 m cube
 SESSION_ID = "shelf"
+EVIDENCE = ("keypoints", "heatmaps")
 
 
-def build_shelf_session(data: str | Path, root: str | Path) -> tuple[Path, list]:
-    """A keypoint session of the Shelf candidates in `root` (module doc) -> its path and the
-    ground truth (per frame, actor -> (14, 3) metres), which the session does not hold."""
-    shelf = read_shelf(data)
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+def _keypoint_input(shelf: ShelfData, root: Path) -> str:
     names = shelf.cameras.names
     people = [[np.array(group_people(shelf.candidates[camera][f].joints, shelf.candidates[camera][f].pafs,
                                      BODY25_PAF_PAIRS)).reshape(-1, 25, 3) for camera in names]
               for f in range(len(shelf.groundtruth))]
     write_pose_folders(root / "pose", people, names)
+    return 'keypoints = "pose"\nkeypoint_layout = "body_25"\n'
+
+
+def _heatmap_input(shelf: ShelfData, root: Path) -> str:
+    write_shelf_heatmaps(shelf, root / "heatmaps.zarr")
+    return 'heatmaps = "heatmaps.zarr"\n'
+
+
+def build_shelf_session(data: str | Path, root: str | Path, evidence: str = "keypoints") -> tuple[Path, list]:
+    """A session of the Shelf candidates in `root`, as keypoints or full-frame heatmaps (module
+    doc) -> its path and the ground truth (per frame, actor -> (15, 3) metres), which the session
+    does not hold."""
+    if evidence not in EVIDENCE:
+        raise ValueError(f"--evidence must be one of {', '.join(EVIDENCE)}, got {evidence!r}")
+    shelf = read_shelf(data)
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    inputs = (_keypoint_input if evidence == "keypoints" else _heatmap_input)(shelf, root)
     save_calibration_toml(shelf.cameras, root / "calibration.toml")
     (root / "session.toml").write_text(
-        f'session_id = "{SESSION_ID}"\ncalibration = "calibration.toml"\nkeypoints = "pose"\n'
-        'keypoint_layout = "body_25"\nskeleton = "coco17"\n')
+        f'session_id = "{SESSION_ID}"\ncalibration = "calibration.toml"\n{inputs}skeleton = "coco17"\n')
     (root / "config.toml").write_text(f"[fusion]\ngrid_size = {GRID_SIZE}\n")
     return root, shelf.groundtruth
 
@@ -61,21 +83,27 @@ def shelf_scores(poses: np.ndarray, groundtruth: list) -> dict:
             for protocol, score in score_shelf_protocols(predictions, groundtruth).items()}
 
 
-def bench_shelf(data: str | Path | None = None, work: str | Path | None = None) -> dict:
+def bench_shelf(data: str | Path | None = None, work: str | Path | None = None, evidence: str = "keypoints") -> dict:
     if data is None:
         raise ValueError("the shelf benchmark needs --data DIR: the Shelf directory (calibration.json, detection/, gt.txt)")
     with tempfile.TemporaryDirectory(prefix="harvest-shelf-", dir=work) as scratch:
         started = time.perf_counter()
-        session, groundtruth = build_shelf_session(data, Path(scratch) / SESSION_ID)
+        session, groundtruth = build_shelf_session(data, Path(scratch) / SESSION_ID, evidence)
         build_s = time.perf_counter() - started
         store = Path(scratch) / "store"
         run = harvest_run(session, store, "--config", str(session / "config.toml"))
+        # The largest resident set of any finished child: the harvest run's (ru_maxrss is in KiB on Linux).
+        peak_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
         persons = read_finished_persons(store, SESSION_ID)
     poses = np.stack([person.mean for person in persons], axis=1)  # (F, P, 17, 3)
     num_frames = len(groundtruth)
     return {
         "benchmark": "shelf",
-        "input": "OpenPose BODY_25 candidates of the data, PAF-grouped per view, as a keypoint session",
+        "evidence": evidence,
+        "input": ("OpenPose BODY_25 candidates of the data, PAF-grouped per view, as a keypoint session"
+                  if evidence == "keypoints" else
+                  "OpenPose BODY_25 candidates of the data as full-frame heatmaps (stride 4, a Gaussian per "
+                  "candidate, its score as amplitude), no part affinities"),
         "frames": num_frames,
         "ps_grid": GRID_SIZE,
         "pcp": shelf_scores(poses, groundtruth),
@@ -84,5 +112,6 @@ def bench_shelf(data: str | Path | None = None, work: str | Path | None = None) 
         "harvest_run_wall_s": run["wall_s"],
         "seconds_per_frame": round(run["wall_s"] / num_frames, 4),
         "stage_s": run["stage_s"],
+        "peak_rss_gib": round(peak_rss / 2**30, 2),
         "session_build_s": round(build_s, 2),
     }

@@ -202,6 +202,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     threads_for_tasks(args.concurrency)
     if args.data is not None and args.what != "shelf":
         raise HarvestError(f"--data is for the shelf benchmark, not {args.what}")
+    if args.evidence is not None and args.what != "shelf":
+        raise HarvestError(f"--evidence is for the shelf benchmark, not {args.what}")
     if args.batch is not None and args.what not in ("ps", "pipeline"):
         raise HarvestError(f"--batch is for the ps and pipeline benchmarks, not {args.what}")
     if args.device is not None:
@@ -216,7 +218,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         except (RuntimeError, ValueError, AssertionError) as err:  # a CPU-only torch asserts on "cuda"
             raise HarvestError(f"--device {args.device}: {str(err).splitlines()[0]}") from None
         os.environ[DEVICE_ENV] = args.device  # every stage's default device, in this process
-    options = {"data": args.data, "batch": args.batch}
+    options = {"data": args.data, "batch": args.batch, "evidence": args.evidence}
     result = run_benchmark(args.what, **{k: v for k, v in options.items() if v is not None})
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
@@ -392,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=_BenchmarkNames(), metavar="NAME", help="the benchmark: %(choices)s")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--data", type=Path, help="the benchmark's data directory (shelf: the Shelf test range)")
+    bench.add_argument("--evidence", choices=("keypoints", "heatmaps"),
+                       help="shelf: the candidates as PAF-grouped keypoints (default) or full-frame heatmaps")
     bench.add_argument("--device", help="torch device of every stage (cpu, cuda, cuda:1); default: cuda when present")
     bench.add_argument("--batch", type=int, help="ps, pipeline: also (ps) or instead (pipeline) solve frames this many "
                                                  "at a time by exact dense inference, the GPU path")

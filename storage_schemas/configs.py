@@ -162,6 +162,8 @@ class BottomUpConfig(StageConfig):
 
     min_score: float = Field(0.1, ge=0, le=1, description="a heatmap peak below this is no candidate")
     nms_radius: int = Field(1, ge=1, description="heatmap cells: a candidate is the maximum of its (2r+1)^2 window")
+    max_candidates: int = Field(16, ge=1, description="the best candidates of a joint in a view kept: bounds the "
+                                "matching's time on a map of noise")
     match_distance: float = Field(0.08, gt=0, description="a candidate within this of a 3D joint (at the joint's "
                                   "depth) sees it; as the association's inlier_distance (1 px at 5 m, focal 400: 1.25 cm)")
     limb_ranges: dict[str, tuple[float, float]] = Field(
@@ -173,6 +175,17 @@ class BottomUpConfig(StageConfig):
     max_people: int = Field(32, ge=1, description="most people per frame (those with the most joints): bounds K")
     min_view_joints: int = Field(1, ge=1, description="joints a person needs in a view to be a 2D person there")
     mask_radius: float = Field(4.0, gt=0, description="heatmap cells around a person's own joint its masked map keeps")
+    unowned_evidence: bool = Field(True, description="a joint the grouping gave a person none of in a view keeps the "
+                                   "cells of its crop no other person's same joint owns, for its PS to find")
+    unowned_weight: float = Field(1.0, gt=0, le=1, description="unowned cells count this much of their score: less "
+                                  "than a view's own peak, since nobody's grouping vouches for them")
+    # People found in 3D (harvest_tasks/multiperson/assembly.py): sizes of the body, not of a scene.
+    body_width: float = Field(0.5, gt=0, description="a person's torso joint moves less than half this between frames")
+    continuity_sigma: float = Field(0.1, gt=0, description="how far a joint moves between frames, about")
+    continuity_bonus: float = Field(1.0, ge=0, description="what a candidate where the person's joint was in the "
+                                    "previous frame adds to its support (one view's confident peak)")
+    limb_cost: float = Field(100.0, ge=0, description="per square metre a limb is off the middle of its range, "
+                             "in summed heatmap scores: prefers a body's usual proportions to a mix of two bodies")
 
     @field_validator("limb_ranges")
     @classmethod

@@ -7,22 +7,23 @@ import numpy as np
 import pytest
 import zarr
 from pydantic import ValidationError
+from scipy.ndimage import map_coordinates
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.camera import random_rig
+from harvest_tasks.multiperson.assembly import Assembler, JointCandidates
 from harvest_tasks.multiperson.association import associate_frame
+from harvest_tasks.multiperson.limbs import limb_length_ranges
 from harvest_tasks.multiperson.bottom_up import (
-    assemble_people,
     bottom_up_people,
     joint_candidates,
-    limb_length_ranges,
-    person_masked_heatmaps,
+    person_crop_heatmaps,
 )
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
 from harvest_tasks.synthetic.multiperson import ViewNoise, full_frame_roi, make_multiperson_session, view_people
 from harvest_tasks.synthetic.scenes import body_frame_pose
-from storage_schemas.configs import HUMAN_LIMB_RANGES, BottomUpConfig
+from storage_schemas.configs import HUMAN_LIMB_RANGES, BottomUpConfig, PersonPSConfig
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
@@ -48,7 +49,7 @@ def session_arrays(tmp_path, **kwargs):
 def frame_people(session, heatmaps, rois, frame):
     candidates = [joint_candidates(heatmaps[frame, c], rois[frame, c], CONFIG.min_score, CONFIG.nms_radius)
                   for c in range(len(session.rig))]
-    return associate_frame(bottom_up_people(candidates, session.rig, SKELETON, CONFIG), session.rig,
+    return associate_frame(bottom_up_people(candidates, session.rig, SKELETON, CONFIG)[0], session.rig,
                            SKELETON.edge_indices)
 
 
@@ -129,6 +130,18 @@ def test_limb_ranges_name_every_coco_limb_and_hold_small_and_tall_bodies():
         BottomUpConfig(limb_ranges={**HUMAN_LIMB_RANGES, "hip-knee": (0.6, 0.3)})
 
 
+def joint_candidates_of(points: list[np.ndarray], support: float = 1.0) -> list[JointCandidates]:
+    """JointCandidates of per-joint (M_j, 3) points, each seen in one view of its own (peak
+    identities never shared), of equal support."""
+    out = []
+    for joint_points in points:
+        joint_points = np.asarray(joint_points, dtype=float).reshape(-1, 3)
+        count = len(joint_points)
+        out.append(JointCandidates(joint_points, np.full((1, count, 3), np.nan), np.arange(count)[None],
+                                   np.full(count, support)))
+    return out
+
+
 def test_assembly_keeps_two_bodies_half_a_metre_apart_and_survives_a_missing_root():
     rng = np.random.default_rng(0)
     # Facing opposite ways, right sides towards each other, as two people passing.
@@ -140,13 +153,95 @@ def test_assembly_keeps_two_bodies_half_a_metre_apart_and_survives_a_missing_roo
         order = rng.permutation(len(who))
         points.append(np.stack([bodies[who[i]][joint] + rng.normal(0, 0.02, 3) for i in order]))
         owners.append([who[i] for i in order])
-    people = assemble_people(points, SKELETON, CONFIG)
-    assert people.shape == (2, NUM_JOINTS)
+    people = Assembler(joint_candidates_of(points), SKELETON, CONFIG).people()
+    assert len(people) == 2
     for row in people:
         seen = [owners[j][row[j]] for j in range(NUM_JOINTS) if row[j] >= 0]
         assert len(set(seen)) == 1  # nobody holds another's joint
         assert len(seen) == NUM_JOINTS - (seen[0] == 1)
-    assert len(assemble_people([np.zeros((0, 3))] * NUM_JOINTS, SKELETON, CONFIG)) == 0
+    assert Assembler(joint_candidates_of([np.zeros((0, 3))] * NUM_JOINTS), SKELETON, CONFIG).people() == []
+
+
+def _brute_force_arms(candidates, torso_choice, config):
+    """The best score of the arms (shoulder -> elbow -> wrist on each side) over every choice of an
+    elbow and a wrist candidate or none, the torso fixed: the assembly's objective written out (a
+    wrist without an elbow only within the arm's longest reach of the shoulder)."""
+    ranges = limb_length_ranges(SKELETON, config)
+    typical = ranges.mean(1)
+    best_total = 0.0
+    for side in ("left", "right"):
+        shoulder, elbow, wrist = (SKELETON.index(f"{side}_{name}") for name in ("shoulder", "elbow", "wrist"))
+        origin = candidates[shoulder].points[torso_choice[shoulder]]
+        best = 0.0
+        for e in [-1, *range(len(candidates[elbow].points))]:
+            for w in [-1, *range(len(candidates[wrist].points))]:
+                total, feasible = 0.0, True
+                for joint, pick, parent_point in ((elbow, e, origin), (wrist, w, None)):
+                    if pick < 0:
+                        continue
+                    point = candidates[joint].points[pick]
+                    if joint == wrist:
+                        if e < 0:
+                            # No elbow: the wrist is bound by its reach from the shoulder alone.
+                            reach = ranges[elbow, 1] + ranges[wrist, 1] + config.limb_tolerance
+                            feasible = np.linalg.norm(point - origin) <= reach
+                            total += candidates[joint].support[pick] if feasible else 0.0
+                            continue
+                        parent_point = candidates[elbow].points[e]
+                    length = np.linalg.norm(point - parent_point)
+                    low, high = ranges[joint]
+                    if not (low - config.limb_tolerance <= length <= high + config.limb_tolerance):
+                        feasible = False
+                        break
+                    total += candidates[joint].support[pick] - config.limb_cost * (length - typical[joint]) ** 2
+                if feasible:
+                    best = max(best, total)
+        best_total += best
+    return best_total
+
+
+def test_assembly_of_the_limbs_is_exact_against_brute_force():
+    """One torso (a candidate per torso joint), three candidates per elbow and wrist at random
+    around it, of random support: the assembly's arms score what the exhaustive search finds best."""
+    rng = np.random.default_rng(3)
+    body = standing((0.0, 0.0, 0.0), 0.3)
+    torso = [SKELETON.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
+    arms = [SKELETON.index(f"{side}_{name}") for side in ("left", "right") for name in ("elbow", "wrist")]
+    for trial in range(20):
+        points = [np.zeros((0, 3))] * NUM_JOINTS
+        for joint in torso:
+            points[joint] = body[joint][None]
+        for joint in arms:
+            points[joint] = body[joint] + rng.normal(0, 0.15, (3, 3))
+        candidates = joint_candidates_of(points)
+        candidates = [JointCandidates(c.points, c.peaks, c.cells, rng.uniform(0.2, 3.0, len(c.points)))
+                      for c in candidates]
+        assembler = Assembler(candidates, SKELETON, CONFIG)
+        chosen, score = assembler.person(torso[0], 0)
+        torso_score = assembler.torso_of(torso[0], 0)[1]
+        assert (chosen[torso] == 0).all()
+        assert score - torso_score == pytest.approx(_brute_force_arms(candidates, chosen, CONFIG), abs=1e-9), trial
+
+
+def test_assembly_follows_the_previous_frames_people():
+    """Two people side by side and one elbow candidate between them that either could take: it goes
+    to the one whose elbow was there in the previous frame."""
+    bodies = [standing((0.0, 0.25, 0.0), 0.0, 0.4), standing((0.0, -0.25, 0.0), 0.0, 0.4)]
+    elbow = SKELETON.index("right_elbow")
+    points = []
+    for joint in range(NUM_JOINTS):
+        points.append(np.stack([bodies[0][joint], bodies[1][joint]]) if joint != elbow else
+                      ((bodies[0][joint] + bodies[1][joint]) / 2)[None])
+    candidates = joint_candidates_of(points)
+    for owner in range(2):
+        previous = np.stack(bodies).copy()
+        previous[1 - owner, elbow] = np.nan
+        previous[owner, elbow] = points[elbow][0]
+        people = Assembler(candidates, SKELETON, CONFIG).people(previous)
+        holder = [p for p, row in enumerate(people) if row[elbow] == 0]
+        assert len(holder) == 1
+        holder_body = people[holder[0]][SKELETON.index("left_hip")]
+        assert np.allclose(candidates[SKELETON.index("left_hip")].points[holder_body], bodies[owner][SKELETON.index("left_hip")])
 
 
 def test_three_people_found_once_each_with_small_error(tmp_path):
@@ -184,7 +279,7 @@ def test_a_person_two_cameras_see_and_joints_some_views_miss(tmp_path):
         rois.append(full_frame_roi(camera.size, 96))
         heatmaps.append(render_keypoint_heatmaps(people, rois[-1], 96, 1.5))
     candidates = [joint_candidates(h, r, CONFIG.min_score) for h, r in zip(heatmaps, rois)]
-    people2d = bottom_up_people(candidates, rig, SKELETON, CONFIG)
+    people2d, _ = bottom_up_people(candidates, rig, SKELETON, CONFIG)
     assert [len(view) for view in people2d] == [1, 2, 1, 2, 1]
     found = associate_frame(people2d, rig, SKELETON.edge_indices)
     assert assert_everyone_once(found, truth).max() < 0.03
@@ -199,7 +294,7 @@ def test_empty_heatmaps_give_nobody(tmp_path):
     roi = full_frame_roi((640, 480), 96)
     candidates = [joint_candidates(np.zeros((NUM_JOINTS, 96, 96), np.float16), roi, CONFIG.min_score) for _ in rig]
     assert all(len(joint) == 0 for view in candidates for joint in view)
-    people2d = bottom_up_people(candidates, rig, SKELETON, CONFIG)
+    people2d, _ = bottom_up_people(candidates, rig, SKELETON, CONFIG)
     assert [view.shape for view in people2d] == [(0, NUM_JOINTS, 3)] * 5
     assert associate_frame(people2d, rig, SKELETON.edge_indices) == []
     with pytest.raises(HarvestError, match="bottom-up candidates"):
@@ -209,7 +304,7 @@ def test_empty_heatmaps_give_nobody(tmp_path):
 # --- one person's heatmaps ------------------------------------------------------------------------------------
 
 
-def test_masked_heatmaps_keep_each_person_its_own_peak():
+def _two_peak_views():
     v, u = np.mgrid[0:32, 0:32]
     roi = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])  # two image px per heatmap cell
     peaks = np.array([[8.0, 10.0], [11.0, 10.0]])  # heatmap u, v: three cells apart, inside each other's radius
@@ -219,23 +314,77 @@ def test_masked_heatmaps_keep_each_person_its_own_peak():
     joints = np.concatenate([apply_affine(invert_affine(roi), peaks), np.ones((2, 1))], axis=-1)  # image px
     own = [np.stack([joints[p], joints[p]])[:, None] for p in range(2)]  # (C, J=1, 3)
     own[1][1] = np.nan  # person 1 has no joint in view 1
-    masked = [person_masked_heatmaps(heatmaps, rois, own[p], own[1 - p][:, None], CONFIG) for p in range(2)]
-    assert masked[0].shape == heatmaps.shape and masked[0].dtype == np.float32
-    cells = np.stack([u, v], axis=-1)
+    return heatmap, heatmaps, rois, peaks, own, np.stack([u, v], axis=-1)
+
+
+def _full_frame_cells(crop_rois: np.ndarray, rois: np.ndarray, size: int) -> np.ndarray:
+    """(S, S, 2) the full-frame cell (u, v) of each crop cell of one view."""
+    v, u = np.mgrid[0:size, 0:size]
+    image = apply_affine(invert_affine(crop_rois), np.stack([u, v], axis=-1).astype(np.float64))
+    return apply_affine(rois, image)
+
+
+def test_crop_heatmaps_keep_each_person_its_own_peak():
+    heatmap, heatmaps, rois, peaks, own, cells = _two_peak_views()
+    crop = PersonPSConfig(heatmap_size=16, heatmap_sigma=1e-3)  # no widening: the cells themselves
+    masked = [person_crop_heatmaps(heatmaps, rois, own[p], own[1 - p][:, None], CONFIG, crop) for p in range(2)]
+    assert masked[0][0].shape == (2, 1, 16, 16) and masked[0][0].dtype == np.float32
     for p in range(2):
+        maps, crop_rois = masked[p]
+        # A small person: the crop is a copy of whole full-frame cells, its roi says which.
+        full = _full_frame_cells(crop_rois[0], rois[0], 16)
+        assert np.allclose(full, np.round(full), atol=1e-9)
+        fu, fv = np.round(full).astype(int).transpose(2, 0, 1)
         nearer = np.linalg.norm(cells - peaks[p], axis=-1) < np.linalg.norm(cells - peaks[1 - p], axis=-1)
         within = np.linalg.norm(cells - peaks[p], axis=-1) <= CONFIG.mask_radius
-        assert np.array_equal(masked[p][0, 0], np.where(nearer & within, heatmap, 0).astype(np.float32))
-        pu, pv = peaks[p].astype(int)
-        qu, qv = peaks[1 - p].astype(int)
-        assert masked[p][0, 0, pv, pu] == pytest.approx(1.0) and masked[p][0, 0, qv, qu] == 0.0
-    assert not (masked[0][0, 0] * masked[1][0, 0]).any()  # no cell serves both
-    assert not masked[1][1].any()  # no joint in the view, no map
+        expected = np.where(nearer & within, heatmap, 0)
+        assert np.allclose(maps[0, 0], expected[fv, fu], atol=1e-6)
+        # Every kept cell of the full frame is inside the crop: nothing of the person is cut off.
+        assert np.isclose(maps[0, 0].sum(), expected.sum(), rtol=1e-5)
+    assert not masked[1][0][1].any() and np.array_equal(masked[1][1][1], np.eye(2, 3))  # no joint: blank view
     # Where the other person has no joint, the radius alone cuts: its peak, 3 cells away, stays.
+    maps, crop_rois = masked[0]
+    full = np.round(_full_frame_cells(crop_rois[1], rois[1], 16)).astype(int)
     within = np.linalg.norm(cells - peaks[0], axis=-1) <= CONFIG.mask_radius
-    assert np.array_equal(masked[0][1, 0], np.where(within, heatmap, 0).astype(np.float32))
+    assert np.allclose(maps[1, 0], np.where(within, heatmap, 0)[full[..., 1], full[..., 0]], atol=1e-6)
     with pytest.raises(HarvestError, match="person heatmaps"):
-        person_masked_heatmaps(heatmaps, rois, own[0][0], own[1][:, None], CONFIG)
+        person_crop_heatmaps(heatmaps, rois, own[0][0], own[1][:, None], CONFIG)
+
+
+def test_crop_heatmaps_of_a_large_person_sample_the_full_frame_maps():
+    """A person larger than the crop: the crop is coarser than the maps, each cell the bilinear
+    sample of the full-frame map where its roi puts it."""
+    v, u = np.mgrid[0:64, 0:64]
+    heatmap = np.exp(-((u - 20.0) ** 2 + (v - 30.0) ** 2) / (2 * 3.0**2)) + np.exp(
+        -((u - 50.0) ** 2 + (v - 12.0) ** 2) / (2 * 3.0**2))
+    rois = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    own = np.array([[[20.0, 30.0, 1.0], [50.0, 12.0, 1.0]]])  # two joints 36 cells apart
+    heatmaps = np.stack([heatmap, heatmap])[None]  # (C=1, J=2, H, W)
+    config = CONFIG.model_copy(update={"mask_radius": 100.0})
+    maps, crop_rois = person_crop_heatmaps(heatmaps, rois, own, np.zeros((1, 0, 2, 3)), config,
+                                           PersonPSConfig(heatmap_size=16, crop_margin=0.25, heatmap_sigma=1e-3))
+    full = _full_frame_cells(crop_rois[0], rois[0], 16)
+    assert (np.diff(full[0, :, 0]) > 1).all()  # coarser than the maps
+    expected = map_coordinates(heatmap, [full[..., 1], full[..., 0]], order=1, mode="grid-constant", cval=0.0)
+    assert np.allclose(maps[0, 0], expected, atol=1e-5)
+    # Both joints lie inside the crop.
+    assert (apply_affine(crop_rois[0], own[0, :, :2]) >= 0).all() and (apply_affine(crop_rois[0], own[0, :, :2]) <= 15).all()
+
+
+def test_crop_heatmaps_widen_narrow_peaks_keeping_their_place_and_height():
+    """A full-frame peak narrower than the PS voxels is widened to `heatmap_sigma` crop cells: its
+    maximum stays where and how high it was."""
+    v, u = np.mgrid[0:32, 0:32]
+    heatmap = 0.8 * np.exp(-((u - 12.0) ** 2 + (v - 15.0) ** 2) / (2 * 0.5**2))
+    rois = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    own = np.array([[[12.0, 15.0, 0.8]]])
+    maps, crop_rois = person_crop_heatmaps(heatmap[None, None], rois, own, np.zeros((1, 0, 1, 3)), CONFIG,
+                                           PersonPSConfig(heatmap_size=16, heatmap_sigma=2.0))
+    peak = np.unravel_index(maps[0, 0].argmax(), maps[0, 0].shape)
+    assert np.allclose(apply_affine(crop_rois[0], own[0, :, :2])[0], peak[::-1])
+    assert maps[0, 0].max() == pytest.approx(0.8, rel=1e-5)
+    # Two cells from the peak the map is the widened Gaussian's, not the narrow one's (~0).
+    assert maps[0, 0][peak[0], peak[1] + 2] == pytest.approx(0.8 * np.exp(-4 / (2 * (2.0**2 + 0.5**2))), rel=0.05)
 
 
 @pytest.fixture(scope="module")
@@ -282,3 +431,83 @@ def test_persons_one_reads_full_frame_heatmaps_as_one_subject(bottom_up_harvest,
         manifest.write("persons = 1\n")
     one = load_session(copy)
     assert one.full_frame_heatmaps and one.evidence == "subject"
+
+
+# --- bad input to the full-frame path ------------------------------------------------------------------------
+
+
+def _copy_with_heatmaps(session_path, tmp_path, fill):
+    """A copy of a bottom-up session whose heatmaps are replaced by fill(heatmaps) -> its path."""
+    copy = shutil.copytree(session_path, tmp_path / session_path.name)
+    group = zarr.open_group(str(copy / "heatmaps.zarr"), mode="r+")
+    group["heatmaps"][:] = fill(group["heatmaps"][:]).astype(np.float16)
+    return copy
+
+
+def test_heatmaps_of_zeros_are_a_harvest_of_nobody_in_one_line(bottom_up_harvest, tmp_path):
+    """Maps of zeros: the first stage finds nobody in any frame, and the persons stage says so in one
+    line; what the first stage computed stays done, nothing of the persons stage is written."""
+    from harvest_tasks.session.loading import SessionError, load_session
+    from harvest_tasks.stages import HarvestContext, run_all_stages
+    from storage_schemas.configs import FusionConfig, PipelineConfig
+
+    session, _ = bottom_up_harvest
+    copy = _copy_with_heatmaps(session.path, tmp_path, np.zeros_like)
+    ctx = HarvestContext(load_session(copy), str(tmp_path / "store"), PipelineConfig(fusion=FusionConfig(grid_size=32)))
+    with pytest.raises(SessionError, match="no person found") as error:
+        run_all_stages(ctx)
+    assert "\n" not in str(error.value)
+    assert np.isnan(ctx.round["keypoints2d"][:]).all()
+    assert "persons" not in set(ctx.round.array_keys())
+
+
+def test_a_thousand_peaks_per_map_are_bounded_by_max_candidates():
+    """Noise with a thousand peaks per map: each joint keeps its best max_candidates, the best first,
+    and the grouping over five such views finds no body in it."""
+    rng = np.random.default_rng(5)
+    rig = random_rig(5, radius=5.0, height=1.6, size=(640, 480), focal=400.0, seed=0, target=(0.0, 0.0, 0.9))
+    roi = full_frame_roi((640, 480), 96)
+    views = []
+    for _ in rig:
+        maps = np.zeros((NUM_JOINTS, 96, 96), np.float32)
+        cells = rng.choice(96 * 96, size=(NUM_JOINTS, 1000), replace=True)
+        for joint in range(NUM_JOINTS):
+            maps[joint].flat[cells[joint]] = rng.uniform(0.2, 1.0, 1000)
+        views.append(joint_candidates(maps, roi, CONFIG.min_score, CONFIG.nms_radius, CONFIG.max_candidates))
+    assert all(len(joint) == CONFIG.max_candidates for view in views for joint in view)
+    assert all((np.diff(joint[:, 2]) <= 0).all() for view in views for joint in view)
+    people2d, joints = bottom_up_people(views, rig, SKELETON, CONFIG)
+    assert len(joints) <= CONFIG.max_people and all(len(view) <= len(joints) for view in people2d)
+
+
+def test_a_rig_whose_cameras_share_no_view_is_refused_before_anything_is_written(bottom_up_harvest, tmp_path):
+    """Cameras turned to look out of the ring (a wrong rotation in the calibration): one line naming
+    the problem, before the first stage writes anything."""
+    import torch
+
+    from harvest_tasks.geometry.camera import CameraGroup
+    from harvest_tasks.geometry.capture import shared_view_fraction
+    from harvest_tasks.geometry.rotation import matrix_to_rodrigues
+    from harvest_tasks.session.calibration import save_calibration_toml
+    from harvest_tasks.session.loading import SessionError, load_session
+    from harvest_tasks.stages import HarvestContext, run_all_stages
+    from harvest_tasks.store.done import done_flags
+    from storage_schemas.configs import PipelineConfig
+
+    session, _ = bottom_up_harvest
+    copy = shutil.copytree(session.path, tmp_path / session.path.name)
+    about_face = np.diag([-1.0, 1.0, -1.0])  # half a turn about the camera's own y axis
+    cameras = []
+    for camera in session.rig:
+        rotation = about_face @ camera.rotation_matrix
+        cameras.append(camera._replace(rotation=matrix_to_rodrigues(torch.as_tensor(rotation)).numpy(),
+                                       translation=-rotation @ camera.center))
+    away = CameraGroup(cameras)
+    assert shared_view_fraction(away) == 0 and shared_view_fraction(session.rig) > 0
+    save_calibration_toml(away, copy / "calibration.toml")
+    ctx = HarvestContext(load_session(copy), str(tmp_path / "store"), PipelineConfig())
+    with pytest.raises(SessionError, match="no two cameras") as error:
+        run_all_stages(ctx)
+    assert "\n" not in str(error.value)
+    assert not done_flags(ctx.round, "evidence", ctx.plan.num_chunks).any()
+    assert np.isnan(ctx.round["keypoints2d"][:]).all() and not ctx.round["heatmaps"][:].any()

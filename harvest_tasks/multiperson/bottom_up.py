@@ -1,23 +1,18 @@
 """Everyone in full-frame bottom-up heatmaps (one map per joint holds every person's peak, as OpenPose
-gives them, without its part affinity fields): per-view 2D people grouped from the rig's geometry alone.
+gives them, without its part affinity fields): per-view 2D people found in 3D from the rig's geometry.
 
 1. Candidates: per view and joint, the heatmap's local maxima above a score, sub-pixel, in image px.
 2. 3D joints: per joint type, the candidates of different views are matched by triangulation
    consistency, with the association's proposals, fit errors and greedy support
    (`association.py`) on one-joint "people": a true joint is supported by every view that sees it,
    a chance match of two people's joints along an epipolar line by its own two views only.
-3. Skeletons: the 3D joints are assembled into people along the skeleton tree from its root (the
-   torso) outwards. Each joint type in turn is given to the people so far by an optimal assignment
-   (`_assignment_cost`: people whose nearest known relative in the tree is fewest limbs away
-   first, then the body nearest the candidate, its closest relatives counting most), gated by
-   generic human limb-length ranges: a limb within its range, any two joints within the summed
-   longest limbs between them. A joint nobody can take starts a person, so one missing torso
-   joint does not lose a person; people with too few joints are dropped at the end.
+3. People: the 3D joints are assembled into people in 3D, torso first, the previous frame's people
+   first (`assembly.py`).
 4. Each person's supporting candidates are its 2D person in each view, in the skeleton's joint
    order, for `associate_frame`.
 
-`person_masked_heatmaps` then cuts one person's heatmaps out of the full-frame maps, so that
-another person's peak cannot pull its pictorial structures.
+`person_crop_heatmaps` then cuts one person's heatmaps out of the full-frame maps onto a crop around
+it, so that another person's peak cannot pull its pictorial structures.
 """
 
 from __future__ import annotations
@@ -25,12 +20,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.ndimage import center_of_mass, label, maximum_filter
-from scipy.optimize import linear_sum_assignment
+import torch
+import torch.nn.functional as F
+from scipy.ndimage import center_of_mass, gaussian_filter, label
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine, subpixel_offsets
 from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.multiperson.assembly import Assembler, JointCandidates
 from harvest_tasks.multiperson.association import (
     Observations,
     fit_errors,
@@ -39,35 +36,43 @@ from harvest_tasks.multiperson.association import (
     triangulate_observations,
     view_observations,
 )
-from storage_schemas.configs import BottomUpConfig
+from storage_schemas.configs import BottomUpConfig, PersonPSConfig
 from storage_schemas.skeleton import Skeleton
 
-SIDES = ("left_", "right_")
-
-
-def joint_candidates(heatmaps: np.ndarray, roi: np.ndarray, min_score: float, nms_radius: int = 1) -> list[np.ndarray]:
+def joint_candidates(heatmaps: np.ndarray, roi: np.ndarray, min_score: float, nms_radius: int = 1,
+                     most: int | None = None) -> list[np.ndarray]:
     """Every joint's peaks in one view's full-frame heatmaps.
 
     heatmaps (J, H, W), roi (2, 3) image -> heatmap affine -> per joint an (N_j, 3) array of image
     x, y px and score, best first: the local maxima of the map (the maximum of their
     (2 nms_radius + 1)^2 window, one per plateau, none closer than nms_radius to a better one)
-    scoring above `min_score`, refined to sub-pixel (`subpixel_offsets`).
+    scoring above `min_score`, refined to sub-pixel (`subpixel_offsets`); the `most` best only, when
+    given (a map of noise can hold thousands, and the matching across views is quadratic in them).
     """
     maps = np.asarray(heatmaps, dtype=np.float32)
     if maps.ndim != 3 or np.shape(roi) != (2, 3):
         raise HarvestError(f"bottom-up heatmaps: need (J, H, W) maps and a (2, 3) roi, got {maps.shape} and "
                            f"{np.shape(roi)}")
     window = 2 * nms_radius + 1
-    peaks = (maps == maximum_filter(maps, size=(1, window, window), mode="constant", cval=-np.inf)) & (maps > min_score)
+    # A max-pool of the maps (padded with -inf, as a constant-mode maximum filter) finds the peaks.
+    pooled = F.max_pool2d(torch.from_numpy(np.ascontiguousarray(maps))[None], window, stride=1,
+                          padding=nms_radius)[0].numpy()
+    peaks = (maps == pooled) & (maps > min_score)
     image_from_heatmap = invert_affine(np.asarray(roi, dtype=np.float64))
     candidates = []
-    for joint, peak in enumerate(peaks):
-        v, u = _plateau_centres(peak)
+    joints, rows, columns = np.nonzero(peaks)
+    for joint in range(len(maps)):
+        mine = joints == joint
+        v, u = rows[mine], columns[mine]
+        if _touching(v, u):
+            v, u = _plateau_centres(peaks[joint])
         order = np.argsort(-maps[joint, v, u], kind="stable")
         v, u = v[order], u[order]
         # Equal maxima closer than the window that do not touch: the best, then the first, stays.
         keep: list[int] = []
         for i in range(len(u)):
+            if most is not None and len(keep) == most:
+                break
             if all(max(abs(u[i] - u[k]), abs(v[i] - v[k])) > nms_radius for k in keep):
                 keep.append(i)
         v, u = v[keep], u[keep]
@@ -75,6 +80,15 @@ def joint_candidates(heatmaps: np.ndarray, roi: np.ndarray, min_score: float, nm
         pixels = apply_affine(image_from_heatmap, np.stack([u, v], axis=-1) + offsets.astype(np.float64))
         candidates.append(np.concatenate([pixels.reshape(-1, 2), maps[joint, v, u, None]], axis=-1))
     return candidates
+
+
+def _touching(v: np.ndarray, u: np.ndarray) -> bool:
+    """Whether any two of the cells (v, u) touch (a plateau: equal maxima side by side)."""
+    if len(v) < 2:
+        return False
+    gap = np.maximum(np.abs(v[:, None] - v[None]), np.abs(u[:, None] - u[None]))
+    np.fill_diagonal(gap, 2)
+    return bool((gap <= 1).any())
 
 
 def _plateau_centres(peak: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,12 +114,16 @@ def match_joint(candidates: Sequence[np.ndarray], rig: CameraGroup, config: Bott
     the weighted DLT of its members, and members (M, C) int: the candidate of each view it was
     triangulated from, -1 in the others (at least two views each; a candidate serves one point).
     """
-    num_cameras = len(rig)
     views = [np.asarray(view, dtype=np.float64).reshape(-1, 1, 3) for view in candidates]
-    if sum(len(view) > 0 for view in views) < 2:
-        return np.zeros((0, 3)), np.zeros((0, num_cameras), dtype=np.int64)
     # Each candidate is a one-joint person: the association's geometry is then the per-joint match.
-    observations = view_observations(views, rig, config.min_score)
+    return _match_observations(view_observations(views, rig, config.min_score), config)
+
+
+def _match_observations(observations: Observations, config: BottomUpConfig) -> tuple[np.ndarray, np.ndarray]:
+    """match_joint on one joint's candidates as one-joint observations (C, K, 1)."""
+    num_cameras = observations.scores.shape[0]
+    if (observations.present.sum(1) > 0).sum() < 2:
+        return np.zeros((0, 3)), np.zeros((0, num_cameras), dtype=np.int64)
     pairs, proposals = pair_proposals(observations)
     errors = fit_errors(proposals, observations, min_common_joints=1)
     clusters = greedy_clusters(pairs, errors, config.match_distance)
@@ -133,145 +151,95 @@ def _triangulate_members(observations: Observations, members: np.ndarray) -> np.
     return triangulate_observations(observations, normalized, weights).reshape(-1, 3)
 
 
-def limb_length_ranges(skeleton: Skeleton, config: BottomUpConfig) -> np.ndarray:
-    """(J, 2) shortest and longest plausible length of the limb from each joint's parent, NaN at the root."""
-    def kind(name: str) -> str:
-        return next((name[len(side):] for side in SIDES if name.startswith(side)), name)
-
-    ranges = np.full((skeleton.num_joints, 2), np.nan)
-    for parent, child in skeleton.edges:
-        a, b = kind(parent), kind(child)
-        ranges[skeleton.index(child)] = config.limb_ranges.get(f"{a}-{b}", config.limb_ranges.get(
-            f"{b}-{a}", config.default_limb_range))
-    return ranges
-
-
-def tree_distances(skeleton: Skeleton, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Between every two joints along the skeleton tree: hops (J, J) int, the number of limbs;
-    shortest (J, J), a limb's shortest length (0 for joints further apart, who may be anywhere near
-    each other); longest (J, J), the summed longest lengths of the limbs between. ranges from
-    `limb_length_ranges`."""
-    num_joints = skeleton.num_joints
-    neighbours: dict[int, list[tuple[int, float]]] = {j: [] for j in range(num_joints)}
-    for child, parent in enumerate(skeleton.parents):
-        if parent >= 0:
-            neighbours[parent].append((child, ranges[child, 1]))
-            neighbours[child].append((parent, ranges[child, 1]))
-    hops = np.zeros((num_joints, num_joints), dtype=np.int64)
-    longest = np.zeros((num_joints, num_joints))
-    for start in range(num_joints):
-        frontier, seen = [start], {start}
-        while frontier:
-            node = frontier.pop()
-            for other, length in neighbours[node]:
-                if other not in seen:
-                    seen.add(other)
-                    hops[start, other] = hops[start, node] + 1
-                    longest[start, other] = longest[start, node] + length
-                    frontier.append(other)
-    shortest = np.zeros((num_joints, num_joints))
-    for child, parent in enumerate(skeleton.parents):
-        if parent >= 0:
-            shortest[parent, child] = shortest[child, parent] = ranges[child, 0]
-    return hops, shortest, longest
+def _joint_observations(views: list[list[np.ndarray]], rig: CameraGroup, min_score: float) -> list[Observations]:
+    """Per joint, its candidates of every view (views[c][j], (N, 3)) as one-joint observations,
+    undistorted in one pass per frame (view_observations of all joints' candidates at once)."""
+    num_joints = len(views[0])
+    counts = np.array([[len(view[joint]) for joint in range(num_joints)] for view in views])  # (C, J)
+    stacked = [np.concatenate(view).reshape(-1, 1, 3) if counts[c].sum() else np.zeros((0, 1, 3))
+               for c, view in enumerate(views)]
+    every = view_observations(stacked, rig, min_score)
+    starts = np.concatenate([np.zeros((len(views), 1), np.int64), np.cumsum(counts, axis=1)], axis=1)
+    per_joint = []
+    for joint in range(num_joints):
+        most = int(counts[:, joint].max())
+        normalized = np.full((len(views), most, 1, 2), np.nan)
+        scores = np.zeros((len(views), most, 1))
+        present = np.zeros((len(views), most), bool)
+        for c in range(len(views)):
+            n = counts[c, joint]
+            rows = slice(starts[c, joint], starts[c, joint] + n)
+            if n:
+                normalized[c, :n], scores[c, :n] = every.normalized[c, rows], every.scores[c, rows]
+                present[c, :n] = True
+        per_joint.append(Observations(normalized, scores, present, every.rotation, every.translation))
+    return per_joint
 
 
-def _tree_order(skeleton: Skeleton) -> list[int]:
-    """Joint indices breadth first from the root: the torso, then outwards."""
-    order = [skeleton.index(skeleton.root)]
-    for joint in order:
-        order.extend(child for child, parent in enumerate(skeleton.parents) if parent == joint)
-    return order
-
-
-def _assignment_cost(distance: np.ndarray, known: np.ndarray, hops: np.ndarray, longest: np.ndarray) -> np.ndarray:
-    """(K, M) cost of giving each person each candidate of one joint: first the limbs from the
-    candidate's joint to the person's nearest known joint in the tree (a nearer relative says more),
-    then the mean over the person's known joints, weighted by 1 / limbs, of the distance in units of
-    the longest plausible one (the nearest body wins, its own relatives counting most).
-
-    distance (K, M, J) candidate to each person's joints, known (K, J), hops (J,) and longest (J,) from
-    the candidate's joint to each joint (`tree_distances`, widened by the tolerance).
-    """
-    nearest = np.where(known, hops, len(hops)).min(-1)  # (K,)
-    weight = np.where(known, 1.0 / np.maximum(hops, 1), 0.0)[:, None]  # (K, 1, J)
-    ratio = np.where(weight > 0, distance / longest, 0.0)
-    return nearest[:, None] + (weight * ratio).sum(-1) / weight.sum(-1)
-
-
-def assemble_people(points: Sequence[np.ndarray], skeleton: Skeleton, config: BottomUpConfig) -> np.ndarray:
-    """3D joint candidates grouped into skeletons.
-
-    points: per joint of `skeleton` an (M_j, 3) array of that joint's 3D candidates -> (K, J) int,
-    each person's candidate of each joint (-1 where it has none), in the order they were started:
-    people with at least `config.min_joints` joints only, at most `config.max_people` (the most joints).
-    """
-    hops, shortest, longest = tree_distances(skeleton, limb_length_ranges(skeleton, config))
-    num_joints = skeleton.num_joints
-    assigned = np.zeros((0, num_joints), dtype=np.int64)
-    positions = np.zeros((0, num_joints, 3))
-    for joint in _tree_order(skeleton):
-        candidates = np.asarray(points[joint], dtype=np.float64).reshape(-1, 3)
-        taken = np.zeros(len(candidates), dtype=bool)
-        if len(assigned) and len(candidates):
-            known = assigned >= 0  # (K, J)
-            distance = np.linalg.norm(positions[:, None] - candidates[None, :, None], axis=-1)  # (K, M, J)
-            low, high = shortest[joint] - config.limb_tolerance, longest[joint] + config.limb_tolerance
-            plausible = ((distance >= low) & (distance <= high)) | ~known[:, None]
-            feasible = plausible.all(-1)
-            cost = _assignment_cost(distance, known, hops[joint], high)
-            # Infeasible pairs cost more than any whole feasible assignment: as many joints as can be placed are.
-            rows, cols = linear_sum_assignment(np.where(feasible, cost, (num_joints + 2.0) * cost.size))
-            accepted = feasible[rows, cols]
-            assigned[rows[accepted], joint] = cols[accepted]
-            positions[rows[accepted], joint] = candidates[cols[accepted]]
-            taken[cols[accepted]] = True
-        new = np.flatnonzero(~taken)
-        started = np.full((len(new), num_joints), -1, dtype=np.int64)
-        started[:, joint] = new
-        placed = np.full((len(new), num_joints, 3), np.nan)
-        placed[:, joint] = candidates[new]
-        assigned, positions = np.concatenate([assigned, started]), np.concatenate([positions, placed])
-    counts = (assigned >= 0).sum(-1)
-    kept = np.flatnonzero(counts >= config.min_joints)
-    return assigned[np.sort(kept[np.argsort(-counts[kept], kind="stable")[:config.max_people]])]
+def joint_candidates_3d(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGroup,
+                        config: BottomUpConfig) -> list[JointCandidates]:
+    """Every joint's 3D candidates (match_joint) from every view's 2D candidates (candidates[c][j],
+    (N, 3) x, y px and score), each with its peaks in every view, their candidate index as the
+    peak's identity (a peak serves one person) and its support (the peaks' summed scores)."""
+    views = [[np.asarray(joint, dtype=np.float64).reshape(-1, 3) for joint in view] for view in candidates]
+    num_cameras = len(views)
+    out = []
+    for joint, observations in enumerate(_joint_observations(views, rig, config.min_score)):
+        points, members = _match_observations(observations, config)
+        peaks = np.full((num_cameras, len(points), 3), np.nan)
+        cameras, rows = np.nonzero(members.T >= 0)
+        peaks[cameras, rows] = np.array([views[c][joint][members[r, c]] for c, r in zip(cameras, rows)]).reshape(-1, 3)
+        out.append(JointCandidates(points, peaks, members.T.copy(), np.nan_to_num(peaks[..., 2]).sum(0)))
+    return out
 
 
 def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGroup, skeleton: Skeleton,
-                     config: BottomUpConfig = BottomUpConfig()) -> list[np.ndarray]:
-    """Each view's 2D people from every view's joint candidates, grouped by the rig's geometry.
+                     config: BottomUpConfig = BottomUpConfig(),
+                     previous: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Each view's 2D people from every view's joint candidates, grouped in 3D by the rig's geometry.
 
     candidates[c][j]: view c's (N, 3) candidates (x, y px, score) of joint j (`joint_candidates`),
-    views in the rig's order and joints in the skeleton's -> per view a (K_v, J, 3) float64 array of
-    2D people (x, y px, score; NaN where the joint is not assigned), one row per assembled 3D person
-    seen there with at least `config.min_view_joints` joints, in the same person order in every view.
+    views in the rig's order and joints in the skeleton's; previous (K', J, 3) the previous frame's
+    people, to follow first (assembly.Assembler) -> per view a (K_v, J, 3) float64 array of 2D people
+    (x, y px, score; NaN where the joint is not assigned), one row per 3D person seen there with at
+    least `config.min_view_joints` joints, in the same person order in every view; and the people's
+    3D joints (K, J, 3), NaN where missing, the next frame's `previous`.
     """
     num_cameras, num_joints = len(rig), skeleton.num_joints
     if len(candidates) != num_cameras or any(len(view) != num_joints for view in candidates):
         raise HarvestError(f"bottom-up candidates: need {num_cameras} views of {num_joints} joints, got "
                            f"{[len(view) for view in candidates]}")
-    views = [[np.asarray(joint, dtype=np.float64).reshape(-1, 3) for joint in view] for view in candidates]
-    points, members = zip(*(match_joint([view[joint] for view in views], rig, config) for joint in range(num_joints)))
-    people = assemble_people(points, skeleton, config)  # (K, J)
-    people2d = np.full((num_cameras, len(people), num_joints, 3), np.nan)
-    for joint in range(num_joints):
-        for person in np.flatnonzero(people[:, joint] >= 0):
-            for camera, index in enumerate(members[joint][people[person, joint]]):
-                if index >= 0:
-                    people2d[camera, person, joint] = views[camera][joint][index]
+    joint_candidates = joint_candidates_3d(candidates, rig, config)
+    chosen = Assembler(joint_candidates, skeleton, config).people(previous)
+    people2d = np.full((num_cameras, len(chosen), num_joints, 3), np.nan)
+    joints = np.full((len(chosen), num_joints, 3), np.nan)
+    for person, picks in enumerate(chosen):
+        for joint in np.flatnonzero(picks >= 0):
+            people2d[:, person, joint] = joint_candidates[joint].peaks[:, picks[joint]]
+            joints[person, joint] = joint_candidates[joint].points[picks[joint]]
     seen = np.isfinite(people2d[..., 0]).sum(-1) >= config.min_view_joints  # (C, K)
-    return [people2d[camera, seen[camera]] for camera in range(num_cameras)]
+    return [people2d[camera, seen[camera]] for camera in range(num_cameras)], joints
 
 
-def person_masked_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray, others: np.ndarray,
-                           config: BottomUpConfig = BottomUpConfig()) -> np.ndarray:
-    """One person's heatmaps cut out of full-frame bottom-up ones.
+def person_crop_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray, others: np.ndarray,
+                         config: BottomUpConfig = BottomUpConfig(),
+                         crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """One person's heatmaps cut out of full-frame bottom-up ones, on a crop around it.
 
     heatmaps (C, J, H, W), rois (C, 2, 3) image -> heatmap affines, own (C, J, 3) this person's 2D
     joints (x, y px, score; NaN where it has none), others (C, K, J, 3) the other 2D people of each
-    view -> (C, J, H, W) float32: each joint's map where a cell's centre is nearer (image px) to the
-    person's own joint than to any other person's same joint, and within `config.mask_radius`
-    heatmap cells of it; zero elsewhere and in a view where the person lacks the joint.
+    view -> heatmaps (C, J, S, S) float32 and their rois (C, 2, 3). A cell keeps the full-frame
+    map's value where it is nearer (image px) to the person's own joint than to any other person's
+    same joint, and within `config.mask_radius` full-frame cells of it; for a joint the person has
+    none of in a view (with `config.unowned_evidence`), the cells inside its own box there farther
+    than twice that radius from every other person's same joint; zero elsewhere, and the whole
+    view blank (identity roi) where the person has no joint.
+
+    The crop is a square of S = `crop.heatmap_size` cells around the person's own joints
+    (`crop.crop_margin` of their extent on each side), at the full-frame maps' own resolution where
+    that covers them (a copy of the cells, no resampling) and coarser, sampled bilinearly, where
+    the person is larger: the PS then samples S^2 cells per map, not the whole frame's. The kept
+    cells are then widened to peaks of `crop.heatmap_sigma` crop cells (`_widened`).
     """
     heatmaps = np.asarray(heatmaps)
     num_cameras, num_joints, height, width = heatmaps.shape
@@ -280,18 +248,110 @@ def person_masked_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarr
             others.ndim != 4 or others.shape[0] != num_cameras or others.shape[2:] != (num_joints, 3)):
         raise HarvestError(f"person heatmaps: heatmaps {heatmaps.shape} need rois (C, 2, 3), own (C, J, 3) and "
                            f"others (C, K, J, 3), got {rois.shape}, {own.shape} and {others.shape}")
-    v, u = np.mgrid[0:height, 0:width]
-    cells = apply_affine(invert_affine(rois)[:, None, None], np.stack([u, v], axis=-1).astype(np.float64))  # (C,H,W,2)
-    cell_px = 1.0 / np.sqrt(np.abs(np.linalg.det(rois[:, :, :2])))  # (C,) image px per heatmap cell
+    size = crop.heatmap_size
+    crops = np.zeros((num_cameras, num_joints, size, size), np.float32)
+    crop_rois = np.tile(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), (num_cameras, 1, 1))
+    for view in range(num_cameras):
+        seen = np.isfinite(own[view, :, :2]).all(-1)
+        if not seen.any():
+            continue
+        roi = rois[view]
+        joints_uv = apply_affine(roi, own[view, :, :2])  # (J, 2) full-frame cells, NaN where unseen
+        low, high = joints_uv[seen].min(0), joints_uv[seen].max(0)
+        scale = max(float((high - low).max()) * (1 + 2 * crop.crop_margin) / size, 1.0)
+        origin = (low + high) / 2 - scale * (size - 1) / 2
+        if scale == 1.0:
+            origin = np.round(origin)  # whole cells: the crop is a copy of the full-frame cells
+        # crop cell (i, k) <- full-frame cell origin + scale (i, k); the crop's roi composes that.
+        crop_rois[view] = np.concatenate([roi[:, :2] / scale, ((roi[:, 2] - origin) / scale)[:, None]], axis=1)
+        cell_px = 1.0 / np.sqrt(abs(np.linalg.det(roi[:, :2])))
+        image_from_heatmap = invert_affine(roi)
+        # Only cells within mask_radius of the own joint can be kept: each seen joint's window of
+        # them, all joints at once (jw, the seen joints; r, q the window's rows and columns).
+        reach = int(np.ceil(config.mask_radius / scale)) + 1
+        joints = np.flatnonzero(seen)
+        offsets = np.arange(-reach, reach + 1)
+        centre = np.rint((joints_uv[joints] - origin) / scale).astype(np.int64)  # (jw, 2) crop cells
+        columns, rows = centre[:, 0, None] + offsets, centre[:, 1, None] + offsets  # (jw, w)
+        samples = _bilinear_windows(heatmaps[view], joints, origin[1] + scale * rows, origin[0] + scale * columns)
+        u = np.broadcast_to((origin[0] + scale * columns)[:, None, :], samples.shape)
+        v = np.broadcast_to((origin[1] + scale * rows)[:, :, None], samples.shape)
+        cells_px = apply_affine(image_from_heatmap, np.stack([u, v], axis=-1))  # (jw, w, w, 2)
+        own_distance = np.linalg.norm(cells_px - own[view, joints, None, None, :2], axis=-1)
+        nearest_other = np.full_like(own_distance, np.inf)
+        for other in others[view][:, joints, :2]:  # (jw, 2) one other person's joints, NaN where unseen
+            distance = np.linalg.norm(cells_px - other[:, None, None], axis=-1)
+            np.fmin(nearest_other, distance, out=nearest_other)  # fmin: a NaN (unseen) joint is no rival
+        keep = (own_distance < nearest_other) & (own_distance <= config.mask_radius * cell_px)
+        inside = ((rows >= 0) & (rows < size))[:, :, None] & ((columns >= 0) & (columns < size))[:, None, :]
+        kept = keep & inside
+        index = np.nonzero(kept)
+        crops[view, joints[index[0]], rows[index[0], index[1]], columns[index[0], index[2]]] = samples[kept]
+        missing = np.flatnonzero(~seen)
+        if config.unowned_evidence and len(missing):
+            # A joint the grouping did not give this person here: whatever of its map in the crop no
+            # other person's same joint owns (farther than mask_radius from it), for the PS to find.
+            whole = np.broadcast_to(np.arange(size), (len(missing), size))
+            samples = _bilinear_windows(heatmaps[view], missing, origin[1] + scale * whole, origin[0] + scale * whole)
+            grid = origin + scale * np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)  # (S, S, 2) u, v
+            cells_px = apply_affine(image_from_heatmap, grid)
+            nearest_other = np.full(samples.shape, np.inf)
+            for other in others[view][:, missing, :2]:
+                np.fmin(nearest_other, np.linalg.norm(cells_px[None] - other[:, None, None], axis=-1), out=nearest_other)
+            # ... and only inside the person's own box in the view, where its own joints are.
+            box_low = (low - origin) / scale - config.mask_radius / scale
+            box_high = (high - origin) / scale + config.mask_radius / scale
+            crop_cells = np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)
+            in_box = ((crop_cells >= box_low) & (crop_cells <= box_high)).all(-1)
+            # Twice the radius: the tails of another person's peak are its too.
+            unowned = (nearest_other > 2 * config.mask_radius * cell_px) & in_box[None]
+            crops[view, missing] = np.where(unowned, config.unowned_weight * samples, 0)
+        crops[view] = _widened(crops[view], crop.heatmap_sigma)
+    return crops, crop_rois
 
-    def distance(joints: np.ndarray) -> np.ndarray:
-        """joints (C, J, 2) -> (C, J, H, W) image px from every cell, inf where NaN."""
-        offsets = cells[:, None] - joints[:, :, None, None, :]
-        return np.nan_to_num(np.linalg.norm(offsets, axis=-1), nan=np.inf)
 
-    own_distance = distance(own[..., :2])  # (C, J, H, W)
-    nearest_other = np.full_like(own_distance, np.inf)
-    for other in range(others.shape[1]):  # one person at a time: memory of one person's maps
-        np.minimum(nearest_other, distance(others[:, other, :, :2]), out=nearest_other)
-    keep = (own_distance < nearest_other) & (own_distance <= config.mask_radius * cell_px[:, None, None, None])
-    return np.where(keep, heatmaps, 0).astype(np.float32)
+def _widened(maps: np.ndarray, sigma: float) -> np.ndarray:
+    """maps (J, S, S), each map's peak widened to about `sigma` cells where it is narrower, its
+    maximum kept. A bottom-up model's peak (a few image pixels) on a crop coarser than its maps is
+    narrower than the PS grid's voxels and falls between the voxel centres its unaries are sampled
+    at; the keypoint path draws its peaks `person_heatmaps.heatmap_sigma` wide. A peak's own width
+    is read off the map at its maximum (a Gaussian's ratio to its neighbours), and the blur adds
+    only what is missing: a map already that wide is left as it is."""
+    out = np.array(maps, dtype=np.float32)
+    size = maps.shape[-1]
+    for joint, heatmap in enumerate(maps):
+        top = float(heatmap.max())
+        if top <= 0:
+            continue
+        v, u = np.unravel_index(int(heatmap.argmax()), heatmap.shape)
+        neighbours = [heatmap[v, u + d] for d in (-1, 1) if 0 <= u + d < size] + \
+                     [heatmap[v + d, u] for d in (-1, 1) if 0 <= v + d < size]
+        ratio = min(max(float(np.mean(neighbours)) / top, 1e-6), 1 - 1e-6) if neighbours else 1e-6
+        own_width = np.sqrt(-0.5 / np.log(ratio))
+        blur = np.sqrt(max(sigma**2 - own_width**2, 0.0))
+        if blur < 0.25:  # near enough: a blur this small moves nothing
+            continue
+        blurred = gaussian_filter(heatmap, sigma=blur, mode="constant", truncate=3.0)
+        out[joint] = blurred * (top / max(float(blurred.max()), 1e-30))
+    return out
+
+
+def _bilinear_windows(maps: np.ndarray, joints: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """maps (J, H, W) sampled bilinearly on one window per joint: joints (N,), rows (N, R) and
+    columns (N, Q) fractional map positions -> (N, R, Q) float32, zero outside the map. Whole-cell
+    positions give the cells themselves. Gathers before widening to float32: the maps may be a
+    whole frame of float16."""
+    height, width = maps.shape[-2:]
+    row_base, column_base = np.floor(rows).astype(np.int64), np.floor(columns).astype(np.int64)
+    row_fraction, column_fraction = rows - row_base, columns - column_base
+    out = np.zeros((len(joints), rows.shape[1], columns.shape[1]), np.float32)
+    for row_step, row_weight in ((0, 1 - row_fraction), (1, row_fraction)):
+        row = row_base + row_step
+        row_weight = np.where((row >= 0) & (row < height), row_weight, 0.0)
+        for column_step, column_weight in ((0, 1 - column_fraction), (1, column_fraction)):
+            column = column_base + column_step
+            column_weight = np.where((column >= 0) & (column < width), column_weight, 0.0)
+            values = maps[joints[:, None, None], np.clip(row, 0, height - 1)[:, :, None],
+                          np.clip(column, 0, width - 1)[:, None, :]].astype(np.float32)
+            out += values * (row_weight[:, :, None] * column_weight[:, None, :]).astype(np.float32)
+    return out

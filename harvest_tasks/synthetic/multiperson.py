@@ -10,7 +10,9 @@ sees them and the 2D input is written as a detector would give it:
   (not associated across views), with pixel noise, dropped joints (0, 0, 0 as OpenPose writes them),
   people missing from some views, an occasional false person; only people inside the image.
 * ``heatmaps``: full-frame bottom-up heatmaps (one map holds every person's peaks), drawn from the
-  same per-view people, with ROIs mapping the whole image onto the heatmap.
+  same per-view people, with ROIs mapping the whole image onto the heatmap; `ViewNoise` can add a
+  real detector's faults: duplicate and spurious peaks, low scores on true joints (two people's
+  joints closer than a peak's width merge into one peak of themselves).
 """
 
 from __future__ import annotations
@@ -62,6 +64,12 @@ class ViewNoise:
     false_person: float = 0.05  # per view: one extra, partial, low-confidence person
     min_inside: float = 0.5  # share of a person's joints inside the image for it to be written
     confidence: tuple[float, float] = (0.6, 1.0)  # range of a found joint's confidence
+    # Faults of a real detector (they default to none, the scenes of the first tests):
+    low_score: float = 0.0  # per found joint: confidence drawn from low_confidence instead
+    low_confidence: tuple[float, float] = (0.15, 0.35)
+    duplicate: float = 0.0  # per found joint, heatmaps form: a second, weaker peak a few pixels off
+    duplicate_offset: float = 8.0  # image px, standard deviation of a duplicate's offset
+    spurious: float = 0.0  # per view and joint, heatmaps form: mean count of peaks where nobody is
 
 
 @dataclass(frozen=True)
@@ -278,6 +286,9 @@ def view_people(truth: np.ndarray, skeleton: Skeleton, rig: CameraGroup, names: 
                 person = np.zeros((len(names), 3))
                 person[found, :2] = pixels[c, f, p, found] + rng.normal(0, noise.pixel_noise, (int(found.sum()), 2))
                 person[found, 2] = rng.uniform(low, high, int(found.sum()))
+                if noise.low_score > 0:  # drawn only then: the scenes without it keep their random stream
+                    weak = found & (rng.random(len(names)) < noise.low_score)
+                    person[weak, 2] = rng.uniform(*noise.low_confidence, int(weak.sum()))
                 rows.append(person)
                 visible[f, c, p] = True
             if rng.random() < noise.false_person:
@@ -296,15 +307,43 @@ def full_frame_roi(size: tuple[int, int], heatmap_size: int) -> np.ndarray:
     return heatmap_affine(Roi(width / 2.0, height / 2.0, float(max(width, height))), heatmap_size, 0.5)
 
 
-def _bottom_up_heatmaps(people: list[list[np.ndarray]], rig: CameraGroup, heatmap_size: int,
-                        sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """heatmaps (F, C, K, H, H) float16 and rois (F, C, 2, 3) of full-frame maps holding every person."""
+def _detector_faults(view: np.ndarray, size: tuple[int, int], noise: ViewNoise, rng: np.random.Generator) -> np.ndarray:
+    """One view's 2D people (P, K, 3) with the peaks a real bottom-up detector adds, as extra rows
+    (a map holds the maximum over rows, so rows need not be people): a duplicate of a found joint
+    a few pixels off at half its score, and spurious peaks where nobody is."""
+    rows = [view]
+    found = view[..., 2] > 0
+    duplicated = found & (rng.random(found.shape) < noise.duplicate) if noise.duplicate > 0 else np.zeros_like(found)
+    if duplicated.any():
+        copy = np.zeros_like(view)
+        copy[duplicated, :2] = view[duplicated, :2] + rng.normal(0, noise.duplicate_offset, (int(duplicated.sum()), 2))
+        copy[duplicated, 2] = 0.5 * view[duplicated, 2]
+        rows.append(copy)
+    counts = rng.poisson(noise.spurious, view.shape[1]) if noise.spurious > 0 else np.zeros(view.shape[1], int)
+    for k in range(int(counts.max(initial=0))):
+        spurious = np.zeros((1, view.shape[1], 3))
+        joints = counts > k
+        spurious[0, joints, 0] = rng.uniform(0, size[0] - 1, int(joints.sum()))
+        spurious[0, joints, 1] = rng.uniform(0, size[1] - 1, int(joints.sum()))
+        spurious[0, joints, 2] = rng.uniform(0.2, 0.6, int(joints.sum()))
+        rows.append(spurious)
+    return np.concatenate(rows)
+
+
+def _bottom_up_heatmaps(people: list[list[np.ndarray]], rig: CameraGroup, heatmap_size: int, sigma: float,
+                        noise: ViewNoise, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """heatmaps (F, C, K, H, H) float16 and rois (F, C, 2, 3) of full-frame maps holding every
+    person, with the detector's duplicate and spurious peaks of `noise`; two people's same joints
+    closer than a peak's width merge into one peak, as in a real detector's maps."""
     rois = np.stack([full_frame_roi(camera.size, heatmap_size) for camera in rig])  # (C, 2, 3)
     num_joints = people[0][0].shape[1]
     heatmaps = np.empty((len(people), len(rig), num_joints, heatmap_size, heatmap_size), np.float16)
     for f, frame_people in enumerate(people):
         for c, view in enumerate(frame_people):
-            heatmaps[f, c] = render_keypoint_heatmaps(view, rois[c], heatmap_size, sigma)
+            view = np.where(view[..., 2:3] > 0, view, np.nan) if len(view) else view
+            faulty = _detector_faults(np.nan_to_num(view, nan=0.0), rig[c].size, noise, rng)
+            heatmaps[f, c] = render_keypoint_heatmaps(np.where(faulty[..., 2:3] > 0, faulty, np.nan), rois[c],
+                                                      heatmap_size, sigma)
     return heatmaps, np.broadcast_to(rois, (len(people), *rois.shape)).copy()
 
 
@@ -350,7 +389,7 @@ def make_multiperson_session(
     if form == "keypoints":
         write_pose_folders(path / "pose", people, rig.names)
     else:
-        heatmaps, rois = _bottom_up_heatmaps(people, rig, heatmap_size, heatmap_sigma)
+        heatmaps, rois = _bottom_up_heatmaps(people, rig, heatmap_size, heatmap_sigma, noise, rng)
         write_heatmap_store(path / "heatmaps.zarr", heatmaps, rois, list(skeleton.joint_names), rig.names)
     person_ids = np.arange(num_people, dtype=np.int64)
     np.savez(path / "groundtruth.npz", joints3d=truth.astype(np.float32), person_ids=person_ids,
