@@ -44,35 +44,37 @@ SESSION_ID = "shelf"
 EVIDENCE = ("keypoints", "heatmaps")
 
 
-def _keypoint_input(shelf: ShelfData, root: Path) -> str:
+def _keypoint_input(shelf: ShelfData, root: Path, num_frames: int) -> str:
     names = shelf.cameras.names
     people = [[np.array(group_people(shelf.candidates[camera][f].joints, shelf.candidates[camera][f].pafs,
                                      BODY25_PAF_PAIRS)).reshape(-1, 25, 3) for camera in names]
-              for f in range(len(shelf.groundtruth))]
+              for f in range(num_frames)]
     write_pose_folders(root / "pose", people, names)
     return 'keypoints = "pose"\nkeypoint_layout = "body_25"\n'
 
 
-def _heatmap_input(shelf: ShelfData, root: Path) -> str:
-    write_shelf_heatmaps(shelf, root / "heatmaps.zarr")
+def _heatmap_input(shelf: ShelfData, root: Path, num_frames: int) -> str:
+    write_shelf_heatmaps(shelf, root / "heatmaps.zarr", num_frames=num_frames)
     return 'heatmaps = "heatmaps.zarr"\n'
 
 
-def build_shelf_session(data: str | Path, root: str | Path, evidence: str = "keypoints") -> tuple[Path, list]:
-    """A session of the Shelf candidates in `root`, as keypoints or full-frame heatmaps (module
-    doc) -> its path and the ground truth (per frame, actor -> (15, 3) metres), which the session
-    does not hold."""
+def build_shelf_session(data: str | Path, root: str | Path, evidence: str = "keypoints",
+                        num_frames: int | None = None) -> tuple[Path, list]:
+    """A session of the Shelf candidates of the first `num_frames` frames (all by default) in
+    `root`, as keypoints or full-frame heatmaps (module doc) -> its path and the ground truth (per
+    frame, actor -> (15, 3) metres), which the session does not hold."""
     if evidence not in EVIDENCE:
         raise ValueError(f"--evidence must be one of {', '.join(EVIDENCE)}, got {evidence!r}")
     shelf = read_shelf(data)
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    inputs = (_keypoint_input if evidence == "keypoints" else _heatmap_input)(shelf, root)
+    num_frames = len(shelf.groundtruth) if num_frames is None else min(num_frames, len(shelf.groundtruth))
+    inputs = (_keypoint_input if evidence == "keypoints" else _heatmap_input)(shelf, root, num_frames)
     save_calibration_toml(shelf.cameras, root / "calibration.toml")
     (root / "session.toml").write_text(
         f'session_id = "{SESSION_ID}"\ncalibration = "calibration.toml"\n{inputs}skeleton = "coco17"\n')
     (root / "config.toml").write_text(f"[fusion]\ngrid_size = {GRID_SIZE}\n")
-    return root, shelf.groundtruth
+    return root, shelf.groundtruth[:num_frames]
 
 
 def shelf_scores(poses: np.ndarray, groundtruth: list) -> dict:

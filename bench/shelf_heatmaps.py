@@ -35,15 +35,17 @@ def candidate_rows(joints: tuple[np.ndarray, ...], layout_joints: list[int]) -> 
     return rows
 
 
-def write_shelf_heatmaps(shelf: ShelfData, path: str | Path, stride: int = STRIDE, sigma: float = SIGMA) -> Path:
-    """A session's heatmaps.zarr (docs/formats.md, Heatmap convention) of the Shelf candidates."""
+def write_shelf_heatmaps(shelf: ShelfData, path: str | Path, stride: int = STRIDE, sigma: float = SIGMA,
+                         num_frames: int | None = None) -> Path:
+    """A session's heatmaps.zarr (docs/formats.md, Heatmap convention) of the Shelf candidates of
+    the first `num_frames` frames (all by default)."""
     skeleton = load_skeleton("coco17")
     body25 = list(KEYPOINT_LAYOUTS["body_25"])
     layout_joints = [body25.index(name) for name in skeleton.joint_names]
     names = shelf.cameras.names
     size = -(-max(max(camera.size) for camera in shelf.cameras) // stride)
     rois = np.stack([full_frame_roi(camera.size, size) for camera in shelf.cameras])
-    num_frames = len(shelf.groundtruth)
+    num_frames = len(shelf.groundtruth) if num_frames is None else min(num_frames, len(shelf.groundtruth))
     group = zarr.open_group(str(path), mode="w")
     heatmaps = group.create_array("heatmaps", shape=(num_frames, len(names), len(layout_joints), size, size),
                                   dtype=np.float16, chunks=(BLOCK_FRAMES, 1, len(layout_joints), size, size),
