@@ -175,10 +175,10 @@ class BottomUpConfig(StageConfig):
     max_people: int = Field(32, ge=1, description="most people per frame (those with the most joints): bounds K")
     min_view_joints: int = Field(1, ge=1, description="joints a person needs in a view to be a 2D person there")
     mask_radius: float = Field(4.0, gt=0, description="heatmap cells around a person's own joint its masked map keeps")
-    unowned_evidence: bool = Field(False, description="a joint the grouping gave a person none of in a view keeps the "
-                                   "cells of its crop no other person's same joint owns, for its PS to find")
-    unowned_weight: float = Field(1.0, gt=0, le=1, description="unowned cells count this much of their score: less "
-                                  "than a view's own peak, since nobody's grouping vouches for them")
+    # Off: on the synthetic scenes it costs accuracy (docs/method.md, Several people); Shelf gains from it.
+    unowned_evidence: bool = Field(False, description="a joint the grouping gave a person none of in a view keeps "
+                                   "the cells of the person's box there that no other person's same joint owns, "
+                                   "for its PS to find")
     # People found in 3D (harvest_tasks/multiperson/assembly.py): sizes of the body, not of a scene.
     body_width: float = Field(0.5, gt=0, description="a person's torso joint moves less than half this between frames")
     continuity_sigma: float = Field(0.1, gt=0, description="how far a joint moves between frames, about")

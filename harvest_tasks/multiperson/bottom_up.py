@@ -239,7 +239,7 @@ def person_crop_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray
     (`crop.crop_margin` of their extent on each side), at the full-frame maps' own resolution where
     that covers them (a copy of the cells, no resampling) and coarser, sampled bilinearly, where
     the person is larger: the PS then samples S^2 cells per map, not the whole frame's. The kept
-    cells are then widened to peaks of `crop.heatmap_sigma` crop cells (`_widened`).
+    cells' peaks are then widened to `crop.heatmap_sigma` crop cells where narrower (`_widened`).
     """
     heatmaps = np.asarray(heatmaps)
     num_cameras, num_joints, height, width = heatmaps.shape
@@ -305,7 +305,7 @@ def person_crop_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray
             in_box = ((crop_cells >= box_low) & (crop_cells <= box_high)).all(-1)
             # Twice the radius: the tails of another person's peak are its too.
             unowned = (nearest_other > 2 * config.mask_radius * cell_px) & in_box[None]
-            crops[view, missing] = np.where(unowned, config.unowned_weight * samples, 0)
+            crops[view, missing] = np.where(unowned, samples, 0)
         crops[view] = _widened(crops[view], crop.heatmap_sigma)
     return crops, crop_rois
 
