@@ -77,7 +77,7 @@ def _limb_value(length: np.ndarray, low: float, high: float, typical: float, con
 
 
 class Assembler:
-    """One frame's people from its 3D joint candidates (steps 4-5 of the module doc).
+    """One frame's people from its 3D joint candidates (the module doc).
 
     A person is a torso, then limbs. The torso: the candidate (or none) of each torso joint near
     an anchor candidate, every two present ones at a plausible distance (the tree's limbs and
@@ -120,9 +120,11 @@ class Assembler:
         return self.config.continuity_bonus * np.nan_to_num(near, nan=0.0)
 
     def unfollow(self) -> None:
+        """Candidates worth their support alone again."""
         self.worth = [c.support for c in self.candidates]
 
     def _options(self, joint: int, centre: np.ndarray, reach: float) -> np.ndarray:
+        """The available candidates of `joint` within `reach` of `centre`, by index."""
         points = self.candidates[joint].points
         if not len(points):
             return np.zeros(0, np.int64)
@@ -239,6 +241,8 @@ class Assembler:
             self.available[joint] &= ~shares
 
     def _best_person(self, anchors: list[tuple[int, int]]) -> np.ndarray | None:
+        """The best person through any of the (torso joint, candidate) anchors with at least
+        `min_joints` joints, or None."""
         best_score, best_chosen = -np.inf, None
         for joint, k in anchors:
             chosen, score = self.person(joint, k)
