@@ -179,7 +179,12 @@ class BottomUpConfig(StageConfig):
     unowned_evidence: bool = Field(False, description="a joint the grouping gave a person none of in a view keeps "
                                    "the cells of the person's box there that no other person's same joint owns, "
                                    "for its PS to find")
-    # People found in 3D (harvest_tasks/multiperson/assembly.py): sizes of the body, not of a scene.
+    # People found in 3D (harvest_tasks/multiperson/assembly.py). "tree" is the default: on Shelf and
+    # on the synthetic scenes the torso-first assembly did not beat it (docs/measurements.md).
+    assembly: Literal["tree", "torso"] = Field("tree", description="how the 3D joint candidates become people: "
+                                               "along the skeleton tree from its root, or torso first, following "
+                                               "the previous frame")
+    # The torso-first assembly's settings: sizes of the body, not of a scene.
     body_width: float = Field(0.5, gt=0, description="a person's torso joint moves less than half this between frames")
     continuity_sigma: float = Field(0.1, gt=0, description="how far a joint moves between frames, about")
     continuity_bonus: float = Field(1.0, ge=0, description="what a candidate where the person's joint was in the "

@@ -12,7 +12,7 @@ from scipy.ndimage import map_coordinates
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.multiperson.assembly import Assembler, JointCandidates
+from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly
 from harvest_tasks.multiperson.association import associate_frame
 from harvest_tasks.multiperson.limbs import limb_length_ranges
 from harvest_tasks.multiperson.bottom_up import (
@@ -29,12 +29,13 @@ from storage_schemas.skeleton import load_skeleton
 SKELETON = load_skeleton("coco17")
 NUM_JOINTS = SKELETON.num_joints
 CONFIG = BottomUpConfig()
-# Measured on the sessions below (3 people x 6 frames, and the pair passing 0.5 m apart), people
-# assembled in 3D (assembly.py) frame by frame: per person and frame at most 6.6 cm (the frame after
-# the pass, where the two right forearms, both within reach of either shoulder, are swapped),
-# 2.8 cm on average; the grouping before it gave 4.3 and 2.4 cm, the generator's own 2D people
-# 2.3 and 1.9 cm.
-FRAME_BOUND, MEAN_BOUND = 0.07, 0.035
+# Measured on the sessions below (3 people x 6 frames, and the pair passing 0.5 m apart) with the
+# default assembly: per person and frame at most 4.3 cm, 2.4 cm on average; the generator's own 2D
+# people give 2.3 cm and 1.9 cm. The torso-first assembly gives 6.6 cm at most (the frame after the
+# pass, where the two right forearms, both within reach of either shoulder, are swapped), 2.8 cm
+# on average.
+FRAME_BOUND, MEAN_BOUND = 0.06, 0.035
+TORSO_CONFIG = BottomUpConfig(assembly="torso")
 
 
 def standing(position, yaw, phase=0.3, scale=1.0) -> np.ndarray:
@@ -156,13 +157,15 @@ def test_assembly_keeps_two_bodies_half_a_metre_apart_and_survives_a_missing_roo
         order = rng.permutation(len(who))
         points.append(np.stack([bodies[who[i]][joint] + rng.normal(0, 0.02, 3) for i in order]))
         owners.append([who[i] for i in order])
-    people = Assembler(joint_candidates_of(points), SKELETON, CONFIG).people()
-    assert len(people) == 2
-    for row in people:
-        seen = [owners[j][row[j]] for j in range(NUM_JOINTS) if row[j] >= 0]
-        assert len(set(seen)) == 1  # nobody holds another's joint
-        assert len(seen) == NUM_JOINTS - (seen[0] == 1)
-    assert Assembler(joint_candidates_of([np.zeros((0, 3))] * NUM_JOINTS), SKELETON, CONFIG).people() == []
+    for people in (tree_assembly(joint_candidates_of(points), SKELETON, CONFIG),
+                   Assembler(joint_candidates_of(points), SKELETON, TORSO_CONFIG).people()):
+        assert len(people) == 2
+        for row in people:
+            seen = [owners[j][row[j]] for j in range(NUM_JOINTS) if row[j] >= 0]
+            assert len(set(seen)) == 1  # nobody holds another's joint
+            assert len(seen) == NUM_JOINTS - (seen[0] == 1)
+    assert tree_assembly(joint_candidates_of([np.zeros((0, 3))] * NUM_JOINTS), SKELETON, CONFIG) == []
+    assert Assembler(joint_candidates_of([np.zeros((0, 3))] * NUM_JOINTS), SKELETON, TORSO_CONFIG).people() == []
 
 
 def _brute_force_arms(candidates, torso_choice, config):

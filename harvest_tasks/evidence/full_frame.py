@@ -1,8 +1,8 @@
 """Evidence `full-frame`: the session's own full-frame heatmaps, every person's peaks in one map
 per view, as bottom-up models give them. The first stage also finds the people in 3D from the rig's
 geometry and gives each view's peaks to them (`keypoints2d`, multiperson/bottom_up.py), frame after
-frame, each frame following the people of the one before within its chunk (a chunk starts afresh,
-so that its people do not depend on which chunks ran before it). A person's views are the
+frame; with `assembly = "torso"` each frame follows the people of the one before within its chunk
+(a chunk starts afresh, so that its people do not depend on which chunks ran before it). A person's views are the
 full-frame heatmaps cut to the cells nearer its own joints than anyone else's, on a crop around it."""
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ class FullFrame(SeveralPeople):
 
 def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, most: int) -> np.ndarray:
     """(F, C, K, J, 3) each view's 2D people of full-frame heatmaps (F, C, J, H, W) and their rois
-    (F, C, 2, 3) of one chunk, found in 3D frame after frame, each following the one before; at most
-    `most` per view, those with the most joints."""
+    (F, C, 2, 3) of one chunk, found in 3D frame after frame (each passed the one before's people,
+    for the torso assembly to follow); at most `most` per view, those with the most joints."""
     from harvest_tasks.multiperson.bottom_up import bottom_up_people, joint_candidates
 
     cfg = ctx.config.persons.bottom_up

@@ -1,5 +1,10 @@
-"""Everyone in one frame from the 3D candidates of their joints (docs/method.md, Several people):
-people found in 3D, a torso first, then the limbs that hang from it.
+"""Everyone in one frame from the 3D candidates of their joints (docs/method.md, Several people),
+in one of two ways (`persons.bottom_up.assembly`):
+
+* "tree" (the default, `tree_assembly`): joint type by joint type along the skeleton tree from its
+  root, each given to the people so far by an optimal assignment;
+* "torso" (`Assembler`): people found in 3D, a torso first, then the limbs that hang from it, as
+  follows.
 
 * A torso: the candidate (or none) of each torso joint (shoulders, hips) near an anchor candidate,
   every two present ones at a plausible distance (the skeleton's limbs and TORSO_SPANS: all six
@@ -321,3 +326,68 @@ class Assembler:
                     chosen[known[row], joint] = column
                     taken[:, column] = True
         return list(chosen)
+
+
+def _tree_order(skeleton: Skeleton) -> list[int]:
+    """Joint indices breadth first from the root: the torso, then outwards."""
+    order = [skeleton.index(skeleton.root)]
+    for joint in order:
+        order.extend(child for child, parent in enumerate(skeleton.parents) if parent == joint)
+    return order
+
+
+def _assignment_cost(distance: np.ndarray, known: np.ndarray, hops: np.ndarray, longest: np.ndarray) -> np.ndarray:
+    """(K, M) cost of giving each person each candidate of one joint: first the limbs from the
+    candidate's joint to the person's nearest known joint in the tree (a nearer relative says more),
+    then the mean over the person's known joints, weighted by 1 / limbs, of the distance in units of
+    the longest plausible one (the nearest body wins, its own relatives counting most).
+
+    distance (K, M, J) candidate to each person's joints, known (K, J), hops (J,) and longest (J,) from
+    the candidate's joint to each joint (`tree_distances`, widened by the tolerance).
+    """
+    nearest = np.where(known, hops, len(hops)).min(-1)  # (K,)
+    weight = np.where(known, 1.0 / np.maximum(hops, 1), 0.0)[:, None]  # (K, 1, J)
+    ratio = np.where(weight > 0, distance / longest, 0.0)
+    return nearest[:, None] + (weight * ratio).sum(-1) / weight.sum(-1)
+
+
+def tree_assembly(candidates: list[JointCandidates], skeleton: Skeleton, config: BottomUpConfig) -> list[np.ndarray]:
+    """The people among the 3D joint candidates by the skeleton tree from its root (the default
+    `assembly = "tree"`): each joint type in turn, from the root outwards, is given to the people
+    so far by an optimal assignment (`_assignment_cost`), gated by the limb ranges (a limb within
+    its range, any two joints within the summed longest limbs between them); a candidate nobody
+    can take starts a person, so one missing root joint does not lose a person.
+
+    -> per person (J,) its candidate of each joint (-1 where none), in the order they were started:
+    people with at least `config.min_joints` joints only, at most `config.max_people` (the most joints).
+    """
+    points = [c.points for c in candidates]
+    hops, shortest, longest = tree_distances(skeleton, limb_length_ranges(skeleton, config))
+    num_joints = skeleton.num_joints
+    assigned = np.zeros((0, num_joints), dtype=np.int64)
+    positions = np.zeros((0, num_joints, 3))
+    for joint in _tree_order(skeleton):
+        candidates = np.asarray(points[joint], dtype=np.float64).reshape(-1, 3)
+        taken = np.zeros(len(candidates), dtype=bool)
+        if len(assigned) and len(candidates):
+            known = assigned >= 0  # (K, J)
+            distance = np.linalg.norm(positions[:, None] - candidates[None, :, None], axis=-1)  # (K, M, J)
+            low, high = shortest[joint] - config.limb_tolerance, longest[joint] + config.limb_tolerance
+            plausible = ((distance >= low) & (distance <= high)) | ~known[:, None]
+            feasible = plausible.all(-1)
+            cost = _assignment_cost(distance, known, hops[joint], high)
+            # Infeasible pairs cost more than any whole feasible assignment: as many joints as can be placed are.
+            rows, cols = linear_sum_assignment(np.where(feasible, cost, (num_joints + 2.0) * cost.size))
+            accepted = feasible[rows, cols]
+            assigned[rows[accepted], joint] = cols[accepted]
+            positions[rows[accepted], joint] = candidates[cols[accepted]]
+            taken[cols[accepted]] = True
+        new = np.flatnonzero(~taken)
+        started = np.full((len(new), num_joints), -1, dtype=np.int64)
+        started[:, joint] = new
+        placed = np.full((len(new), num_joints, 3), np.nan)
+        placed[:, joint] = candidates[new]
+        assigned, positions = np.concatenate([assigned, started]), np.concatenate([positions, placed])
+    counts = (assigned >= 0).sum(-1)
+    kept = np.flatnonzero(counts >= config.min_joints)
+    return list(assigned[np.sort(kept[np.argsort(-counts[kept], kind="stable")[:config.max_people]])])

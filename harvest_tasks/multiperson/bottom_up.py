@@ -6,8 +6,9 @@ gives them, without its part affinity fields): per-view 2D people found in 3D fr
    consistency, with the association's proposals, fit errors and greedy support
    (`association.py`) on one-joint "people": a true joint is supported by every view that sees it,
    a chance match of two people's joints along an epipolar line by its own two views only.
-3. People: the 3D joints are assembled into people in 3D, torso first, the previous frame's people
-   first (`assembly.py`).
+3. People: the 3D joints are assembled into people in 3D (`assembly.py`): along the skeleton tree
+   from its root by optimal assignments (the default), or torso first, the previous frame's people
+   first (`assembly = "torso"`).
 4. Each person's supporting candidates are its 2D person in each view, in the skeleton's joint
    order, for `associate_frame`.
 
@@ -27,7 +28,7 @@ from scipy.ndimage import center_of_mass, gaussian_filter, label
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine, subpixel_offsets
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.multiperson.assembly import Assembler, JointCandidates
+from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly
 from harvest_tasks.multiperson.association import (
     Observations,
     fit_errors,
@@ -200,7 +201,7 @@ def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGrou
 
     candidates[c][j]: view c's (N, 3) candidates (x, y px, score) of joint j (`joint_candidates`),
     views in the rig's order and joints in the skeleton's; previous (K', J, 3) the previous frame's
-    people, to follow first (assembly.Assembler) -> per view a (K_v, J, 3) float64 array of 2D people
+    people, for the "torso" assembly to follow first (assembly.Assembler) -> per view a (K_v, J, 3) float64 array of 2D people
     (x, y px, score; NaN where the joint is not assigned), one row per 3D person seen there with at
     least `config.min_view_joints` joints, in the same person order in every view; and the people's
     3D joints (K, J, 3), NaN where missing, the next frame's `previous`.
@@ -210,7 +211,10 @@ def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGrou
         raise HarvestError(f"bottom-up candidates: need {num_cameras} views of {num_joints} joints, got "
                            f"{[len(view) for view in candidates]}")
     joint_candidates = joint_candidates_3d(candidates, rig, config)
-    chosen = Assembler(joint_candidates, skeleton, config).people(previous)
+    if config.assembly == "tree":
+        chosen = tree_assembly(joint_candidates, skeleton, config)
+    else:
+        chosen = Assembler(joint_candidates, skeleton, config).people(previous)
     people2d = np.full((num_cameras, len(chosen), num_joints, 3), np.nan)
     joints = np.full((len(chosen), num_joints, 3), np.nan)
     for person, picks in enumerate(chosen):
