@@ -111,15 +111,17 @@ def test_products_see_the_views_ps_solved_on(sessions, kind):
 
 
 def test_full_frame_products_see_each_persons_own_cells(sessions):
-    """In a full-frame round, a person's view is masked to its own cells (what PS solved on), not
-    the whole map, which holds the other person's peaks too."""
+    """In a full-frame round, a person's view is a crop around it masked to its own cells (what PS
+    solved on), not the whole map, which holds the other person's peaks too."""
     ctx = sessions["full-frame"]
     persons = read_finished_persons(ctx.store_uri, ctx.session.session_id)
     frame = int(np.flatnonzero(persons[0].present & persons[1].present)[0])
-    whole = ctx.round["heatmaps"][frame].astype(np.float32)
-    own = [person.heatmaps(frame) for person in persons]
-    assert all((view <= whole + 1e-6).all() for view in own)
-    assert all(view.sum() < whole.sum() for view in own)
+    whole = ctx.round["heatmaps"][frame].astype(np.float32)  # (C, J, H, W)
+    own = [person.heatmaps(frame) for person in persons]  # each a crop around the person (C, J, S, S)
+    peak = whole.max(axis=(-1, -2))[..., None, None]
+    assert all((view <= peak + 1e-6).all() for view in own)  # nothing but the maps' own values
+    assert all(view.sum() < whole.sum() for view in own)  # not the whole maps
+    assert not np.allclose(own[0], own[1])  # each person its own cells
 
 
 def test_evaluate_scores_every_person_against_multi_person_ground_truth(sessions):
