@@ -18,6 +18,7 @@ from harvest_tasks.multiperson.limbs import limb_length_ranges
 from harvest_tasks.multiperson.bottom_up import (
     bottom_up_people,
     joint_candidates,
+    local_maxima,
     person_crop_heatmaps,
 )
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
@@ -90,6 +91,33 @@ def test_candidates_are_every_local_maximum_subpixel_in_image_pixels():
     assert found[1][0, 2] == pytest.approx(0.7)
     with pytest.raises(HarvestError, match="bottom-up heatmaps"):
         joint_candidates(heatmap, roi, 0.1)
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_local_maxima_are_those_of_a_max_pool_with_minus_infinity_padding(radius):
+    import torch
+    import torch.nn.functional as F
+
+    rng = np.random.default_rng(radius)
+    # Coarse values make plateaus and ties between neighbours; peaks touch every border.
+    maps = np.round(rng.random((3, 23, 31)) * 6).astype(np.float32) / 6
+    maps[2] = 0.5  # one flat map: every cell is the maximum of its window
+    pooled = F.max_pool2d(torch.from_numpy(maps)[None], 2 * radius + 1, stride=1, padding=radius)[0].numpy()
+    expected = (maps == pooled) & (maps > 0.3)
+    assert expected[:2].sum() > 20 and expected[:, 0].any() and expected[:, :, -1].any()
+    found = np.zeros(maps.shape, bool)
+    found[local_maxima(maps, 0.3, radius)] = True
+    np.testing.assert_array_equal(found, expected)
+    assert not any(len(index) for index in local_maxima(maps, 1.0, radius))
+    # float16 maps, as a whole frame's are stored, with a score float16 cannot hold (0.3 rounds up to
+    # 0.30004 there): the same cells as in float64, and negative values are no peaks.
+    half = (maps - 0.2).astype(np.float16)
+    wide = half.astype(np.float64)
+    pooled = F.max_pool2d(torch.from_numpy(wide)[None], 2 * radius + 1, stride=1, padding=radius)[0].numpy()
+    for score in (0.0, 0.3, float(np.float16(0.3))):
+        found = np.zeros(maps.shape, bool)
+        found[local_maxima(half, score, radius)] = True
+        np.testing.assert_array_equal(found, (wide == pooled) & (wide > score))
 
 
 def test_candidates_recover_the_generators_2d_people(tmp_path):
@@ -415,7 +443,9 @@ def test_full_frame_heatmaps_are_harvested_for_everyone(bottom_up_harvest):
 
     session, ctx = bottom_up_harvest
     assert ctx.session.full_frame_heatmaps and ctx.session.evidence == "full-frame"
-    assert {"heatmaps", "rois", "keypoints2d"} <= set(ctx.round.array_keys())
+    # The round holds each view's 2D people and their crops, not a copy of the full-frame maps.
+    arrays = set(ctx.round.array_keys())
+    assert {"keypoints2d", "crop_heatmaps", "crop_rois"} <= arrays and not {"heatmaps", "rois"} & arrays
     persons = read_finished_persons(ctx.store_uri, ctx.session.session_id)
     assert len(persons) == session.truth.shape[1]
     for person in persons:
@@ -516,4 +546,4 @@ def test_a_rig_whose_cameras_share_no_view_is_refused_before_anything_is_written
         run_all_stages(ctx)
     assert "\n" not in str(error.value)
     assert not done_flags(ctx.round, "evidence", ctx.plan.num_chunks).any()
-    assert np.isnan(ctx.round["keypoints2d"][:]).all() and not ctx.round["heatmaps"][:].any()
+    assert np.isnan(ctx.round["keypoints2d"][:]).all() and not ctx.round["crop_heatmaps"][:].any()

@@ -111,15 +111,32 @@ def test_products_see_the_views_ps_solved_on(sessions, kind):
 
 
 def test_full_frame_products_see_each_persons_own_cells(sessions):
-    """In a full-frame round, a person's view is a crop around it masked to its own cells (what PS
-    solved on), not the whole map, which holds the other person's peaks too."""
+    """In a full-frame round, a person's view is the crop the first stage stored for its 2D person:
+    the full-frame maps cut around it to its own cells (what PS solved on), as `person_crop_heatmaps`
+    cuts them from the session's maps, not the whole map, which holds the other person's peaks too."""
+    from harvest_tasks.evidence.checks import read_external_chunk
+    from harvest_tasks.evidence.people import other_people
+    from harvest_tasks.multiperson.bottom_up import person_crop_heatmaps
+
     ctx = sessions["full-frame"]
-    persons = read_finished_persons(ctx.store_uri, ctx.session.session_id)
+    session, persons_config = ctx.session, ctx.config.persons
+    persons = read_finished_persons(ctx.store_uri, session.session_id)
     frame = int(np.flatnonzero(persons[0].present & persons[1].present)[0])
-    whole = ctx.round["heatmaps"][frame].astype(np.float32)  # (C, J, H, W)
+    whole, rois = read_external_chunk(session.external_heatmaps, ctx.plan, slice(frame, frame + 1),
+                                      session.external_camera_map, session.external_joint_map)
+    whole, rois = whole[0].astype(np.float32), rois[0]  # (C, J, H, W), (C, 2, 3)
+    keypoints2d = np.asarray(ctx.round["keypoints2d"][frame], np.float64)  # (C, K, J, 3)
+    members = np.asarray(ctx.round["members"][frame], np.int64)  # (P, C)
     own = [person.heatmaps(frame) for person in persons]  # each a crop around the person (C, J, S, S)
+    for p, view in enumerate(own):
+        peaks = np.where((members[p] >= 0)[:, None, None],
+                         keypoints2d[np.arange(len(members[p])), np.maximum(members[p], 0)], np.nan)
+        expected, _ = person_crop_heatmaps(whole, rois, peaks, other_people(keypoints2d, members[p]),
+                                           persons_config.bottom_up, persons_config.person_heatmaps)
+        expected = np.where(expected < ctx.config.heatmaps.noise_floor, 0, expected)
+        np.testing.assert_allclose(view, expected, atol=2e-3 * expected.max())  # stored as float16
     peak = whole.max(axis=(-1, -2))[..., None, None]
-    assert all((view <= peak + 1e-6).all() for view in own)  # nothing but the maps' own values
+    assert all((view <= peak + 1e-3).all() for view in own)  # nothing but the maps' own values
     assert all(view.sum() < whole.sum() for view in own)  # not the whole maps
     assert not np.allclose(own[0], own[1])  # each person its own cells
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import MULTIPERSON_DEMO_FRAMES as FRAMES
-from harvest_tasks.evidence.video_people import member_crops
+from harvest_tasks.evidence.people import member_crops
 from harvest_tasks.products.rounds import read_finished_persons
 
 

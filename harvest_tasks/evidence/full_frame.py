@@ -1,56 +1,61 @@
 """Evidence `full-frame`: the session's own full-frame heatmaps, every person's peaks in one map
-per view, as bottom-up models give them. The first stage also finds the people in 3D from the rig's
+per view, as bottom-up models give them. The first stage finds the people in 3D from the rig's
 geometry and gives each view's peaks to them (`keypoints2d`, multiperson/bottom_up.py), frame after
 frame; with `assembly = "torso"` each frame follows the people of the one before within its chunk
-(a chunk starts afresh, so that its people do not depend on which chunks ran before it). A person's views are the
-full-frame heatmaps cut to the cells nearer its own joints than anyone else's, on a crop around it."""
+(a chunk starts afresh, so that its people do not depend on which chunks ran before it). It then
+cuts each view's 2D person a crop of the maps, the cells nearer its own joints than anyone else's
+(`view_people_crops`), and stores the crops, not the full-frame maps: the PS reads a person's
+S^2 cells per map, and the round holds a few crops per view instead of a copy of every frame."""
 
 from __future__ import annotations
 
 import numpy as np
-import zarr
 
 from harvest_tasks.evidence.base import RoundContext
-from harvest_tasks.evidence.heatmap_sources import write_heatmap_chunks
-from harvest_tasks.evidence.people import SeveralPeople, keypoints2d_array, other_people
-from harvest_tasks.evidence.subject import heatmap_arrays
+from harvest_tasks.evidence.people import PeopleCrops, keypoints2d_array
 from harvest_tasks.session.loading import SessionError
 from harvest_tasks.store.schema import ArraySpec
 from storage_schemas.configs import PersonsConfig
 
 
-class FullFrame(SeveralPeople):
+class FullFrame(PeopleCrops):
     kind = "full-frame"
-    evidence_names = ("heatmaps", "rois", "keypoints2d")
-    view_inputs = ("heatmaps", "rois", "peaks", "members", "keypoints2d")
+    evidence_names = ("keypoints2d", "crop_heatmaps", "crop_rois")
 
     def evidence_arrays(self, ctx: RoundContext) -> dict[str, ArraySpec]:
-        return {**heatmap_arrays(ctx), **keypoints2d_array(ctx)}
+        session = ctx.session
+        frames, cameras, most = ctx.plan.num_frames, len(session.camera_names), session.max_view_people
+        size = ctx.config.persons.person_heatmaps.heatmap_size
+        return {**keypoints2d_array(ctx),
+                "crop_heatmaps": ArraySpec((frames, cameras, most, session.skeleton.num_joints, size, size), np.float16),
+                "crop_rois": ArraySpec((frames, cameras, most, 2, 3), np.float64, np.nan)}
 
     def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
+        from harvest_tasks.evidence.checks import read_external_chunk
         from harvest_tasks.geometry.capture import shared_view_fraction
+        from harvest_tasks.store.done import mark_done
 
-        if shared_view_fraction(ctx.session.rig) == 0:
-            raise SessionError(f"session {ctx.session.session_id}: no two cameras of the calibration see any common "
+        session = ctx.session
+        if shared_view_fraction(session.rig) == 0:
+            raise SessionError(f"session {session.session_id}: no two cameras of the calibration see any common "
                                "space, so nobody can be found in 3D: check its rotations, units and image sizes")
-        most = ctx.session.max_view_people
-        write_heatmap_chunks(ctx, todo, lambda heatmaps, rois: grouped_people(ctx, heatmaps, rois, most))
+        outputs = ctx.outputs("evidence")
+        floor = ctx.config.heatmaps.noise_floor
+        for n, chunk in enumerate(todo):
+            local = ctx.plan.chunk(chunk)
+            heatmaps, rois = read_external_chunk(session.external_heatmaps, ctx.plan, local,
+                                                 session.external_camera_map, session.external_joint_map)
+            people2d = grouped_people(ctx, heatmaps, rois, session.max_view_people)
+            crops, crop_rois = people_crops(heatmaps, rois, people2d, ctx.config.persons)
+            outputs["keypoints2d"][local] = people2d
+            outputs["crop_heatmaps"][local] = np.where(crops < floor, 0, crops)
+            outputs["crop_rois"][local] = crop_rois
+            mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
+            ctx.progress("evidence", n + 1, len(todo))
 
     def evidence_digest(self, ctx: RoundContext) -> str:
-        return f"bottom-up {ctx.config.persons.bottom_up.digest()}"
-
-    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
-        from harvest_tasks.multiperson.bottom_up import person_crop_heatmaps
-
-        others = other_people(arrays["keypoints2d"][i], arrays["members"][i, person])
-        return person_crop_heatmaps(arrays["heatmaps"][i], arrays["rois"][i], arrays["peaks"][i, person], others,
-                                    config.bottom_up, config.person_heatmaps)
-
-    def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
-        from harvest_tasks.store.reads import read_array
-
-        return np.asarray(read_array(group["rois"], frames), np.float64)
+        persons = ctx.config.persons
+        return f"bottom-up {persons.bottom_up.digest()} crops {persons.person_heatmaps.digest()}"
 
 
 def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, most: int) -> np.ndarray:
@@ -64,7 +69,7 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, mo
     people2d = np.full((*heatmaps.shape[:2], most, heatmaps.shape[2], 3), np.nan, np.float32)
     previous = None
     for f in range(len(heatmaps)):
-        candidates = [joint_candidates(heatmaps[f, c].astype(np.float32), rois[f, c], cfg.min_score, cfg.nms_radius,
+        candidates = [joint_candidates(heatmaps[f, c], rois[f, c], cfg.min_score, cfg.nms_radius,
                                        cfg.max_candidates)
                       for c in range(heatmaps.shape[1])]
         views, previous = bottom_up_people(candidates, session.rig, session.skeleton, cfg, previous)
@@ -72,6 +77,23 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, mo
             order = np.argsort(-np.isfinite(people[..., 0]).sum(-1), kind="stable")[:most]
             people2d[f, view, :len(order)] = people[order]
     return people2d
+
+
+def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray,
+                 config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Every view's 2D people's crops of one chunk: heatmaps (F, C, J, H, W), rois (F, C, 2, 3),
+    people2d (F, C, K, J, 3) (`grouped_people`) -> crops (F, C, K, J, S, S) float16, zero past a
+    view's people, and their rois (F, C, K, 2, 3), NaN there (`view_people_crops`)."""
+    from harvest_tasks.multiperson.bottom_up import view_people_crops
+
+    size = config.person_heatmaps.heatmap_size
+    crops = np.zeros((*people2d.shape[:4], size, size), np.float16)
+    crop_rois = np.full((*people2d.shape[:3], 2, 3), np.nan)
+    for f, view in zip(*np.nonzero(np.isfinite(people2d[..., :2]).all(-1).any(axis=(-1, -2)))):
+        view_crops, view_rois = view_people_crops(heatmaps[f, view], rois[f, view], people2d[f, view],
+                                                  config.bottom_up, config.person_heatmaps)
+        crops[f, view], crop_rois[f, view] = view_crops, view_rois
+    return crops, crop_rois
 
 
 EVIDENCE = FullFrame()

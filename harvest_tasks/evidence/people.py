@@ -6,10 +6,12 @@ joints, its limb lengths are medians over its track of the limbs the association
 from __future__ import annotations
 
 import numpy as np
+import zarr
 
 from harvest_tasks.evidence.base import Evidence, RoundContext
 from harvest_tasks.session.loading import SessionError
 from harvest_tasks.store.schema import ArraySpec
+from storage_schemas.configs import PersonsConfig
 
 
 def keypoints2d_array(ctx: RoundContext) -> dict[str, ArraySpec]:
@@ -89,6 +91,40 @@ class SeveralPeople(Evidence):
         points = read_array(ctx.round["triangulated"]).astype(np.float64)  # (F, P, J, 3)
         lengths = person_limb_lengths(points, ctx.session.skeleton.parents)
         return lengths, float(read_array(ctx.round["present"]).sum(axis=0).min())
+
+
+class PeopleCrops(SeveralPeople):
+    """Several people whose evidence is one crop of heatmaps per 2D person and view (`crop_heatmaps`
+    (F, C, K, J, H, W) and `crop_rois` (F, C, K, 2, 3), NaN past a view's people): a person's views
+    are the crops of its own 2D person in each view it is in."""
+
+    view_inputs = ("crop_heatmaps", "crop_rois", "members")
+
+    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
+                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
+        return member_crops(arrays["crop_heatmaps"][i], arrays["crop_rois"][i], arrays["members"][i, person])
+
+    def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
+        from harvest_tasks.store.reads import read_array
+
+        crops = np.asarray(read_array(group["crop_rois"], frames), np.float64)  # (F, C, K, 2, 3)
+        members = read_array(group["members"], frames)[:, person]  # (F, C)
+        picked = np.take_along_axis(crops, np.maximum(members, 0)[:, :, None, None, None].astype(np.int64), axis=2)
+        return np.where((members >= 0)[:, :, None, None], picked[:, :, 0], np.nan)
+
+
+def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
+                 members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One person's own crops of one frame: crop_heatmaps (C, K, J, H, W), crop_rois (C, K, 2, 3),
+    members (C,) the person's crop per view (-1: not in it) -> heatmaps (C, J, H, W) float32, zero
+    in a view the person is not in, and rois (C, 2, 3), the identity there (the heatmaps are blank:
+    no say)."""
+    views = np.arange(len(members))
+    inside = members >= 0
+    picked = np.maximum(members, 0)
+    heatmaps = np.where(inside[:, None, None, None], crop_heatmaps[views, picked].astype(np.float32), np.float32(0))
+    rois = np.where(inside[:, None, None], crop_rois[views, picked], np.eye(2, 3))
+    return heatmaps, rois
 
 
 def _person_arrays(found: list, tracks, num_cameras: int, num_joints: int, first_frame: int) -> dict[str, np.ndarray]:

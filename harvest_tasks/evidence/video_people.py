@@ -6,24 +6,21 @@ heatmaps of its own crop in each view it is in."""
 from __future__ import annotations
 
 import numpy as np
-import zarr
 
 from harvest_tasks.evidence.base import RoundContext
 from harvest_tasks.evidence.checks import check_heatmap_values
 from harvest_tasks.evidence.heatmap_sources import model_joints, pending_video_frames, record_model
-from harvest_tasks.evidence.people import SeveralPeople, associate_stored_frame, keypoints2d_array
+from harvest_tasks.evidence.people import PeopleCrops, associate_stored_frame, keypoints2d_array
 from harvest_tasks.store.schema import ArraySpec
-from storage_schemas.configs import PersonsConfig
 
 # Frames (session frame indices divisible by this) on which the detector also searches tiles of
 # each image for people too small for it whole (heatmaps/people.py, tile_detections).
 SEARCH_EVERY = 25
 
 
-class VideoPeople(SeveralPeople):
+class VideoPeople(PeopleCrops):
     kind = "video-people"
     evidence_names = ("keypoints2d", "crop_heatmaps", "crop_rois")
-    view_inputs = ("crop_heatmaps", "crop_rois", "members")
 
     def evidence_arrays(self, ctx: RoundContext) -> dict[str, ArraySpec]:
         session = ctx.session
@@ -80,32 +77,6 @@ class VideoPeople(SeveralPeople):
                 mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
                 done[chunk] = True
                 ctx.progress("evidence", n + 1, len(todo))
-
-    def own_views(self, arrays: dict[str, np.ndarray], i: int, person: int,
-                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
-        return member_crops(arrays["crop_heatmaps"][i], arrays["crop_rois"][i], arrays["members"][i, person])
-
-    def person_rois(self, group: zarr.Group, person: int, frames=slice(None)) -> np.ndarray | None:
-        from harvest_tasks.store.reads import read_array
-
-        crops = np.asarray(read_array(group["crop_rois"], frames), np.float64)  # (F, C, K, 2, 3)
-        members = read_array(group["members"], frames)[:, person]  # (F, C)
-        picked = np.take_along_axis(crops, np.maximum(members, 0)[:, :, None, None, None].astype(np.int64), axis=2)
-        return np.where((members >= 0)[:, :, None, None], picked[:, :, 0], np.nan)
-
-
-def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
-                 members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One person's own crops of one frame: crop_heatmaps (C, K, J, H, W), crop_rois (C, K, 2, 3),
-    members (C,) the person's crop per view (-1: not in it) -> heatmaps (C, J, H, W) float32, zero
-    in a view the person is not in, and rois (C, 2, 3), the identity there (the heatmaps are blank:
-    no say)."""
-    views = np.arange(len(members))
-    inside = members >= 0
-    picked = np.maximum(members, 0)
-    heatmaps = np.where(inside[:, None, None, None], crop_heatmaps[views, picked].astype(np.float32), np.float32(0))
-    rois = np.where(inside[:, None, None], crop_rois[views, picked], np.eye(2, 3))
-    return heatmaps, rois
 
 
 def expected_people(ctx: RoundContext, views: np.ndarray) -> list[np.ndarray]:

@@ -21,9 +21,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import torch
-import torch.nn.functional as F
-from scipy.ndimage import center_of_mass, gaussian_filter, label
+from scipy.ndimage import center_of_mass, label
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine, subpixel_offsets
@@ -50,24 +48,22 @@ def joint_candidates(heatmaps: np.ndarray, roi: np.ndarray, min_score: float, nm
     scoring above `min_score`, refined to sub-pixel (`subpixel_offsets`); the `most` best only, when
     given (a map of noise can hold thousands, and the matching across views is quadratic in them).
     """
-    maps = np.asarray(heatmaps, dtype=np.float32)
+    maps = np.asarray(heatmaps)
+    if maps.dtype not in (np.float16, np.float32):
+        maps = maps.astype(np.float32)
     if maps.ndim != 3 or np.shape(roi) != (2, 3):
         raise HarvestError(f"bottom-up heatmaps: need (J, H, W) maps and a (2, 3) roi, got {maps.shape} and "
                            f"{np.shape(roi)}")
-    window = 2 * nms_radius + 1
-    # A max-pool of the maps (padded with -inf, as a constant-mode maximum filter) finds the peaks.
-    pooled = F.max_pool2d(torch.from_numpy(np.ascontiguousarray(maps))[None], window, stride=1,
-                          padding=nms_radius)[0].numpy()
-    peaks = (maps == pooled) & (maps > min_score)
-    image_from_heatmap = invert_affine(np.asarray(roi, dtype=np.float64))
-    candidates = []
-    joints, rows, columns = np.nonzero(peaks)
+    joints, rows, columns = local_maxima(maps, min_score, nms_radius)
+    picked: list[tuple[np.ndarray, np.ndarray]] = []
     for joint in range(len(maps)):
         mine = joints == joint
         v, u = rows[mine], columns[mine]
         if _touching(v, u):
-            v, u = _plateau_centres(peaks[joint])
-        order = np.argsort(-maps[joint, v, u], kind="stable")
+            peak = np.zeros(maps.shape[1:], bool)
+            peak[v, u] = True
+            v, u = _plateau_centres(peak)
+        order = np.argsort(-maps[joint, v, u].astype(np.float32), kind="stable")
         v, u = v[order], u[order]
         # Equal maxima closer than the window that do not touch: the best, then the first, stays.
         keep: list[int] = []
@@ -76,11 +72,65 @@ def joint_candidates(heatmaps: np.ndarray, roi: np.ndarray, min_score: float, nm
                 break
             if all(max(abs(u[i] - u[k]), abs(v[i] - v[k])) > nms_radius for k in keep):
                 keep.append(i)
-        v, u = v[keep], u[keep]
-        offsets = subpixel_offsets(np.broadcast_to(maps[joint], (len(u),) + maps.shape[1:]), u, v)
-        pixels = apply_affine(image_from_heatmap, np.stack([u, v], axis=-1) + offsets.astype(np.float64))
-        candidates.append(np.concatenate([pixels.reshape(-1, 2), maps[joint, v, u, None]], axis=-1))
+        picked.append((v[keep], u[keep]))
+    counts = [len(v) for v, _ in picked]
+    joint = np.repeat(np.arange(len(maps)), counts)
+    v = np.concatenate([v for v, _ in picked]).astype(np.int64)
+    u = np.concatenate([u for _, u in picked]).astype(np.int64)
+    # Every joint's candidates refined and mapped to the image at once.
+    pixels = apply_affine(invert_affine(np.asarray(roi, dtype=np.float64)),
+                          np.stack([u, v], axis=-1) + _peak_offsets(maps, joint, u, v))
+    found = np.concatenate([pixels.reshape(-1, 2), maps[joint, v, u, None].astype(np.float32)], axis=-1)
+    candidates = np.split(found, np.cumsum(counts)[:-1])
     return candidates
+
+
+def local_maxima(maps: np.ndarray, min_score: float, radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """maps (J, H, W) -> joints, rows, columns (N,) of the cells above `min_score` that are the
+    maximum of their (2 radius + 1)^2 window (cells past the border do not count), as a max-pool
+    with -inf padding finds them. Only the cells above the score are compared with their
+    neighbours: they are a few thousand of a frame's millions, so this costs one threshold pass."""
+    height, width = maps.shape[1:]
+    joints, rows, columns = np.unravel_index(_cells_above(maps, min_score), maps.shape)
+    values = maps[joints, rows, columns]
+    best = np.ones(len(values), bool)
+    for dv in range(-radius, radius + 1):
+        for du in range(-radius, radius + 1):
+            if dv or du:
+                row, column = rows + dv, columns + du
+                inside = (row >= 0) & (row < height) & (column >= 0) & (column < width)
+                neighbour = maps[joints, np.clip(row, 0, height - 1), np.clip(column, 0, width - 1)]
+                best &= ~inside | (values >= neighbour)
+    return joints[best], rows[best], columns[best]
+
+
+def _peak_offsets(maps: np.ndarray, joint: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(N, 2) float64 sub-pixel offsets (`subpixel_offsets`) of the peaks (u, v) (N,) of the maps
+    (J, H, W) `joint` (N,), from the 3 x 3 cells around each in float32: a whole frame's maps (often
+    float16) are not converted, only the few cells the parabolas read."""
+    height, width = maps.shape[1:]
+    steps = np.arange(-1, 2)
+    rows = np.clip(v[:, None, None] + steps[None, :, None], 0, height - 1)
+    columns = np.clip(u[:, None, None] + steps[None, None, :], 0, width - 1)
+    patches = maps[joint[:, None, None], rows, columns].astype(np.float32)  # (N, 3, 3), the peak at (1, 1)
+    centre = np.ones(len(u), np.int64)
+    offsets = subpixel_offsets(patches, centre, centre).astype(np.float64)
+    # At the map's border the parabola has no neighbour: no offset, as subpixel_offsets on the map.
+    offsets[:, 0] *= (u > 0) & (u < width - 1)
+    offsets[:, 1] *= (v > 0) & (v < height - 1)
+    return offsets
+
+
+def _cells_above(maps: np.ndarray, threshold: float) -> np.ndarray:
+    """Flat indices of the cells of float maps (float16 or float32) above `threshold` >= 0. The
+    maps are compared as their bits read as signed integers, which order like the floats for
+    non-negative values (a negative float reads negative), with the largest map value not above the
+    threshold: several times faster than a float16 comparison, and exact."""
+    floor = np.asarray(threshold, dtype=maps.dtype)
+    if float(floor) > threshold:
+        floor = np.nextafter(floor, np.asarray(-np.inf, dtype=maps.dtype))
+    integers = np.int16 if maps.dtype == np.float16 else np.int32
+    return np.flatnonzero(np.ascontiguousarray(maps).view(integers) > floor.view(integers))
 
 
 def _touching(v: np.ndarray, u: np.ndarray) -> bool:
@@ -228,25 +278,15 @@ def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGrou
 def person_crop_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray, others: np.ndarray,
                          config: BottomUpConfig = BottomUpConfig(),
                          crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """One person's heatmaps cut out of full-frame bottom-up ones, on a crop around it.
+    """One person's heatmaps cut out of full-frame bottom-up ones, on a crop around it, view by view.
 
     heatmaps (C, J, H, W), rois (C, 2, 3) image -> heatmap affines, own (C, J, 3) this person's 2D
     joints (x, y px, score; NaN where it has none), others (C, K, J, 3) the other 2D people of each
-    view -> heatmaps (C, J, S, S) float32 and their rois (C, 2, 3). A cell keeps the full-frame
-    map's value where it is nearer (image px) to the person's own joint than to any other person's
-    same joint, and within `config.mask_radius` full-frame cells of it; for a joint the person has
-    none of in a view (with `config.unowned_evidence`), the cells inside its own box there farther
-    than twice that radius from every other person's same joint; zero elsewhere, and the whole
-    view blank (identity roi) where the person has no joint.
-
-    The crop is a square of S = `crop.heatmap_size` cells around the person's own joints
-    (`crop.crop_margin` of their extent on each side), at the full-frame maps' own resolution where
-    that covers them (a copy of the cells, no resampling) and coarser, sampled bilinearly, where
-    the person is larger: the PS then samples S^2 cells per map, not the whole frame's. The kept
-    cells' peaks are then widened to `crop.heatmap_sigma` crop cells where narrower (`_widened`).
+    view -> heatmaps (C, J, S, S) float32 and their rois (C, 2, 3): `view_crop` of each view, the
+    whole view blank (identity roi) where the person has no joint.
     """
     heatmaps = np.asarray(heatmaps)
-    num_cameras, num_joints, height, width = heatmaps.shape
+    num_cameras, num_joints = heatmaps.shape[:2]
     rois, own, others = (np.asarray(a, dtype=np.float64) for a in (rois, own, others))
     if rois.shape != (num_cameras, 2, 3) or own.shape != (num_cameras, num_joints, 3) or (
             others.ndim != 4 or others.shape[0] != num_cameras or others.shape[2:] != (num_joints, 3)):
@@ -256,62 +296,99 @@ def person_crop_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray
     crops = np.zeros((num_cameras, num_joints, size, size), np.float32)
     crop_rois = np.tile(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), (num_cameras, 1, 1))
     for view in range(num_cameras):
-        seen = np.isfinite(own[view, :, :2]).all(-1)
-        if not seen.any():
-            continue
-        roi = rois[view]
-        joints_uv = apply_affine(roi, own[view, :, :2])  # (J, 2) full-frame cells, NaN where unseen
-        low, high = joints_uv[seen].min(0), joints_uv[seen].max(0)
-        scale = max(float((high - low).max()) * (1 + 2 * crop.crop_margin) / size, 1.0)
-        origin = (low + high) / 2 - scale * (size - 1) / 2
-        if scale == 1.0:
-            origin = np.round(origin)  # whole cells: the crop is a copy of the full-frame cells
-        # crop cell (i, k) <- full-frame cell origin + scale (i, k); the crop's roi composes that.
-        crop_rois[view] = np.concatenate([roi[:, :2] / scale, ((roi[:, 2] - origin) / scale)[:, None]], axis=1)
-        cell_px = 1.0 / np.sqrt(abs(np.linalg.det(roi[:, :2])))
-        image_from_heatmap = invert_affine(roi)
-        # Only cells within mask_radius of the own joint can be kept: each seen joint's window of
-        # them, all joints at once (jw, the seen joints; r, q the window's rows and columns).
-        reach = int(np.ceil(config.mask_radius / scale)) + 1
-        joints = np.flatnonzero(seen)
-        offsets = np.arange(-reach, reach + 1)
-        centre = np.rint((joints_uv[joints] - origin) / scale).astype(np.int64)  # (jw, 2) crop cells
-        columns, rows = centre[:, 0, None] + offsets, centre[:, 1, None] + offsets  # (jw, w)
-        samples = _bilinear_windows(heatmaps[view], joints, origin[1] + scale * rows, origin[0] + scale * columns)
-        u = np.broadcast_to((origin[0] + scale * columns)[:, None, :], samples.shape)
-        v = np.broadcast_to((origin[1] + scale * rows)[:, :, None], samples.shape)
-        cells_px = apply_affine(image_from_heatmap, np.stack([u, v], axis=-1))  # (jw, w, w, 2)
-        own_distance = np.linalg.norm(cells_px - own[view, joints, None, None, :2], axis=-1)
-        nearest_other = np.full_like(own_distance, np.inf)
-        for other in others[view][:, joints, :2]:  # (jw, 2) one other person's joints, NaN where unseen
-            distance = np.linalg.norm(cells_px - other[:, None, None], axis=-1)
-            np.fmin(nearest_other, distance, out=nearest_other)  # fmin: a NaN (unseen) joint is no rival
-        keep = (own_distance < nearest_other) & (own_distance <= config.mask_radius * cell_px)
-        inside = ((rows >= 0) & (rows < size))[:, :, None] & ((columns >= 0) & (columns < size))[:, None, :]
-        kept = keep & inside
-        index = np.nonzero(kept)
-        crops[view, joints[index[0]], rows[index[0], index[1]], columns[index[0], index[2]]] = samples[kept]
-        missing = np.flatnonzero(~seen)
-        if config.unowned_evidence and len(missing):
-            # A joint the grouping did not give this person here: whatever of its map in the crop no
-            # other person's same joint owns (farther than mask_radius from it), for the PS to find.
-            whole = np.broadcast_to(np.arange(size), (len(missing), size))
-            samples = _bilinear_windows(heatmaps[view], missing, origin[1] + scale * whole, origin[0] + scale * whole)
-            grid = origin + scale * np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)  # (S, S, 2) u, v
-            cells_px = apply_affine(image_from_heatmap, grid)
-            nearest_other = np.full(samples.shape, np.inf)
-            for other in others[view][:, missing, :2]:
-                np.fmin(nearest_other, np.linalg.norm(cells_px[None] - other[:, None, None], axis=-1), out=nearest_other)
-            # ... and only inside the person's own box in the view, where its own joints are.
-            box_low = (low - origin) / scale - config.mask_radius / scale
-            box_high = (high - origin) / scale + config.mask_radius / scale
-            crop_cells = np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)
-            in_box = ((crop_cells >= box_low) & (crop_cells <= box_high)).all(-1)
-            # Twice the radius: the tails of another person's peak are its too.
-            unowned = (nearest_other > 2 * config.mask_radius * cell_px) & in_box[None]
-            crops[view, missing] = np.where(unowned, samples, 0)
-        crops[view] = _widened(crops[view], crop.heatmap_sigma)
+        if np.isfinite(own[view, :, :2]).all(-1).any():
+            crops[view], crop_rois[view] = view_crop(heatmaps[view], rois[view], own[view], others[view], config, crop)
     return crops, crop_rois
+
+
+def view_people_crops(heatmaps: np.ndarray, roi: np.ndarray, people: np.ndarray,
+                      config: BottomUpConfig = BottomUpConfig(),
+                      crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Every 2D person's crop of one view: heatmaps (J, H, W), roi (2, 3), people (K, J, 3) the view's
+    2D people (NaN rows past them) -> crops (K, J, S, S) float32 and their rois (K, 2, 3), NaN for a
+    row without a person: `view_crop` of each person against all the others."""
+    people = np.asarray(people, dtype=np.float64)
+    size = crop.heatmap_size
+    crops = np.zeros((len(people), people.shape[1], size, size), np.float32)
+    crop_rois = np.full((len(people), 2, 3), np.nan)
+    for k in np.flatnonzero(np.isfinite(people[..., :2]).all(-1).any(-1)):
+        crops[k], crop_rois[k] = view_crop(heatmaps, roi, people[k], np.delete(people, k, axis=0), config, crop)
+    return crops, crop_rois
+
+
+def view_crop(heatmaps: np.ndarray, roi: np.ndarray, own: np.ndarray, others: np.ndarray,
+              config: BottomUpConfig = BottomUpConfig(),
+              crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """One person's heatmaps of one view, on a crop around it.
+
+    heatmaps (J, H, W), roi (2, 3) image -> heatmap affine, own (J, 3) the person's 2D joints there
+    (x, y px, score; NaN where it has none, at least one seen), others (K, J, 3) the view's other 2D
+    people -> crop (J, S, S) float32 and its roi (2, 3). A cell keeps the full-frame map's value
+    where it is nearer (image px) to the person's own joint than to any other person's same joint,
+    and within `config.mask_radius` full-frame cells of it; for a joint the person has none of
+    (with `config.unowned_evidence`), the cells inside its own box farther than twice that radius
+    from every other person's same joint; zero elsewhere.
+
+    The crop is a square of S = `crop.heatmap_size` cells around the person's own joints
+    (`crop.crop_margin` of their extent on each side), at the full-frame maps' own resolution where
+    that covers them (a copy of the cells, no resampling) and coarser, sampled bilinearly, where
+    the person is larger: the PS then samples S^2 cells per map, not the whole frame's. The kept
+    cells' peaks are then widened to `crop.heatmap_sigma` crop cells where narrower (`_widened`).
+    """
+    size = crop.heatmap_size
+    out = np.zeros((heatmaps.shape[0], size, size), np.float32)
+    seen = np.isfinite(own[:, :2]).all(-1)
+    joints_uv = apply_affine(roi, own[:, :2])  # (J, 2) full-frame cells, NaN where unseen
+    low, high = joints_uv[seen].min(0), joints_uv[seen].max(0)
+    scale = max(float((high - low).max()) * (1 + 2 * crop.crop_margin) / size, 1.0)
+    origin = (low + high) / 2 - scale * (size - 1) / 2
+    if scale == 1.0:
+        origin = np.round(origin)  # whole cells: the crop is a copy of the full-frame cells
+    # crop cell (i, k) <- full-frame cell origin + scale (i, k); the crop's roi composes that.
+    crop_roi = np.concatenate([roi[:, :2] / scale, ((roi[:, 2] - origin) / scale)[:, None]], axis=1)
+    cell_px = 1.0 / np.sqrt(abs(np.linalg.det(roi[:, :2])))
+    image_from_heatmap = invert_affine(roi)
+    # Only cells within mask_radius of the own joint can be kept: each seen joint's window of
+    # them, all joints at once (jw, the seen joints; r, q the window's rows and columns).
+    reach = int(np.ceil(config.mask_radius / scale)) + 1
+    joints = np.flatnonzero(seen)
+    offsets = np.arange(-reach, reach + 1)
+    centre = np.rint((joints_uv[joints] - origin) / scale).astype(np.int64)  # (jw, 2) crop cells
+    columns, rows = centre[:, 0, None] + offsets, centre[:, 1, None] + offsets  # (jw, w)
+    samples = _bilinear_windows(heatmaps, joints, origin[1] + scale * rows, origin[0] + scale * columns)
+    u = np.broadcast_to((origin[0] + scale * columns)[:, None, :], samples.shape)
+    v = np.broadcast_to((origin[1] + scale * rows)[:, :, None], samples.shape)
+    cells_px = apply_affine(image_from_heatmap, np.stack([u, v], axis=-1))  # (jw, w, w, 2)
+    own_distance = np.linalg.norm(cells_px - own[joints, None, None, :2], axis=-1)
+    nearest_other = np.full_like(own_distance, np.inf)
+    for other in others[:, joints, :2]:  # (jw, 2) one other person's joints, NaN where unseen
+        distance = np.linalg.norm(cells_px - other[:, None, None], axis=-1)
+        np.fmin(nearest_other, distance, out=nearest_other)  # fmin: a NaN (unseen) joint is no rival
+    keep = (own_distance < nearest_other) & (own_distance <= config.mask_radius * cell_px)
+    inside = ((rows >= 0) & (rows < size))[:, :, None] & ((columns >= 0) & (columns < size))[:, None, :]
+    kept = keep & inside
+    index = np.nonzero(kept)
+    out[joints[index[0]], rows[index[0], index[1]], columns[index[0], index[2]]] = samples[kept]
+    missing = np.flatnonzero(~seen)
+    if config.unowned_evidence and len(missing):
+        # A joint the grouping did not give this person here: whatever of its map in the crop no
+        # other person's same joint owns (farther than mask_radius from it), for the PS to find.
+        whole = np.broadcast_to(np.arange(size), (len(missing), size))
+        samples = _bilinear_windows(heatmaps, missing, origin[1] + scale * whole, origin[0] + scale * whole)
+        grid = origin + scale * np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)  # (S, S, 2) u, v
+        cells_px = apply_affine(image_from_heatmap, grid)
+        nearest_other = np.full(samples.shape, np.inf)
+        for other in others[:, missing, :2]:
+            np.fmin(nearest_other, np.linalg.norm(cells_px[None] - other[:, None, None], axis=-1), out=nearest_other)
+        # ... and only inside the person's own box in the view, where its own joints are.
+        box_low = (low - origin) / scale - config.mask_radius / scale
+        box_high = (high - origin) / scale + config.mask_radius / scale
+        crop_cells = np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)
+        in_box = ((crop_cells >= box_low) & (crop_cells <= box_high)).all(-1)
+        # Twice the radius: the tails of another person's peak are its too.
+        unowned = (nearest_other > 2 * config.mask_radius * cell_px) & in_box[None]
+        out[missing] = np.where(unowned, samples, 0)
+    return _widened(out, crop.heatmap_sigma), crop_roi
 
 
 def _widened(maps: np.ndarray, sigma: float) -> np.ndarray:
@@ -320,24 +397,44 @@ def _widened(maps: np.ndarray, sigma: float) -> np.ndarray:
     narrower than the PS grid's voxels and falls between the voxel centres its unaries are sampled
     at; the keypoint path draws its peaks `person_heatmaps.heatmap_sigma` wide. A peak's own width
     is read off the map at its maximum (a Gaussian's ratio to its neighbours), and the blur adds
-    only what is missing: a map already that wide is left as it is."""
+    only what is missing: a map already that wide is left as it is. The blur is scipy's
+    `gaussian_filter` (constant mode, truncated at 3 sigma) as a band matrix, all maps at once."""
     out = np.array(maps, dtype=np.float32)
-    size = maps.shape[-1]
-    for joint, heatmap in enumerate(maps):
-        top = float(heatmap.max())
-        if top <= 0:
-            continue
-        v, u = np.unravel_index(int(heatmap.argmax()), heatmap.shape)
-        neighbours = [heatmap[v, u + d] for d in (-1, 1) if 0 <= u + d < size] + \
-                     [heatmap[v + d, u] for d in (-1, 1) if 0 <= v + d < size]
-        ratio = min(max(float(np.mean(neighbours)) / top, 1e-6), 1 - 1e-6) if neighbours else 1e-6
-        own_width = np.sqrt(-0.5 / np.log(ratio))
-        blur = np.sqrt(max(sigma**2 - own_width**2, 0.0))
-        if blur < 0.25:  # near enough: a blur this small moves nothing
-            continue
-        blurred = gaussian_filter(heatmap, sigma=blur, mode="constant", truncate=3.0)
-        out[joint] = blurred * (top / max(float(blurred.max()), 1e-30))
+    num_maps, size = maps.shape[0], maps.shape[-1]
+    flat = out.reshape(num_maps, -1)
+    top = flat.max(axis=1)
+    v, u = np.divmod(flat.argmax(axis=1), size)
+    neighbour_sum, neighbour_count = np.zeros(num_maps), np.zeros(num_maps)
+    for dv, du in ((0, -1), (0, 1), (-1, 0), (1, 0)):
+        inside = (v + dv >= 0) & (v + dv < size) & (u + du >= 0) & (u + du < size)
+        neighbour_sum += np.where(inside, out[np.arange(num_maps), np.clip(v + dv, 0, size - 1),
+                                              np.clip(u + du, 0, size - 1)], 0.0)
+        neighbour_count += inside
+    ratio = np.clip(neighbour_sum / np.maximum(neighbour_count, 1) / np.maximum(top, 1e-30), 1e-6, 1 - 1e-6)
+    ratio = np.where(neighbour_count > 0, ratio, 1e-6)
+    own_width = np.sqrt(-0.5 / np.log(ratio))
+    blur = np.sqrt(np.maximum(sigma**2 - own_width**2, 0.0))
+    widen = np.flatnonzero((top > 0) & (blur >= 0.25))  # a blur under a quarter cell moves nothing
+    if not len(widen):
+        return out
+    # The blur to a hundredth of a cell: maps of one peak width share one band matrix.
+    blurs, which = np.unique(np.round(blur[widen], 2), return_inverse=True)
+    band = _gaussian_band(blurs, size)[which.ravel()].astype(np.float32)  # (n, S, S), symmetric
+    blurred = band @ out[widen] @ band
+    peak = np.maximum(blurred.reshape(len(widen), -1).max(axis=1), 1e-30)
+    out[widen] = (blurred * (top[widen] / peak)[:, None, None]).astype(np.float32)
     return out
+
+
+def _gaussian_band(sigmas: np.ndarray, size: int) -> np.ndarray:
+    """(n, S, S) the matrices of scipy's 1D `gaussian_filter` (constant mode, zero outside, the
+    kernel truncated at radius int(3 sigma + 0.5) and normalised over it) for each of `sigmas` (n,)."""
+    radius = (3.0 * sigmas + 0.5).astype(np.int64)[:, None, None]
+    offset = np.arange(size)[:, None] - np.arange(size)[None]  # (S, S)
+    weights = np.exp(-0.5 * (offset[None] / sigmas[:, None, None]) ** 2) * (np.abs(offset)[None] <= radius)
+    steps = np.arange(-size, size + 1)
+    norm = (np.exp(-0.5 * (steps[None] / sigmas[:, None]) ** 2) * (np.abs(steps)[None] <= radius[:, 0])).sum(1)
+    return weights / norm[:, None, None]
 
 
 def _bilinear_windows(maps: np.ndarray, joints: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
