@@ -17,6 +17,7 @@ BENCHMARKS = {
     "throughput": ("bench.bench_throughput", "bench_throughput"),
     "shelf": ("bench.bench_shelf", "bench_shelf"),
     "multiperson": ("bench.bench_multiperson", "bench_multiperson"),
+    "association": ("bench.bench_association", "bench_association"),
 }
 
 

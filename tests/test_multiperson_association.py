@@ -5,7 +5,9 @@ import pytest
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.geometry.camera import random_rig
+from harvest_tasks.multiperson import association
 from harvest_tasks.multiperson.association import AssociationConfig, associate_frame, plausible_joints
+from harvest_tasks.synthetic.multiperson import ViewNoise, multiperson_walks, view_people
 from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.skeleton import load_skeleton
 
@@ -144,6 +146,83 @@ def test_a_limb_longer_than_a_body_loses_its_worse_seen_end():
 def test_wrong_number_of_views_is_a_user_error(ring):
     with pytest.raises(HarvestError, match="rig has 5 cameras"):
         associate_frame([np.zeros((0, NUM_JOINTS, 3))] * 3, ring, SKELETON.edge_indices)
+
+
+def every_pair(observations, *_) -> np.ndarray:
+    """The brute-force reference of `association.screened_pairs`: every pair of 2D people of two views."""
+    return association.pair_proposals(observations)[0]
+
+
+def ordinary_frames(seed: int, noise: ViewNoise, num_frames: int = 12):
+    """(views, rig) of the synthetic scenes' frames: six people walking, passing close, one entering late."""
+    truth = multiperson_walks(num_frames, 6, 30.0, SKELETON, seed)
+    rig = random_rig(5, radius=5.0, height=1.6, size=(640, 480), focal=400.0, seed=seed, target=(0.0, 0.0, 0.9))
+    people, _ = view_people(truth, SKELETON, rig, SKELETON.joint_names, noise, np.random.default_rng([seed, 1]))
+    return [(views, rig) for views in people]
+
+
+FAULTY = ViewNoise(drop=0.15, occlusion=0.15, low_score=0.15, false_person=0.5)
+
+
+@pytest.mark.parametrize("seed, noise", [(0, ViewNoise(drop=0.15, occlusion=0.15)), (1, FAULTY)])
+def test_screened_pairs_keep_every_pair_that_fits_its_own_views(seed, noise):
+    """The screen drops only pairs that the DLT would not have kept: on ordinary frames every pair
+    whose DLT fits both its views within the support distance passes it."""
+    config = AssociationConfig()
+    kept = 0
+    for views, rig in ordinary_frames(seed, noise):
+        observations = association.view_observations(views, rig, config.min_confidence)
+        pairs, points = association.pair_proposals(observations)
+        fits = association.own_fits(pairs, points, observations, config.min_common_joints)
+        screened = association.screened_pairs(observations, config.support_distance, config.min_common_joints)
+        fitting = {tuple(p) for p in pairs[fits < config.support_distance]}
+        assert fitting <= {tuple(p) for p in screened}
+        assert len(screened) < len(pairs)
+        kept += len(fitting)
+    assert kept > 100
+
+
+@pytest.mark.parametrize("seed, noise", [(2, ViewNoise(drop=0.15, occlusion=0.15)), (3, FAULTY)])
+def test_results_are_those_of_triangulating_every_pair(seed, noise, monkeypatch):
+    screened = [associate_frame(views, rig, SKELETON.edge_indices) for views, rig in ordinary_frames(seed, noise)]
+    monkeypatch.setattr(association, "screened_pairs", every_pair)
+    for found, (views, rig) in zip(screened, ordinary_frames(seed, noise)):
+        reference = associate_frame(views, rig, SKELETON.edge_indices)
+        assert [p.members for p in found] == [p.members for p in reference]
+        for person, expected in zip(found, reference):
+            np.testing.assert_array_equal(person.joints, expected.joints)
+            np.testing.assert_array_equal(person.view_counts, expected.view_counts)
+
+
+@pytest.fixture(scope="module")
+def crowd():
+    """A frame of two people seen by 4 cameras, each view also holding 80 2D people that are nobody."""
+    from bench.bench_association import crowded_views, standing
+
+    rig = random_rig(4, radius=4.5, height=1.6, size=(1280, 960), focal=1000.0, seed=5, target=(0.0, 0.0, 0.9))
+    people = np.stack([standing(SKELETON, np.array([0.3, 0.2]), 0.7, 0.3),
+                       standing(SKELETON, np.array([-0.8, -0.6]), 2.0, 1.5)])
+    return rig, people, crowded_views(rig, people, 80, np.random.default_rng(0))
+
+
+def test_a_crowded_frame_gives_the_true_people_only(crowd):
+    rig, people, views = crowd
+    assert all(len(view) == 82 for view in views)
+    found = associate_frame(views, rig, SKELETON.edge_indices)
+    assert_found_exactly(found, people)
+    for person in found:
+        assert len(person.members) == 4
+
+
+def test_a_crowded_frame_with_an_empty_view_and_people_of_nothing(crowd):
+    """A view with nobody in it, and in the others rows of all-NaN joints (a detector's empty slots)."""
+    rig, people, views = crowd
+    nothing = np.full((3, NUM_JOINTS, 3), np.nan)
+    damaged = [np.zeros((0, NUM_JOINTS, 3))] + [np.concatenate([view, nothing]) for view in views[1:]]
+    found = associate_frame(damaged, rig, SKELETON.edge_indices)
+    assert_found_exactly(found, people)
+    assert all(sorted(person.members) == [1, 2, 3] for person in found)
+    assert associate_frame([np.full((5, NUM_JOINTS, 3), np.nan) for _ in rig], rig, SKELETON.edge_indices) == []
 
 
 def test_shelf_actors_are_found_from_openpose_candidates(shelf_dir):

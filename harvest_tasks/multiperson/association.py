@@ -2,7 +2,14 @@
 3D people, one frame at a time, from the calibrated geometry alone (no learned network, no number
 of people given).
 
-1. Proposals: every pair of 2D people seen by two different views is triangulated joint by joint.
+1. Proposals: every pair of 2D people seen by two different views is triangulated joint by joint,
+   and kept where it fits both its own 2D people (step 2's distance under `support_distance`). All
+   pairs of two views are first triangulated at once by linear least squares, a few array
+   operations on (people of one view, people of the other, joints) blocks; only the pairs whose
+   least-squares points fit both views within twice the support distance (SCREEN_MARGIN) are then
+   triangulated by DLT, an SVD per joint, and tested. On ordinary frames this keeps every pair the
+   DLT would keep (the tests compare with triangulating every pair), and a frame of 80 2D people
+   per view in 4 views (40,000 pairs, most of them chance) costs about a second instead of a minute.
 2. Support: each proposal is projected into every view; a 2D person supports it when the median
    distance over their common joints is under `support_distance`. Distances are measured in world
    units at the joint's depth (undistorted normalized offset x depth, i.e. pixels x depth / focal
@@ -12,11 +19,11 @@ of people given).
    view); those 2D people leave every other proposal; repeat while a proposal fits its own pair.
    A true person is supported by every view that sees it, a chance match of two different people
    along an epipolar line by its own two views only, so the true people are taken first.
-4. Each person is triangulated again from all its views by RANSAC, joint by joint, and grows by the
-   supporters its better 3D skeleton finds; a joint no two views agree on is completed from its
-   most confident view at the depth of a neighbour; joints that make a limb longer than a body's
-   are dropped, and a person with too few joints, larger than a body, or the double of a person
-   already found is dropped.
+4. Each person is triangulated again from all its views by RANSAC, joint by joint (all the people
+   at once), and grows by the supporters its better 3D skeleton finds; a joint no two views agree
+   on is completed from its most confident view at the depth of a neighbour; joints that make a
+   limb longer than a body's are dropped, and a person with too few joints, larger than a body, or
+   the double of a person already found is dropped.
 """
 
 from __future__ import annotations
@@ -32,6 +39,16 @@ from harvest_tasks.geometry.camera import DEFAULT_UNDISTORT_ITERATIONS, CameraGr
 from harvest_tasks.geometry.projection import undistort_pixels
 from harvest_tasks.geometry.triangulation import projection_matrices, triangulate_dlt, triangulate_ransac
 from storage_schemas.configs import AssociationConfig
+
+# A pair of 2D people is triangulated by DLT only where its least-squares points fit both its views
+# within this many support distances: the two differ by a small fraction of a support distance
+# wherever the DLT's fit (on ordinary frames every pair that fits passes at 1.0 already); a pair the
+# DLT fits while least squares does not has joints the DLT put behind a camera, where they do not
+# count, a chance match of garbage that no third view supports.
+SCREEN_MARGIN = 2.0
+# People of one view screened against all of another's at a time: the arrays of a block (16 x K x J)
+# stay in the processor's cache, several times faster than one block of all.
+SCREEN_BLOCK = 16
 
 
 @dataclass(frozen=True)
@@ -102,15 +119,18 @@ def triangulate_observations(observations: Observations, normalized: np.ndarray,
     return triangulate_dlt(torch.as_tensor(normalized), projections, torch.as_tensor(weights)).numpy()
 
 
-def pair_proposals(observations: Observations) -> tuple[np.ndarray, np.ndarray]:
-    """Every pair of 2D people of two different views, triangulated joint by joint (weighted DLT).
+def pair_proposals(observations: Observations, pairs: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of 2D people of two different views (`pairs` (P, 4), default every pair), triangulated
+    joint by joint (weighted DLT).
 
     -> pairs (P, 4) int rows (view a, person a, view b, person b) with a < b, points (P, J, 3)
     NaN where the two do not both see the joint.
     """
     num_cameras, most, num_joints = observations.scores.shape
-    people = [(c, k) for c in range(num_cameras) for k in range(most) if observations.present[c, k]]
-    pairs = np.array([(a, i, b, j) for a, i in people for b, j in people if a < b], dtype=np.int64).reshape(-1, 4)
+    if pairs is None:
+        people = [(c, k) for c in range(num_cameras) for k in range(most) if observations.present[c, k]]
+        pairs = np.array([(a, i, b, j) for a, i in people for b, j in people if a < b], dtype=np.int64)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 4)
     if not len(pairs):
         return pairs, np.zeros((0, num_joints, 3))
     normalized = np.full((num_cameras, len(pairs), num_joints, 2), np.nan)
@@ -119,27 +139,126 @@ def pair_proposals(observations: Observations) -> tuple[np.ndarray, np.ndarray]:
     for view, person in ((pairs[:, 0], pairs[:, 1]), (pairs[:, 2], pairs[:, 3])):
         normalized[view, rows] = observations.normalized[view, person]
         weights[view, rows] = observations.scores[view, person]
-    points = triangulate_observations(observations, normalized.reshape(num_cameras, -1, 2), weights.reshape(num_cameras, -1))
-    return pairs, points.reshape(len(pairs), num_joints, 3)
+    # The DLT only where both see the joint: elsewhere it gives NaN, after an SVD each.
+    both = ((weights > 0) & np.isfinite(normalized).all(-1)).sum(0) >= 2  # (P, J)
+    points = np.full((len(pairs), num_joints, 3), np.nan)
+    points[both] = triangulate_observations(observations, normalized[:, both], weights[:, both])
+    return pairs, points
+
+
+def normal_equations(observations: Observations) -> np.ndarray:
+    """(9, C, K, J) each 2D joint's share of the normal equations of its point's least-squares
+    triangulation, zero where the joint is missing; shares add over views.
+
+    With the weighted DLT rows of a view written A (X, 1) = A3 X + a, the share is the 6 distinct
+    entries of A3^T A3 (00, 01, 02, 11, 12, 22) and the 3 of -A3^T a.
+    """
+    seen = observations.valid & np.isfinite(observations.normalized).all(-1)
+    normalized = np.where(seen[..., None], observations.normalized, 0.0)
+    weight = np.where(seen, observations.scores, 0.0)[..., None, None]  # (C, K, J, 1, 1)
+    rotation = observations.rotation[:, None, None]  # (C, 1, 1, 3, 3)
+    translation = observations.translation[:, None, None]
+    rows = (normalized[..., None] * rotation[..., 2:, :] - rotation[..., :2, :]) * weight  # (C, K, J, 2, 3)
+    offsets = (normalized * translation[..., 2:] - translation[..., :2]) * weight[..., 0]  # (C, K, J, 2)
+    gram = np.einsum("...ri,...rj->...ij", rows, rows)
+    upper = gram[..., [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    shares = np.concatenate([upper, -np.einsum("...ri,...r->...i", rows, offsets)], -1)
+    return np.ascontiguousarray(np.moveaxis(shares, -1, 0))
+
+
+def least_squares_points(equations: np.ndarray) -> np.ndarray:
+    """(3, ...) the points (x, y, z first) of normal equations (9, ...) (`normal_equations`, summed
+    over views), solved by cofactors: the DLT's points but for its normalisation |(X, 1)| = 1, in a
+    few array operations instead of an SVD each. NaN where singular (under two views, parallel rays)."""
+    m00, m01, m02, m11, m12, m22, r0, r1, r2 = equations
+    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+    determinant = m00 * c00 + m01 * c01 + m02 * c02
+    singular = np.abs(determinant) <= 1e-12 * (m00 + m11 + m22) ** 3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = np.where(singular, np.nan, 1.0 / determinant)
+    return np.stack([(c00 * r0 + c01 * r1 + c02 * r2) * inverse, (c01 * r0 + c11 * r1 + c12 * r2) * inverse,
+                     (c02 * r0 + c12 * r1 + c22 * r2) * inverse])
+
+
+def depth_distances(in_camera: np.ndarray, normalized: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reprojection distances in world units at the joint's depth (normalized distance x depth), so one
+    threshold fits near and far people: 3D joints in a camera's frame (..., 3) against 2D joints
+    normalized (..., 2), broadcast -> distance (...), depth (...)."""
+    depth = in_camera[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        projected = in_camera[..., :2] / depth[..., None]
+    return np.linalg.norm(projected - normalized, axis=-1) * depth, depth
+
+
+def median_fit(distance: np.ndarray, depth: np.ndarray, common: np.ndarray, min_common_joints: int) -> np.ndarray:
+    """How well 2D people fit 3D skeletons: the median of their joints' distances (..., J) (from
+    `depth_distances`) over the joints both have, common (..., J), that lie in front of the camera ->
+    (...), inf where fewer than `min_common_joints` such joints have a finite distance."""
+    common = common & (depth > 0) & np.isfinite(distance)
+    return np.where(common.sum(-1) >= max(min_common_joints, 1), _masked_median(distance, common), np.inf)
+
+
+def least_squares_fits(observations: Observations, equations: np.ndarray, a: int, people_a: np.ndarray, b: int,
+                       people_b: np.ndarray, min_common_joints: int) -> np.ndarray:
+    """(K_a, K_b) how well the least-squares points (`least_squares_points`) of every pair of the
+    2D people people_a (K_a,) of view a and people_b (K_b,) of view b fit their own two views: the
+    larger of the two `median_fit`s; equations from `normal_equations`."""
+    valid = observations.valid & np.isfinite(observations.normalized).all(-1)
+    both = valid[a, people_a][:, None] & valid[b, people_b][None]  # (K_a, K_b, J)
+    x, y, z = least_squares_points(equations[:, a, people_a][:, :, None] + equations[:, b, people_b][:, None])
+    fits = []
+    for view, normalized in ((a, observations.normalized[a, people_a][:, None]),
+                             (b, observations.normalized[b, people_b][None])):
+        (r0, r1, r2), t = observations.rotation[view], observations.translation[view]
+        depth = r2[0] * x + r2[1] * y + r2[2] * z + t[2]
+        distance = np.hypot(r0[0] * x + r0[1] * y + r0[2] * z + t[0] - normalized[..., 0] * depth,
+                            r1[0] * x + r1[1] * y + r1[2] * z + t[1] - normalized[..., 1] * depth)
+        fits.append(median_fit(distance, depth, both, min_common_joints))
+    return np.maximum(*fits)
+
+
+def screened_pairs(observations: Observations, support_distance: float, min_common_joints: int) -> np.ndarray:
+    """The pairs of `pair_proposals` (in its order, (P, 4) rows view a, person a, view b, person b)
+    whose least-squares points fit both their views within SCREEN_MARGIN support distances
+    (`least_squares_fits`)."""
+    num_cameras = observations.scores.shape[0]
+    equations = normal_equations(observations)
+    kept = []
+    for a in range(num_cameras):
+        for b in range(a + 1, num_cameras):
+            people_a, people_b = np.flatnonzero(observations.present[a]), np.flatnonzero(observations.present[b])
+            # In blocks of view a's people, each block's arrays small enough to stay in the cache.
+            for block in np.array_split(people_a, max(1, len(people_a) // SCREEN_BLOCK)):
+                fits = least_squares_fits(observations, equations, a, block, b, people_b, min_common_joints)
+                i, j = np.nonzero(fits < SCREEN_MARGIN * support_distance)
+                kept.append(np.stack([np.full_like(i, a), block[i], np.full_like(j, b), people_b[j]], -1))
+    pairs = np.concatenate(kept) if kept else np.zeros((0, 4), dtype=np.int64)
+    return pairs[np.lexsort(pairs.T[::-1])]  # by view a, person a, view b, person b: the greedy's ties
+
+
+def own_fits(pairs: np.ndarray, points: np.ndarray, observations: Observations, min_common_joints: int) -> np.ndarray:
+    """(P,) how well each proposal (`pair_proposals`) fits its own pair: the larger of its two
+    `fit_errors` entries, computed for those two alone."""
+    in_camera = observations.to_camera(np.nan_to_num(points))  # (C, P, J, 3)
+    finite = np.isfinite(points).all(-1)
+    rows = np.arange(len(pairs))
+    fits = [median_fit(*depth_distances(in_camera[view, rows], observations.normalized[view, person]),
+                       observations.valid[view, person] & finite, min_common_joints)
+            for view, person in ((pairs[:, 0], pairs[:, 1]), (pairs[:, 2], pairs[:, 3]))]
+    return np.maximum(*fits)
 
 
 def fit_errors(points: np.ndarray, observations: Observations, min_common_joints: int) -> np.ndarray:
-    """How well each 2D person fits each 3D skeleton: the median over their common joints of the
-    reprojection distance, in world units at the joint's depth (normalized distance x depth).
+    """How well each 2D person fits each 3D skeleton (`median_fit` in every camera).
 
     points (P, J, 3) NaN where unknown -> (P, C, K), inf where fewer than `min_common_joints` joints
     are common (or the 2D person is padding).
     """
     in_camera = observations.to_camera(np.nan_to_num(points))  # (C, P, J, 3)
-    depth = in_camera[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        projected = in_camera[..., :2] / depth[..., None]
-    offset = np.linalg.norm(projected[:, :, None] - observations.normalized[:, None], axis=-1)  # (C, P, K, J)
-    distance = offset * depth[:, :, None]
-    common = (observations.valid[:, None] & np.isfinite(points).all(-1)[None, :, None]
-              & (depth > 0)[:, :, None] & np.isfinite(distance))
-    errors = np.where(common.sum(-1) >= max(min_common_joints, 1), _masked_median(distance, common), np.inf)
-    return np.moveaxis(errors, 0, 1)  # (P, C, K)
+    distance, depth = depth_distances(in_camera[:, :, None], observations.normalized[:, None])  # (C, P, K, J)
+    common = observations.valid[:, None] & np.isfinite(points).all(-1)[None, :, None]
+    return np.moveaxis(median_fit(distance, depth, common, min_common_joints), 0, 1)  # (P, C, K)
 
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -194,31 +313,43 @@ def greedy_clusters(pairs: np.ndarray, errors: np.ndarray, support_distance: flo
     return clusters
 
 
-def triangulate_members(observations: Observations, members: dict[int, int],
+def triangulate_members(observations: Observations, clusters: Sequence[dict[int, int]],
                         inlier_distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """RANSAC triangulation of one person from its member views, joint by joint.
+    """RANSAC triangulation of people from their member views, joint by joint, all at once.
 
-    -> joints (J, 3) NaN where fewer than two views agree, view_counts (J,) int. An observation is an
-    inlier within `inlier_distance` at the person's median depth over its views (from a first DLT).
+    clusters: per person, {view: 2D person} -> joints (M, J, 3) NaN where fewer than two views agree,
+    view_counts (M, J) int. An observation is an inlier within `inlier_distance` at the person's
+    median depth over its views (from a first DLT).
     """
     num_cameras, _, num_joints = observations.scores.shape
-    normalized = np.full((num_cameras, num_joints, 2), np.nan)
-    scores = np.zeros((num_cameras, num_joints))
-    for view, person in members.items():
-        normalized[view], scores[view] = observations.normalized[view, person], observations.scores[view, person]
-    first = triangulate_observations(observations, normalized, scores)
-    depth = observations.to_camera(np.nan_to_num(first))[..., 2]  # (C, J)
+    if not clusters:
+        return np.zeros((0, num_joints, 3)), np.zeros((0, num_joints), dtype=np.int64)
+    normalized = np.full((num_cameras, len(clusters), num_joints, 2), np.nan)
+    scores = np.zeros((num_cameras, len(clusters), num_joints))
+    for row, members in enumerate(clusters):
+        for view, person in members.items():
+            normalized[view, row] = observations.normalized[view, person]
+            scores[view, row] = observations.scores[view, person]
+    normalized, scores = normalized.reshape(num_cameras, -1, 2), scores.reshape(num_cameras, -1)
+    first = triangulate_observations(observations, normalized, scores)  # (M J, 3)
+    depth = observations.to_camera(np.nan_to_num(first))[..., 2]  # (C, M J)
     seen = np.isfinite(first).all(-1)[None] & (scores > 0) & (depth > 0)
-    if not seen.any():
-        return np.full((num_joints, 3), np.nan), np.zeros(num_joints, dtype=np.int64)
+    depth, seen = depth.reshape(num_cameras, len(clusters), -1), seen.reshape(num_cameras, len(clusters), -1)
+    median_depth = np.array([np.median(depth[:, row][seen[:, row]]) if seen[:, row].any() else np.nan
+                             for row in range(len(clusters))])
     # RANSAC in normalized coordinates: an identity matrix and no distortion make them its "pixels".
+    # Each person's threshold is its own, one per joint: triangulate_ransac uses it elementwise.
     tensors = [torch.as_tensor(a) for a in (normalized, scores, observations.rotation, observations.translation)]
     result = triangulate_ransac(
         tensors[0], tensors[1], torch.eye(3, dtype=torch.float64).expand(num_cameras, 3, 3),
         torch.zeros(num_cameras, 5, dtype=torch.float64), tensors[2], tensors[3],
-        threshold_px=inlier_distance / float(np.median(depth[seen])), min_views=2, undistort_iterations=0,
+        threshold_px=torch.as_tensor(np.repeat(inlier_distance / median_depth, num_joints)), min_views=2,
+        undistort_iterations=0,
     )
-    return result.points.numpy(), result.inliers.sum(0).numpy().astype(np.int64)
+    unseen = np.isnan(median_depth)[:, None]  # no joint of the first DLT in front of a member view
+    joints = result.points.numpy().reshape(len(clusters), num_joints, 3)
+    view_counts = result.inliers.sum(0).numpy().astype(np.int64).reshape(len(clusters), num_joints)
+    return np.where(unseen[..., None], np.nan, joints), np.where(unseen, 0, view_counts)
 
 
 def back_project(observations: Observations, view: int, normalized: np.ndarray, depth: float) -> np.ndarray:
@@ -299,7 +430,12 @@ def associate_frame(people2d: Sequence[np.ndarray], rig: CameraGroup, edges: Seq
     supported first.
     """
     observations = view_observations(people2d, rig, config.min_confidence)
-    pairs, proposals = pair_proposals(observations)
+    # Only the pairs that fit their own two views can become people: screened in bulk, then
+    # triangulated by DLT and kept where they do; their support is then measured in every view.
+    pairs = screened_pairs(observations, config.support_distance, config.min_common_joints)
+    pairs, proposals = pair_proposals(observations, pairs)
+    alive = own_fits(pairs, proposals, observations, config.min_common_joints) < config.support_distance
+    pairs, proposals = pairs[alive], proposals[alive]
     errors = fit_errors(proposals, observations, config.min_common_joints)
     clusters = greedy_clusters(pairs, errors, config.support_distance)
     # A person grows only by 2D people no cluster took, so growing never steals a later cluster's view.
@@ -308,14 +444,14 @@ def associate_frame(people2d: Sequence[np.ndarray], rig: CameraGroup, edges: Seq
         for view, person in members.items():
             used[view, person] = True
     people: list[Person3D] = []
-    for members in clusters:
-        joints, view_counts = triangulate_members(observations, members, config.inlier_distance)
+    every_joints, every_view_counts = triangulate_members(observations, clusters, config.inlier_distance)
+    for members, joints, view_counts in zip(clusters, every_joints, every_view_counts):
         grown = _grow(observations, joints, members, used, config)
         if grown != members:
             members = grown
             for view, person in members.items():
                 used[view, person] = True
-            joints, view_counts = triangulate_members(observations, members, config.inlier_distance)
+            (joints,), (view_counts,) = triangulate_members(observations, [members], config.inlier_distance)
         if config.complete_from_one_view:
             joints, view_counts = complete_from_one_view(observations, members, joints, view_counts, edges)
         joints = plausible_joints(joints, view_counts, edges, config.max_limb_length)
