@@ -103,6 +103,24 @@ def test_unaries_in_cells_match_dense_where_evaluated():
     assert (pruned[~fine_cells] == 0).all()
 
 
+def test_a_blank_view_is_the_floor_everywhere_as_if_sampled():
+    """A view whose maps are all zero (a person not seen there) is not sampled, but the unaries of
+    every path are those of sampling it: the floor at every voxel."""
+    rig, _, heatmaps, rois, cube = synthetic_frame(seed=5)
+    cameras = fusion_cameras(rig, torch.device("cpu"), torch.float64)
+    heatmaps = heatmaps.clone()
+    heatmaps[2] = 0
+    points = voxel_centres(cube, 16).flatten(-4, -2)
+    sampled = sum(view_log_likelihood(heatmaps[v], rois[v], cameras[v], points, -9.0) for v in range(4))
+    torch.testing.assert_close(log_unaries(heatmaps, rois, cameras, cube, 16, -9.0), sampled.unflatten(-1, (16,) * 3))
+    batch = torch.stack([heatmaps, heatmaps])
+    torch.testing.assert_close(log_unaries(batch, torch.stack([rois, rois]), cameras, torch.stack([cube, cube]), 16,
+                                           -9.0)[1], sampled.unflatten(-1, (16,) * 3))
+    cells = torch.ones(17, 8, 8, 8, dtype=torch.bool)
+    torch.testing.assert_close(unaries_in_cells(heatmaps, rois, cameras, cube, 16, -9.0, cells),
+                               unaries_from_log(sampled.unflatten(-1, (16,) * 3)))
+
+
 def test_coarse_unaries_peak_near_the_fine_peak():
     clean = synthetic.DetectorFailures(jitter_px=0, outlier=0, swap=0, miss=0, second_peak=0, noise_floor=0)
     rig, truth, heatmaps, rois, cube = synthetic_frame(failures=clean)

@@ -41,11 +41,42 @@ def check_heatmap_size(where: str, shape: Sequence[int]) -> None:
 def check_heatmap_values(heatmaps: np.ndarray, first_frame: int, camera_names: Sequence[str],
                          joint_names: Sequence[str]) -> None:
     """heatmaps (F, C, J, H, W) of session frames first_frame..: finite and non-negative."""
+    if _all_finite_non_negative(heatmaps):
+        return
     bad = ~np.isfinite(heatmaps) | (heatmaps < 0)
     if bad.any():
         f, c, j = np.argwhere(bad)[0][:3]
         raise HeatmapError(f"heatmaps of frame {first_frame + f}, camera {camera_names[c]}, joint {joint_names[j]} "
                            "have NaN, infinite or negative values")
+
+
+# A float16 or float32 is finite and not negative when its bits, read as an unsigned integer, are at
+# most those of the largest finite float, or are those of -0.0 (the sign bit alone).
+_LARGEST_FINITE_BITS = {np.dtype(np.float16): (np.uint16, 0x7BFF, 0x8000),
+                        np.dtype(np.float32): (np.uint32, 0x7F7FFFFF, 0x80000000)}
+
+
+def _all_finite_non_negative(heatmaps: np.ndarray) -> bool:
+    """Whether every value is finite and >= 0, from the floats' bits where they are float16 or
+    float32: one integer maximum, not a float comparison per value (float16 has none in hardware,
+    and a session's maps are gigabytes of it)."""
+    bits = _LARGEST_FINITE_BITS.get(heatmaps.dtype)
+    if bits is None or not heatmaps.size:
+        return bool(np.isfinite(heatmaps).all() and (heatmaps >= 0).all())
+    unsigned, largest, negative_zero = bits
+    view = np.ascontiguousarray(heatmaps).view(unsigned)
+    return int(view.max()) <= largest or bool(((view <= largest) | (view == negative_zero)).all())
+
+
+def non_negative_argmax(values: np.ndarray) -> np.ndarray:
+    """values (..., N) all >= 0 (checked: check_heatmap_values) -> (...,) the index of each row's
+    maximum, its first where tied, as `argmax` gives it. float16 and float32 rows are compared as
+    their bits read as signed integers, which order like the floats for non-negative values (-0.0
+    reads as the smallest, and only ties with +0.0 at a row's maximum of zero)."""
+    integers = {np.dtype(np.float16): np.int16, np.dtype(np.float32): np.int32}.get(values.dtype)
+    if integers is None:
+        return values.argmax(-1)
+    return np.ascontiguousarray(values).view(integers).argmax(-1)
 
 
 def check_rois(rois: np.ndarray, first_frame: int, camera_names: Sequence[str]) -> None:
@@ -85,7 +116,7 @@ def check_rois_fit_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, image_sizes:
     camera's image (width, height): every confident peak maps back into (or near) its image."""
     num_frames, num_cameras, num_joints, height, width = heatmaps.shape
     flat = heatmaps.reshape(num_frames, num_cameras, num_joints, -1)
-    best = flat.argmax(-1)
+    best = non_negative_argmax(flat)
     value = np.take_along_axis(flat, best[..., None], -1)[..., 0].astype(np.float64)
     confident = value >= CONFIDENT_PEAK * value.max() if value.size and value.max() > 0 else np.zeros_like(value, bool)
     cells = np.stack([best % width, best // width, np.ones_like(best)], -1).astype(np.float64)  # (F, C, J, 3)
@@ -109,5 +140,11 @@ def read_external_chunk(source: zarr.Group, plan: ChunkPlan, local: slice, camer
     read from a session's own heatmaps.zarr with its channels `cameras` and `joints` (their
     indices in the source) in the round's order; an unreadable input chunk is a ChunkError."""
     frames = slice(plan.start + local.start, plan.start + local.stop)
-    block = read_array(source["heatmaps"], frames, INPUT_HINT)[:, cameras][:, :, joints]
-    return block, read_array(source["rois"], frames, INPUT_HINT)[:, cameras]
+    block = read_array(source["heatmaps"], frames, INPUT_HINT)
+    rois = read_array(source["rois"], frames, INPUT_HINT)
+    # The source's own order (the usual case) needs no copy of the block: a fancy index would make two.
+    if list(cameras) != list(range(block.shape[1])):
+        block, rois = block[:, cameras], rois[:, cameras]
+    if list(joints) != list(range(block.shape[2])):
+        block = block[:, :, joints]
+    return block, rois

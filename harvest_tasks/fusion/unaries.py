@@ -102,6 +102,16 @@ def _check(heatmaps: torch.Tensor) -> None:
         raise ValueError("heatmaps contain NaN or infinite values")
 
 
+def _views_with_evidence(heatmaps: torch.Tensor) -> list[int]:
+    """The views of heatmaps (C, J, H, W), or a batch (B, C, J, H, W), with a positive value in some
+    map (of some frame). A blank view (a person not seen there) is the floor at every voxel, a
+    constant added without sampling it."""
+    per_view = heatmaps.amax(dim=(-1, -2, -3))
+    if per_view.dim() > 1:
+        per_view = per_view.amax(dim=0)
+    return [int(v) for v in torch.nonzero(per_view > 0).flatten()]
+
+
 def log_unaries(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor, grid_size: int,
     log_floor: float,
@@ -113,10 +123,11 @@ def log_unaries(
     """
     _check(heatmaps)
     points = voxel_centres(cube, grid_size).flatten(-4, -2)  # (N, 3) or (B, N, 3)
-    total = torch.zeros((*heatmaps.shape[:-4], heatmaps.shape[-3], points.shape[-2]), dtype=heatmaps.dtype,
-                        device=heatmaps.device)
-    for view, camera in enumerate(cameras):
-        total += view_log_likelihood(heatmaps.select(-4, view), rois.select(-3, view), camera, points, log_floor)
+    seen = _views_with_evidence(heatmaps)
+    total = torch.full((*heatmaps.shape[:-4], heatmaps.shape[-3], points.shape[-2]),
+                       (len(cameras) - len(seen)) * log_floor, dtype=heatmaps.dtype, device=heatmaps.device)
+    for view in seen:
+        total += view_log_likelihood(heatmaps.select(-4, view), rois.select(-3, view), cameras[view], points, log_floor)
     return total.unflatten(-1, (grid_size, grid_size, grid_size))
 
 
@@ -144,7 +155,7 @@ def coarse_log_unaries(
     points = _grid_points(cube, grid_size, cell_index * stride + stride // 2)
     log_maps = torch.log(heatmaps.clamp(min=1e-30)).clamp(min=log_floor) - log_floor
     values = torch.full((num_joints, len(points)), num_views * log_floor, dtype=heatmaps.dtype, device=device)
-    for v in range(num_views):
+    for v in _views_with_evidence(heatmaps):
         uv, visible = heatmap_coordinates(points, rois[v], cameras[v])
         # A point behind the camera projects to NaN: masked by where, not by a product (NaN * 0 is NaN).
         values += torch.where(visible[None], _sample(log_maps[v], uv, "bilinear"), 0)
@@ -167,8 +178,9 @@ def unaries_in_cells(
     indices = (kept[:, None, 1:] * stride + offsets[None]).reshape(-1, 3)
     owner = kept[:, 0].repeat_interleave(len(offsets))
     points = _grid_points(cube, grid_size, indices)
-    values = torch.zeros(len(points), dtype=heatmaps.dtype, device=device)
-    for v in range(len(cameras)):
+    seen = _views_with_evidence(heatmaps)
+    values = torch.full((len(points),), (len(cameras) - len(seen)) * log_floor, dtype=heatmaps.dtype, device=device)
+    for v in seen:
         values += owned_view_log_likelihood(heatmaps[v], rois[v], cameras[v], points, owner, log_floor)
     peak = torch.full((num_joints,), -torch.inf, dtype=values.dtype, device=device).scatter_reduce(
         0, owner, values, reduce="amax")
