@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.bench_ps import synthetic_frames
 from bench.bench_throughput import harvest_run
 from bench.paf_grouping import group_people
 from bench.shelf_data import BODY25_PAF_PAIRS, ShelfData, read_shelf
@@ -41,6 +42,8 @@ from harvest_tasks.products.rounds import read_finished_persons
 
 GRID_SIZE = 32  # 6.9 cm voxels over a person's 2.2 m cube
 SESSION_ID = "shelf"
+PS_COMPARISON_GRID = 64  # the issue's bound: a person-frame at 64^3 no slower than a `harvest bench ps` frame
+PS_COMPARISON_FRAMES = 32
 EVIDENCE = ("keypoints", "heatmaps")
 
 
@@ -97,6 +100,7 @@ def bench_shelf(data: str | Path | None = None, work: str | Path | None = None, 
         # The largest resident set of any finished child: the harvest run's (ru_maxrss is in KiB on Linux).
         peak_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
         persons = read_finished_persons(store, SESSION_ID)
+        ps_grid64 = ps_at_grid(session, store, PS_COMPARISON_GRID)
     poses = np.stack([person.mean for person in persons], axis=1)  # (F, P, 17, 3)
     num_frames = len(groundtruth)
     return {
@@ -114,6 +118,49 @@ def bench_shelf(data: str | Path | None = None, work: str | Path | None = None, 
         "harvest_run_wall_s": run["wall_s"],
         "seconds_per_frame": round(run["wall_s"] / num_frames, 4),
         "stage_s": run["stage_s"],
+        "ps_ms_per_person_frame": round(1e3 * run["stage_s"]["ps"] / sum(int(p.present.sum()) for p in persons), 1),
+        f"ps_grid{PS_COMPARISON_GRID}": ps_grid64,
         "peak_rss_gib": round(peak_rss / 2**30, 2),
         "session_build_s": round(build_s, 2),
     }
+
+
+def ps_at_grid(session: Path, store: Path, grid_size: int, num_frames: int = PS_COMPARISON_FRAMES) -> dict:
+    """The PS of the harvested round's people on its first `num_frames` frames again, at
+    `grid_size`^3, against `harvest bench ps`'s synthetic frames at the same grid, in this process
+    one after the other: milliseconds per person-frame and per bench frame (median)."""
+    import torch
+
+    from harvest_tasks.evidence.person_frames import harvest_person_frames
+    from harvest_tasks.fusion.unaries import fusion_cameras
+    from harvest_tasks.ps.frame import harvest_frame
+    from harvest_tasks.session.loading import load_session
+    from harvest_tasks.stages import HarvestContext
+    from harvest_tasks.store.reads import read_array
+    from storage_schemas.configs import FusionConfig, PSConfig, load_config
+
+    config = load_config(session / "config.toml")
+    config = config.model_copy(update={"fusion": config.fusion.model_copy(update={"grid_size": grid_size})})
+    ctx = HarvestContext(load_session(session), str(store), config)
+    limb_lengths = read_array(ctx.round["limb_lengths"])
+    device = torch.device("cpu")
+    frames = np.arange(min(num_frames, ctx.plan.num_frames))
+    list(harvest_person_frames(ctx, frames[:1], limb_lengths, device))  # warm-up
+    person_seconds = []
+    started = time.perf_counter()
+    for _ in harvest_person_frames(ctx, frames, limb_lengths, device):
+        person_seconds.append(time.perf_counter() - started)
+        started = time.perf_counter()
+    rig, skeleton, bench_frames, bench_limbs = synthetic_frames(12, 4)
+    cameras = fusion_cameras(rig, device)
+    fusion, ps = FusionConfig(grid_size=grid_size), PSConfig()
+    bench_seconds = []
+    for heatmaps, rois, cube in bench_frames:
+        inputs = [torch.as_tensor(a, dtype=torch.float32) for a in (heatmaps, rois, cube)]
+        started = time.perf_counter()
+        harvest_frame(inputs[0], inputs[1], cameras, inputs[2], skeleton.parents, bench_limbs, fusion, ps)
+        bench_seconds.append(time.perf_counter() - started)
+    return {"person_frames": len(person_seconds),
+            "ms_per_person_frame_median": round(1e3 * float(np.median(person_seconds)), 1),
+            "ms_per_person_frame_mean": round(1e3 * float(np.mean(person_seconds)), 1),
+            "bench_ps_ms_per_frame_median": round(1e3 * float(np.median(bench_seconds[1:])), 1)}

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.bench_shelf import build_shelf_session, shelf_scores
+from bench.bench_shelf import build_shelf_session, ps_at_grid, shelf_scores
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
 from harvest_tasks.products.rounds import read_finished_persons
@@ -25,6 +25,11 @@ def test_shelf_keypoint_session_is_harvested_to_the_published_accuracy(shelf_dir
     # Every actor found and each limb within half its length in nearly every frame (PCP, %).
     assert scores["one_to_one"]["average"] > 93.0
     assert scores["nearest"]["mpjpe_mm"] < 80.0
+    # The bench's second look at the round's PS, at another grid, against bench ps's frames.
+    again = ps_at_grid(root, tmp_path / "store", 16, num_frames=2)
+    assert again["person_frames"] == sum(int(person.present[:2].sum())
+                                         for person in read_finished_persons(ctx.store_uri, "shelf"))
+    assert again["ms_per_person_frame_median"] > 0 and again["bench_ps_ms_per_frame_median"] > 0
 
 
 def test_shelf_heatmaps_hold_every_candidate_as_a_peak(shelf_dir, tmp_path):
@@ -70,3 +75,8 @@ def test_shelf_heatmap_session_is_harvested_through_the_full_frame_path(shelf_di
     # The two actors of these frames found and each limb within half its length in nearly every frame.
     assert scores["one_to_one"]["average"] > 93.0
     assert scores["nearest"]["mpjpe_mm"] < 80.0
+    # The bench's second look at the round's PS, at another grid, against bench ps's frames.
+    again = ps_at_grid(root, tmp_path / "store", 16, num_frames=2)
+    assert again["person_frames"] == sum(int(person.present[:2].sum())
+                                         for person in read_finished_persons(ctx.store_uri, "shelf"))
+    assert again["ms_per_person_frame_median"] > 0 and again["bench_ps_ms_per_frame_median"] > 0
