@@ -10,6 +10,7 @@ S^2 cells per map, and the round holds a few crops per view instead of a copy of
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from harvest_tasks.evidence.base import RoundContext
 from harvest_tasks.evidence.people import PeopleCrops, keypoints2d_array
@@ -47,8 +48,10 @@ class FullFrame(PeopleCrops):
                                                  session.external_camera_map, session.external_joint_map)
             people2d = grouped_people(ctx, heatmaps, rois, session.max_view_people)
             crops, crop_rois = people_crops(heatmaps, rois, people2d, ctx.config.persons)
+            crops[crops < floor] = 0
             outputs["keypoints2d"][local] = people2d
-            outputs["crop_heatmaps"][local] = np.where(crops < floor, 0, crops)
+            # torch converts to float16 in hardware, numpy value by value (ten times slower).
+            outputs["crop_heatmaps"][local] = torch.from_numpy(crops).half().numpy()
             outputs["crop_rois"][local] = crop_rois
             mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
             ctx.progress("evidence", n + 1, len(todo))
@@ -82,12 +85,12 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, mo
 def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray,
                  config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
     """Every view's 2D people's crops of one chunk: heatmaps (F, C, J, H, W), rois (F, C, 2, 3),
-    people2d (F, C, K, J, 3) (`grouped_people`) -> crops (F, C, K, J, S, S) float16, zero past a
+    people2d (F, C, K, J, 3) (`grouped_people`) -> crops (F, C, K, J, S, S) float32, zero past a
     view's people, and their rois (F, C, K, 2, 3), NaN there (`view_people_crops`)."""
     from harvest_tasks.multiperson.bottom_up import view_people_crops
 
     size = config.person_heatmaps.heatmap_size
-    crops = np.zeros((*people2d.shape[:4], size, size), np.float16)
+    crops = np.zeros((*people2d.shape[:4], size, size), np.float32)
     crop_rois = np.full((*people2d.shape[:3], 2, 3), np.nan)
     for f, view in zip(*np.nonzero(np.isfinite(people2d[..., :2]).all(-1).any(axis=(-1, -2)))):
         view_crops, view_rois = view_people_crops(heatmaps[f, view], rois[f, view], people2d[f, view],

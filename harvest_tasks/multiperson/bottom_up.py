@@ -18,6 +18,7 @@ it, so that another person's peak cannot pull its pictorial structures.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -421,22 +422,25 @@ def _widened(maps: np.ndarray, sigma: float) -> np.ndarray:
         return out
     # The blur to a hundredth of a cell: maps of one peak width share one band matrix.
     blurs, which = np.unique(np.round(blur[widen], 2), return_inverse=True)
-    band = _gaussian_band(blurs, size)[which.ravel()].astype(np.float32)  # (n, S, S), symmetric
+    band = np.stack([_gaussian_band(float(b), size) for b in blurs])[which.ravel()]  # (n, S, S), symmetric
     blurred = band @ out[widen] @ band
     peak = np.maximum(blurred.reshape(len(widen), -1).max(axis=1), 1e-30)
     out[widen] = (blurred * (top[widen] / peak)[:, None, None]).astype(np.float32)
     return out
 
 
-def _gaussian_band(sigmas: np.ndarray, size: int) -> np.ndarray:
-    """(n, S, S) the matrices of scipy's 1D `gaussian_filter` (constant mode, zero outside, the
-    kernel truncated at radius int(3 sigma + 0.5) and normalised over it) for each of `sigmas` (n,)."""
-    radius = (3.0 * sigmas + 0.5).astype(np.int64)[:, None, None]
-    offset = np.arange(size)[:, None] - np.arange(size)[None]  # (S, S)
-    weights = np.exp(-0.5 * (offset[None] / sigmas[:, None, None]) ** 2) * (np.abs(offset)[None] <= radius)
-    steps = np.arange(-size, size + 1)
-    norm = (np.exp(-0.5 * (steps[None] / sigmas[:, None]) ** 2) * (np.abs(steps)[None] <= radius[:, 0])).sum(1)
-    return weights / norm[:, None, None]
+@functools.lru_cache(maxsize=1024)
+def _gaussian_band(sigma: float, size: int) -> np.ndarray:
+    """(S, S) float32, the matrix of scipy's 1D `gaussian_filter` (constant mode, zero outside, the
+    kernel truncated at radius int(3 sigma + 0.5) and normalised over it); cached, as a session's
+    crops share a few widths (read-only: shared between calls)."""
+    radius = int(3.0 * sigma + 0.5)
+    offset = np.arange(size)[:, None] - np.arange(size)[None]
+    steps = np.arange(-radius, radius + 1)
+    weights = np.exp(-0.5 * (offset / sigma) ** 2) * (np.abs(offset) <= radius)
+    band = (weights / np.exp(-0.5 * (steps / sigma) ** 2).sum()).astype(np.float32)
+    band.flags.writeable = False
+    return band
 
 
 def _bilinear_windows(maps: np.ndarray, joints: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
