@@ -16,7 +16,9 @@ Nothing here reads the ground truth before the scoring, and nothing is fitted to
 setting the benchmark chooses is the PS grid (`GRID_SIZE` voxels over the 2.2 m cube), for speed.
 The scores follow the data's README: PCP per actor (1-3) and average, under the published protocol
 (each actor against the closest prediction) and one-to-one (each prediction to one actor, a missed
-actor scores zero), and MPJPE. The JSON also gives each stage's seconds and the run's peak memory.
+actor scores zero), and MPJPE. The JSON also gives each stage's seconds, the PS's milliseconds per
+person-frame, the run's peak memory, and the PS of the first frames' people again at 64^3 against
+`harvest bench ps`'s frames at 64^3, one after the other in this process (`ps_grid64`).
 
     harvest bench shelf --data ../shared/data/shelf [--evidence heatmaps] [--json]
 """
