@@ -9,7 +9,8 @@ of people given).
    least-squares points fit both views within twice the support distance (SCREEN_MARGIN) are then
    triangulated by DLT, an SVD per joint, and tested. On ordinary frames this keeps every pair the
    DLT would keep (the tests compare with triangulating every pair), and a frame of 80 2D people
-   per view in 4 views (40,000 pairs, most of them chance) costs about a second instead of a minute.
+   per view in 4 views (40,000 pairs, most of them chance) costs about half a second of processor
+   time instead of 40 s and more (`harvest bench association`).
 2. Support: each proposal is projected into every view; a 2D person supports it when the median
    distance over their common joints is under `support_distance`. Distances are measured in world
    units at the joint's depth (undistorted normalized offset x depth, i.e. pixels x depth / focal
@@ -174,7 +175,8 @@ def least_squares_points(equations: np.ndarray) -> np.ndarray:
     c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
     c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
     determinant = m00 * c00 + m01 * c01 + m02 * c02
-    singular = np.abs(determinant) <= 1e-12 * (m00 + m11 + m22) ** 3
+    trace = m00 + m11 + m22
+    singular = np.abs(determinant) <= 1e-12 * trace * trace * trace  # not trace ** 3: pow is slow
     with np.errstate(divide="ignore", invalid="ignore"):
         inverse = np.where(singular, np.nan, 1.0 / determinant)
     return np.stack([(c00 * r0 + c01 * r1 + c02 * r2) * inverse, (c01 * r0 + c11 * r1 + c12 * r2) * inverse,
@@ -445,8 +447,9 @@ def associate_frame(people2d: Sequence[np.ndarray], rig: CameraGroup, edges: Seq
             used[view, person] = True
     people: list[Person3D] = []
     every_joints, every_view_counts = triangulate_members(observations, clusters, config.inlier_distance)
-    for members, joints, view_counts in zip(clusters, every_joints, every_view_counts):
-        grown = _grow(observations, joints, members, used, config)
+    every_support = fit_errors(every_joints, observations, config.min_common_joints)  # (M, C, K)
+    for members, joints, view_counts, support in zip(clusters, every_joints, every_view_counts, every_support):
+        grown = _grow(support, members, used, config.support_distance)
         if grown != members:
             members = grown
             for view, person in members.items():
@@ -465,14 +468,12 @@ def associate_frame(people2d: Sequence[np.ndarray], rig: CameraGroup, edges: Seq
     return people
 
 
-def _grow(observations: Observations, joints: np.ndarray, members: dict[int, int], used: np.ndarray,
-          config: AssociationConfig) -> dict[int, int]:
+def _grow(errors: np.ndarray, members: dict[int, int], used: np.ndarray, support_distance: float) -> dict[int, int]:
     """members plus, in each view without one, the best-fitting 2D person not taken by another person
-    that fits the triangulated `joints` (J, 3)."""
-    errors = fit_errors(joints[None], observations, config.min_common_joints)[0]  # (C, K)
+    that fits its triangulated skeleton: errors (C, K) its `fit_errors`, used (C, K) the taken."""
     errors = np.where(used, np.inf, errors)
     grown = dict(members)
     for view in range(len(errors)):
-        if view not in grown and errors[view].size and errors[view].min() < config.support_distance:
+        if view not in grown and errors[view].size and errors[view].min() < support_distance:
             grown[view] = int(errors[view].argmin())
     return dict(sorted(grown.items()))
