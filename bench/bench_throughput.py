@@ -12,7 +12,9 @@ the cost of its parts measured in this process. Prints one JSON object:
 - `startup`: importing the command line and the flow, and the temporary server's start-up.
 - `breakdown`: where a run's wall time went, stage by stage (from its own report), Prefect
   (start-up, the flow engine and a task run per chunk) and the report being the rest.
-- `demo` (with --demo): the Pose2Sim demo session, wall time and stages.
+- `demo` (with --demo): the Pose2Sim demo session, wall time and stages; and `every_person`, the
+  same recording with no `persons` set (the subject and a bystander), its person-frames and the PS
+  stage's milliseconds per person-frame.
 
     python -m bench.bench_throughput [--short 10] [--long 70] [--repeats 3] [--rerun-frames 60] [--demo]
                                      [--workdir DIR]
@@ -24,6 +26,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -209,19 +212,42 @@ def bench_throughput(short: int = 10, long: int = 70, rerun_frames: int = 60, de
     return result
 
 
+def every_person_session(session: Path, target: Path) -> Path:
+    """A copy of a session directory whose session.toml sets no `persons`: everyone is found."""
+    shutil.copytree(session, target, dirs_exist_ok=True)
+    manifest = target / "session.toml"
+    lines = manifest.read_text().splitlines(keepends=True)
+    manifest.write_text("".join(line for line in lines if not line.startswith("persons")))
+    return target
+
+
+def person_frames(store: Path, session_id: str) -> int:
+    """The (frame, person) pairs a finished round's PS solved: its `present` flags."""
+    import zarr
+
+    return int(np.asarray(zarr.open_group(str(store / f"{session_id}.zarr" / "round-0"), mode="r")["present"]).sum())
+
+
 def demo_run(root: Path) -> dict:
-    """`harvest run` of the Pose2Sim demo session (fetched and cached as `harvest demo` does)."""
+    """`harvest run` of the Pose2Sim demo session (fetched and cached as `harvest demo` does), and
+    of the same recording with every person (the balancing trial's default run)."""
     from harvest_tasks.heatmaps.models import pull_models
     from harvest_tasks.session.demo import build_demo_session
 
     pull_models()
     session = build_demo_session(root / "demo")
     run = harvest_run(session, root / "demo-store")
+    everyone = every_person_session(session, root / "every-person" / session.name)
+    everyone_run = harvest_run(everyone, root / "every-person-store")
+    solved = person_frames(root / "every-person-store", session.name)
     # The evidence stage of a video by part (decode, convert, detect, track, crop, model, store write).
     parts = subprocess.run([sys.executable, str(Path(__file__).with_name("bench_heatmaps.py")), "--frames", "100",
                             "--workdir", str(root / "demo-heatmaps")], capture_output=True, text=True, check=True)
     return {"frames": 100, "wall_s": run["wall_s"], "frames_per_s": round(100 / run["wall_s"], 2),
-            "stage_s": run["stage_s"], "heatmaps_breakdown": json.loads(parts.stdout.strip().splitlines()[-1])}
+            "stage_s": run["stage_s"], "heatmaps_breakdown": json.loads(parts.stdout.strip().splitlines()[-1]),
+            "every_person": {"wall_s": everyone_run["wall_s"], "stage_s": everyone_run["stage_s"],
+                             "person_frames": solved,
+                             "ps_ms_per_person_frame": round(1000 * everyone_run["stage_s"]["ps"] / solved, 1)}}
 
 
 def main(argv: list[str] | None = None) -> int:
