@@ -18,6 +18,7 @@ from harvest_tasks.geometry.crops import crop_affine, warp
 from harvest_tasks.heatmaps.video.opening import open_frames
 from harvest_tasks.products.exports import ExportError, export_training_set, open_training_set
 from harvest_tasks.products.personalize import PersonalizeConfig, personalize_round, view_annotations
+from harvest_tasks.products.personalize.targets import training_selection
 from harvest_tasks.products.single_view import camera_targets, root_indices, single_view_samples
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.store.done import mark_done
@@ -189,7 +190,7 @@ def test_personalisation_fine_tunes_on_every_persons_crops(rooms, monkeypatch):
     result = personalize_round(session, store, PipelineConfig(), 0, pconfig, device="cpu")
     train = np.array(result.train_frames)
     assert train.tolist() == [0, 5]
-    ann = view_annotations(two, RIG, train, pconfig.arm, 64)
+    ann = view_annotations(two, RIG, train, pconfig.arm, 64, selected=training_selection(two, train, PipelineConfig().selection))
     assert ann.persons.tolist() == [0, 1, 0]  # person 1 is absent in frame 5
     keep = ann.mask.any(-1)  # (rows, C): the views with a target
     data = seen[0]

@@ -7,8 +7,14 @@ never used for fine-tuning).
   judged against a 3D pose it did not vote for.
 * Reprojection error: the round's harvested pose (all cameras) projected into every view against
   that view's heatmap peaks, in image pixels, over all joints and over the selected ones.
+* Camera agreement: for each pair of cameras, the joint triangulated (DLT) from the two views'
+  heatmap peaks alone, projected back into both; the mean distance to the two peaks, in image
+  pixels. It reads the 2D model and the calibration only, not the round's PS: zero when the two
+  peaks are the images of one 3D point.
+* Limb-length stability: per limb, the standard deviation of its length in the round's poses over
+  the frames, in percent of its median length.
 
-Both measure agreement with the round's own harvest, so they favour arms that train on more
+LOCO and reprojection measure agreement with the round's own harvest, so they favour arms that train on more
 joints whatever those joints' accuracy. `reference_figures` measures against something the round
 did not produce: a reference harvest of the same recording from more cameras (the cameras a
 `cameras` list in session.toml left out), in 3D, and in the left-out cameras' images, which the
@@ -18,18 +24,21 @@ round neither fine-tuned on nor harvested from.
 from __future__ import annotations
 
 from collections.abc import Callable
+from itertools import combinations
 
 import numpy as np
 import torch
 
 from harvest_tasks.errors import HarvestError
+from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.evaluation import no_groundtruth
+from harvest_tasks.products.report.figures import limb_length_series
 from harvest_tasks.products.rounds import RoundData, read_finished_persons
 from harvest_tasks.session.loading import Session
 from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import PipelineConfig
 
-__all__ = ["loco_errors", "reprojection_errors", "heldout_figures", "target_agreement", "round_crop_heatmaps",
+__all__ = ["loco_errors", "reprojection_errors", "camera_agreement_errors", "limb_stability_pct", "heldout_figures", "target_agreement", "round_crop_heatmaps",
            "reference_joint_errors", "unseen_camera_errors", "reference_figures"]
 
 
@@ -73,17 +82,61 @@ def loco_errors(session: Session, data: RoundData, frames: np.ndarray, config: P
     return np.stack(per_camera, axis=1)
 
 
-def _error_figures(session: Session, reprojection: np.ndarray, selected: np.ndarray,
-                   loco: np.ndarray | None) -> dict:
-    """The figures of reprojection errors (F, C, J), selection (F, J) and LOCO errors (F, C, J)."""
+def camera_agreement_errors(rig: CameraGroup, peaks: np.ndarray) -> np.ndarray:
+    """(F, C(C-1)/2, J) two-view disagreement in image pixels (module doc) of one person's heatmap
+    peaks (F, C, J, 3) (x, y image px, score), camera pairs in `itertools.combinations` order; NaN
+    where either view has no peak."""
+    pixels = np.moveaxis(np.asarray(peaks, np.float64)[..., :2], 1, 0)  # (C, F, J, 2)
+    per_pair = []
+    for a, b in combinations(range(len(rig)), 2):
+        pair = rig.subset([rig.names[a], rig.names[b]])
+        seen = pixels[[a, b]]
+        point = pair.triangulate(seen)  # (F, J, 3), NaN where a view has no peak
+        reprojected = pair.project(np.nan_to_num(point))  # (2, F, J, 2)
+        error = np.linalg.norm(reprojected - seen, axis=-1).mean(axis=0)
+        per_pair.append(np.where(np.isfinite(point).all(-1), error, np.nan))
+    return np.stack(per_pair, axis=1)
+
+
+def limb_stability_pct(data: RoundData, frames: np.ndarray) -> dict[str, float | None]:
+    """Per limb "parent-child" of one person: 100 * std / median of its length over store-local
+    `frames` (None with fewer than two finite lengths)."""
+    frames = np.asarray(frames, np.int64)
+    stability = {}
+    for limb, series in limb_length_series(data).items():
+        lengths = series[frames]
+        lengths = lengths[np.isfinite(lengths)]
+        median = float(np.median(lengths)) if lengths.size else 0.0
+        stability[limb] = round(float(100 * lengths.std() / median), 3) if lengths.size > 1 and median > 0 else None
+    return stability
+
+
+def _per_joint_medians(errors: np.ndarray, joint_names: list[str]) -> dict[str, float | None]:
+    """(..., J) errors -> {joint: median of its finite errors}."""
+    flat = np.asarray(errors, np.float64).reshape(-1, len(joint_names))
+    return {name: _median_or_none(flat[:, j]) for j, name in enumerate(joint_names)}
+
+
+def _error_figures(cameras: list[str], joints: list[str], reprojection: np.ndarray, selected: np.ndarray,
+                   agreement: np.ndarray, loco: np.ndarray | None) -> dict:
+    """The figures of reprojection errors (F, C, J), selection (F, J), camera agreement
+    (F, pairs, J) and LOCO errors (F, C, J)."""
     figures = {**_stats(reprojection, "reprojection"),
                **_stats(np.where(selected[:, None], reprojection, np.nan), "reprojection_selected"),
-               "selected_fraction": round(float(selected.mean()), 4) if selected.size else 0.0}
+               "selected_fraction": round(float(selected.mean()), 4) if selected.size else 0.0,
+               **_stats(agreement, "camera_agreement"),
+               "camera_agreement_median_px_per_joint": _per_joint_medians(agreement, joints)}
     if loco is not None:
         figures.update(_stats(loco, "loco"))
-        figures["loco_median_px_per_camera"] = {
-            name: _median_or_none(loco[:, c]) for c, name in enumerate(session.camera_names)}
+        figures["loco_median_px_per_camera"] = {name: _median_or_none(loco[:, c]) for c, name in enumerate(cameras)}
+        figures["loco_median_px_per_joint"] = _per_joint_medians(loco, joints)
     return figures
+
+
+def _limb_figures(stability: dict[str, float | None]) -> dict:
+    """Per-limb stability and its median over the limbs."""
+    values = np.array([v for v in stability.values() if v is not None], np.float64)
+    return {"limb_stability_pct": stability, "limb_stability_pct_median": _median_or_none(values)}
 
 
 def _median_or_none(errors: np.ndarray) -> float | None:
@@ -96,30 +149,37 @@ def heldout_figures(session: Session, store_uri: str, round_index: int, frames: 
                     progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Figures of a finished round on store-local `frames` (module doc), over every person and, in
     `persons`, per person (its track id, the frames it is present in): LOCO 2D error (all joints,
-    and per camera; skipped, saying why, with fewer than 3 cameras), reprojection error (all joints
-    and selected ones)."""
+    per camera and per joint; skipped, saying why, with fewer than 3 cameras), reprojection error
+    (all joints and selected ones), camera agreement (all joints and per joint) and limb-length
+    stability (per limb; pooled: each limb's median over the persons)."""
     config = config or PipelineConfig()
     persons = read_finished_persons(store_uri, session.session_id, round_index)  # opened and checked once
     frames = np.asarray(frames, dtype=np.int64)
+    cameras, joints = list(session.camera_names), list(persons[0].joint_names)
     figures: dict = {"round": round_index, "frames": int(len(frames)),
                      "model": persons[0].group.attrs.get("heatmap_model")}
-    with_loco = loco and len(session.camera_names) >= 3
+    with_loco = loco and len(cameras) >= 3
     if loco and not with_loco:
-        figures["loco_skipped"] = f"{len(session.camera_names)} cameras; leave-one-camera-out needs at least 3"
-    every: dict[str, list[np.ndarray]] = {"reprojection": [], "selected": [], "loco": []}
-    per_person = []
+        figures["loco_skipped"] = f"{len(cameras)} cameras; leave-one-camera-out needs at least 3"
+    every: dict[str, list[np.ndarray]] = {"reprojection": [], "selected": [], "agreement": [], "loco": []}
+    limbs, per_person = [], []
     for data in persons:
         present = frames[data.present[frames]]
         report = (lambda s, d, t, who=data.person_id: progress(f"person {who}: {s}", d, t)) if progress else None
         errors = {"reprojection": reprojection_errors(session, data, present), "selected": data.selected[present],
+                  "agreement": camera_agreement_errors(session.rig, data.peaks[present]),
                   "loco": loco_errors(session, data, present, config, report) if with_loco else None}
+        limbs.append(limb_stability_pct(data, present))
         per_person.append({"person": data.person_id, "frames": int(len(present)),
-                           **_error_figures(session, errors["reprojection"], errors["selected"], errors["loco"])})
+                           **_error_figures(cameras, joints, **errors), **_limb_figures(limbs[-1])})
         for name, values in errors.items():
             if values is not None:
                 every[name].append(values)
     joined = {name: np.concatenate(values) if values else None for name, values in every.items()}
-    figures.update(_error_figures(session, joined["reprojection"], joined["selected"], joined["loco"]))
+    pooled_limbs = {limb: _median_or_none(np.array([np.nan if s[limb] is None else s[limb] for s in limbs]))
+                    for limb in limbs[0]}
+    figures.update(_error_figures(cameras, joints, **joined))
+    figures.update(_limb_figures(pooled_limbs))
     figures["persons"] = per_person
     return figures
 

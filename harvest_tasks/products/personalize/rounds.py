@@ -8,7 +8,10 @@ Files (beside the session's zarr store, like the report)::
     <store>/<session_id>.models/round-<k+1>-<key>.json   key, arm, config, frames, figures, model spec
     <store>/<session_id>.models/round-<k+1>.json         the latest of those records
 
-The key hashes round k's annotations of every person (means, selection, peaks, crops, presence),
+The fine-tuning sees the fine-tune frames only: their crops, and for `ps-sel` the selection
+re-ranked over them (`training_selection`), not the round's stored one, which ranks every frame.
+
+The key hashes round k's annotations of every person (means, covariances, selection, peaks, crops, presence),
 the stage keys that produced them, the split and the `PersonalizeConfig`: rerunning with the same
 inputs reuses the checkpoint. For a local store the next round's model spec names the checkpoint
 in the store; for s3:// or memory:// stores the checkpoint is written there and a copy cached
@@ -36,20 +39,22 @@ from harvest_tasks.names import safe_file_name
 from harvest_tasks.products.personalize.config import PersonalizeConfig
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune
-from harvest_tasks.products.personalize.targets import view_annotations
+from harvest_tasks.products.personalize.targets import training_selection, view_annotations
 from harvest_tasks.products.report._io import join, read_bytes, write_bytes
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.store.done import stage_record
 from harvest_tasks.store.uris import local_path
 from harvest_tasks.products.rounds import finished_round_group
-from storage_schemas.configs import PipelineConfig
+from storage_schemas.configs import PipelineConfig, SelectionConfig
 
 __all__ = [
     "PERSONALIZE_VERSION", "PersonalizeResult", "split_frames", "models_dir", "spec_with_checkpoint",
     "next_round_config", "personalize_round", "check_personalizable",
 ]
 
-PERSONALIZE_VERSION = 1  # bumped when the fine-tuning maths changes: old checkpoints are retrained
+# bumped when the fine-tuning maths changes: old checkpoints are retrained (2: ps-sel's selection
+# ranked over the fine-tune frames only)
+PERSONALIZE_VERSION = 2
 
 Progress = Callable[[str, int, int], None]
 
@@ -67,6 +72,7 @@ class PersonalizeResult(BaseModel):
     annotations: int  # view-joints that carried a target
     train_frames: list[int]
     heldout_frames: list[int]
+    selection: dict = {}  # the ps-sel selection's rule, fraction, the frames it ranked, joints selected
     reused: bool
     figures: dict = {}
 
@@ -107,11 +113,13 @@ def check_personalizable(session: Session) -> None:
             "personalisation fine-tunes the 2D model on the video frames, so it needs videos/<camera>.mp4")
 
 
-# Every person's annotations and crops, and who is where (the arrays a round has of these).
-ANNOTATION_ARRAYS = ("mean", "selected", "peaks", "rois", "present", "members", "crop_rois")
+# Every person's annotations and crops, and who is where (the arrays a round has of these); the
+# covariances rank the fine-tune frames' selection.
+ANNOTATION_ARRAYS = ("mean", "cov", "selected", "peaks", "rois", "present", "members", "crop_rois")
 
 
-def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, base_sha: str, lr: float) -> str:
+def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, base_sha: str, lr: float,
+                    selection: SelectionConfig) -> str:
     digest = hashlib.sha256()
     for name in (n for n in ANNOTATION_ARRAYS if n in group):
         digest.update(name.encode())
@@ -119,6 +127,7 @@ def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, 
     for stage in ("evidence", "selection"):
         digest.update(json.dumps(stage_record(group, stage), sort_keys=True).encode())
     digest.update(np.asarray(frames_train, np.int64).tobytes())
+    digest.update(json.dumps(selection.model_dump(mode="json"), sort_keys=True).encode())
     digest.update(f"{config.digest()}|{lr!r}|{base_sha}|{PERSONALIZE_VERSION}".encode())
     return digest.hexdigest()[:16]
 
@@ -163,13 +172,15 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
                          f"{base_spec} now loads {model.weights_sha256[:12]}: the checkpoint changed; rerun round {round_index}")
     num_frames = group["mean"].shape[0]
     train, heldout = split_frames(num_frames, pconfig)
-    annotations = view_annotations(group, session.rig, train, pconfig.arm, model.heatmap_size, pconfig.hm_fraction)
+    selected = training_selection(group, train, config.selection)
+    annotations = view_annotations(group, session.rig, train, pconfig.arm, model.heatmap_size, pconfig.hm_fraction,
+                                   selected=selected)
     if annotations.count < pconfig.min_annotations:
         raise HarvestError(f"session {sid} round {round_index}: {annotations.count} {pconfig.arm} annotations on the "
                          f"{len(train)} fine-tune frames, fewer than min_annotations={pconfig.min_annotations}: "
                          "not fine-tuning")
     learning_rate = pconfig.learning_rate_for(base_spec)
-    key = _annotation_key(group, train, pconfig, model.weights_sha256, learning_rate)
+    key = _annotation_key(group, train, pconfig, model.weights_sha256, learning_rate, config.selection)
     name = f"round-{round_index + 1}"
     folder = models_dir(store_uri, sid)
     # Records are named by key (inputs + config), checkpoints by content: a model another arm or
@@ -222,6 +233,8 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
         checkpoint=ckpt_uri, model_spec=spec_with_checkpoint(base_spec, local), base_model=base_spec,
         weights_sha256=sha, annotations=annotations.count, train_frames=[int(frame_start + f) for f in train],
         heldout_frames=[int(frame_start + f) for f in heldout], reused=False,
+        selection={"rule": config.selection.rule, "fraction": config.selection.fraction, "ranked_over": "fine-tune frames",
+                   "selected_joints": int(selected.sum())},
         figures={**figures, "total_seconds": round(time.perf_counter() - started, 2), "views": len(data)},
     )
     record = result.model_dump(mode="json")

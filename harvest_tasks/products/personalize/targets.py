@@ -1,7 +1,9 @@
 """Fine-tuning targets: where each joint is in each view's heatmap, and whether it counts.
 
-* `ps-sel` (the paper): the round's selected 3D joints (PS marginal means) projected into every
-  view, through the lens and the stored ROI, into heatmap pixels; unselected joints are masked.
+* `ps-sel` (the paper): the selected 3D joints (PS marginal means) projected into every view,
+  through the lens and the stored ROI, into heatmap pixels; unselected joints are masked. The
+  fine-tuning passes the selection re-ranked over its own frames (`training_selection`): the
+  round's stored one ranks each joint type over every frame, held-out ones included.
 * `ps`: every PS joint projected (no selection).
 * `hm`: each view's own heatmap maxima (the 2D model's argmax, sub-pixel), every joint.
 * `hm-sel`: heatmap maxima, per joint type the `hm_fraction` of (frame, view) maxima with the
@@ -26,13 +28,14 @@ from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.personalize.config import ARMS
-from harvest_tasks.selection.rules import select_most_confident
+from harvest_tasks.selection.rules import select, select_most_confident
 from harvest_tasks.store.reads import read_array
 from harvest_tasks.evidence import round_evidence
 from harvest_tasks.products.rounds import RoundData
+from storage_schemas.configs import SelectionConfig
 
 __all__ = ["ViewAnnotations", "every_person_rois", "gaussian_heatmaps", "person_rows", "project_to_heatmaps",
-           "view_annotations"]
+           "training_selection", "view_annotations"]
 
 
 def gaussian_heatmaps(points: np.ndarray, size: int, sigma: float = 1.0) -> np.ndarray:
@@ -62,16 +65,19 @@ def project_to_heatmaps(rig: CameraGroup, points: np.ndarray, rois: np.ndarray) 
     return np.where(ok[..., None], uv, np.nan), ok
 
 
-def person_rows(round_group: zarr.Group, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The (frame, person) pairs of store-local `frames` where the person is present, frame by frame:
-    (N,) indices into `frames` and (N,) indices along the person axis. A round without `present`
-    (written by hand) is one subject in every frame."""
+def present_rows(round_group: zarr.Group, frames: np.ndarray) -> np.ndarray:
+    """(len(frames), P) bool: whether each person is present in store-local `frames` (a round
+    without `present`, written by hand, is one subject in every frame)."""
     frames = np.asarray(frames, np.int64)
     if "present" in round_group:
-        present = np.asarray(read_array(round_group["present"], frames), bool)
-    else:
-        present = np.ones((len(frames), RoundData.num_persons(round_group)), bool)
-    return np.nonzero(present)
+        return np.asarray(read_array(round_group["present"], frames), bool)
+    return np.ones((len(frames), RoundData.num_persons(round_group)), bool)
+
+
+def person_rows(round_group: zarr.Group, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (frame, person) pairs of store-local `frames` where the person is present, frame by frame:
+    (N,) indices into `frames` and (N,) indices along the person axis."""
+    return np.nonzero(present_rows(round_group, frames))
 
 
 def every_person_rois(round_group: zarr.Group, frames: np.ndarray) -> np.ndarray:
@@ -84,6 +90,31 @@ def every_person_rois(round_group: zarr.Group, frames: np.ndarray) -> np.ndarray
     if rois[0] is None:
         raise HarvestError(f"round {round_group.path} has no crops (rois): it was harvested from keypoints")
     return np.stack(rois, axis=1)
+
+
+def training_selection(round_group: zarr.Group, frames: np.ndarray, config: SelectionConfig) -> np.ndarray:
+    """(len(frames), P, J) bool: the selection stage's rule (`config`) ranked over store-local
+    `frames` only, per person over those of them it is present in; an empty joint (NaN
+    covariance) is never selected.
+
+    The stored `selected` ranks each joint type over every frame of the round, so held-out frames
+    would move the cut between the training frames' selected and unselected joints; ranking here
+    keeps them out of the training targets without changing what a harvest stores."""
+    frames = np.asarray(frames, np.int64)
+    covariance = np.asarray(read_array(round_group["cov"], frames), np.float64)  # (F, P, J, 3, 3)
+    present = present_rows(round_group, frames)
+    valid = np.isfinite(covariance).all(axis=(-1, -2))
+    # a view a person is not seen in has NaN scores: fmax passes them over
+    scores = (np.fmax.reduce(np.asarray(read_array(round_group["peaks"], frames), np.float64)[..., 2], axis=2)
+              if config.rule == "heatmap_max" else None)
+    selected = np.zeros(valid.shape, bool)
+    for person in range(valid.shape[1]):
+        rows = present[:, person]
+        with np.errstate(invalid="ignore"):  # the determinants of empty joints' NaN covariances
+            selected[rows, person] = select(
+                config.rule, config.fraction, covariance=covariance[rows, person],
+                heatmap_scores=None if scores is None else scores[rows, person], valid=valid[rows, person])
+    return selected
 
 
 @dataclass
@@ -103,9 +134,10 @@ class ViewAnnotations:
 
 
 def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarray, arm: str,
-                     heatmap_size: int, hm_fraction: float = 0.7) -> ViewAnnotations:
+                     heatmap_size: int, hm_fraction: float = 0.7, selected: np.ndarray | None = None) -> ViewAnnotations:
     """The targets of one arm (module doc) for every present person on store-local `frames` of a
-    harvested round."""
+    harvested round. `selected` (len(frames), P, J): the ps-sel selection (`training_selection`);
+    None: the round's stored one."""
     if arm not in ARMS:
         raise ValueError(f"unknown personalisation arm {arm!r}; choose from {', '.join(ARMS)}")
     frames = np.asarray(frames, dtype=np.int64)
@@ -118,7 +150,8 @@ def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarr
     if arm in ("ps-sel", "ps"):
         uv, mask = project_to_heatmaps(rig, of_rows("mean", np.float64), rois)
         if arm == "ps-sel":
-            mask &= of_rows("selected", bool)[:, None]
+            chosen = of_rows("selected", bool) if selected is None else np.asarray(selected, bool)[rows, persons]
+            mask &= chosen[:, None]
     else:
         peaks = of_rows("peaks", np.float64)  # (N, C, J, 3)
         uv = apply_affine(rois[:, :, None], peaks[..., :2])
