@@ -1,11 +1,16 @@
-"""Personalisation on the real demo session (docs/method.md, Personalisation).
+"""Personalisation of a video session, by default the single-person demo (docs/method.md,
+Personalisation), every arm unless `--arms` names some.
 
-Round 0 harvest with the generic BlazePose-Full; fine-tune it on round 0's annotations of the
-fine-tune frames only (alternate blocks of frames); harvest round 1 with the fine-tuned model; then,
-on the HELD-OUT frames only, compare round 0 and round 1:
+Round 0 harvest with the generic model; fine-tune it on round 0's annotations of the fine-tune
+frames only (alternate blocks of frames; ps-sel's selection ranked over those frames alone);
+harvest round 1 with the fine-tuned model; then, on the HELD-OUT frames only, compare round 0 and
+round 1, over every person and per person:
 
 * leave-one-camera-out 2D error: each view's heatmap peaks against the projection of the pose
-  harvested from the other cameras (image pixels);
+  harvested from the other cameras (image pixels), also per joint;
+* limb-length stability: per limb, std / median of its length over the held-out frames (%);
+* camera agreement: per pair of cameras, the joint triangulated from their two heatmap peaks,
+  reprojected into both (image pixels), also per joint;
 * reprojection error: the round's pose projected into every view against that view's peaks;
 * target agreement: each model on the same round-0 crops against the same round-0 ps-sel targets
   (heatmap MSE, peak-to-target distance in heatmap pixels).
@@ -16,12 +21,13 @@ produce: the generic model's round-0 harvest from all four cameras (3D error in 
 the left-out cameras, which no round saw) -- the paper's accuracy check, with the 4-camera harvest
 standing in for the ground truth the demo does not have.
 
-    .venv/bin/python bench/bench_personalize.py [--arms ps-sel,ps,hm-sel,hm] [--epochs 4] [--loco-stride 1]
-                                                [--cameras cam01,cam02]
+    .venv/bin/python bench/bench_personalize.py [--session DIR] [--arms ps-sel,ps,hm-sel,hm] [--epochs 4]
+                                                [--loco-stride 1] [--cameras cam01,cam02]
 
 Each arm harvests into its own store (a copy of the round-0 store), so the arms never overwrite each
-other; reruns reuse every finished stage and checkpoint. Prints one JSON object on stdout, progress
-on stderr.
+other; reruns reuse every finished stage and checkpoint. Prints one JSON object on stdout (its
+`heldout` holds, per arm, round 0 against round 1 over every person and per person), and progress
+and a Markdown table of that comparison on stderr.
 """
 
 from __future__ import annotations
@@ -125,10 +131,63 @@ def deltas(before: dict, after: dict) -> dict:
     return out
 
 
+COMPARED = ("loco_median_px", "limb_stability_pct_median", "camera_agreement_median_px")
+LOCO_TARGET_PCT = -10.0  # issue 21: at least 10 % less held-out leave-one-camera-out error
+
+
+def change_pct(before: float | None, after: float | None) -> float | None:
+    """100 * (after - before) / before; None where either is missing or before is 0."""
+    if before is None or after is None or before == 0:
+        return None
+    return round(100 * (after - before) / before, 2)
+
+
+def compare_figures(before: dict, after: dict) -> dict:
+    """Round 0 against round 1 (held-out figures of one scope: the round's or one person's): each
+    of COMPARED before, after and its change in %; and per joint (LOCO, camera agreement) and per
+    limb (stability) the change in %."""
+    out = {name: {"round0": before.get(name), "round1": after.get(name),
+                  "change_pct": change_pct(before.get(name), after.get(name))} for name in COMPARED}
+    for name in ("loco_median_px_per_joint", "camera_agreement_median_px_per_joint", "limb_stability_pct"):
+        if name in before and name in after:
+            out[f"{name}_change_pct"] = {key: change_pct(value, after[name].get(key)) for key, value in before[name].items()}
+    return out
+
+
+def heldout_comparison(round0: dict, round1: dict) -> dict:
+    """Round 0 against round 1 over every person (`all`, and whether its LOCO fell by
+    LOCO_TARGET_PCT) and per person, matched by track id (a person only one round found is left out)."""
+    later = {person["person"]: person for person in round1.get("persons", [])}
+    pooled = compare_figures(round0, round1)
+    change = pooled["loco_median_px"]["change_pct"]
+    return {"all": pooled, "loco_target_met": None if change is None else change <= LOCO_TARGET_PCT,
+            "persons": {str(person["person"]): compare_figures(person, later[person["person"]])
+                        for person in round0.get("persons", []) if person["person"] in later}}
+
+
+def markdown_table(arms: dict) -> str:
+    """One row per arm and scope (all, person <id>): round 0 -> round 1 (change %) of COMPARED."""
+    def cell(figure: dict) -> str:
+        if figure["round0"] is None or figure["round1"] is None:
+            return "-"
+        change = "" if figure["change_pct"] is None else f" ({figure['change_pct']:+.1f} %)"
+        return f"{figure['round0']:.2f} -> {figure['round1']:.2f}{change}"
+
+    lines = ["| arm | who | LOCO median px | limb stability median % | camera agreement median px |",
+             "|---|---|---|---|---|"]
+    for arm, comparison in arms.items():
+        scopes = [("all", comparison["all"])] + [(f"person {who}", c) for who, c in comparison["persons"].items()]
+        for who, figures in scopes:
+            lines.append(f"| {arm} | {who} | " + " | ".join(cell(figures[name]) for name in COMPARED) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/harvest-bench-personalize"))
-    parser.add_argument("--arms", default="ps-sel", help=f"comma-separated, of {','.join(ARMS)}")
+    parser.add_argument("--session", type=Path, default=None,
+                        help="a video session dir; default: the single-person demo, written under --workdir")
+    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, of {','.join(ARMS)} (default: all)")
     parser.add_argument("--epochs", type=int, default=4)
     parser.add_argument("--learning-rate", type=float, default=None)
     parser.add_argument("--max-train-frames", type=int, default=None)
@@ -141,18 +200,20 @@ def main() -> None:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     started = time.perf_counter()
 
-    session_path = build_demo_session(args.workdir)
+    session_path = args.session.resolve() if args.session else build_demo_session(args.workdir)
     session = load_session(session_path)
     config = PipelineConfig()
-    base_store = str(args.workdir / "store-round0")
+    # the demo's stores keep their names (bench_single_view reads store-round0); another session's are its own
+    tag = "" if args.session is None else f"-{session.session_id}"
+    base_store = str(args.workdir / f"store-round0{tag}")
     log("round 0 harvest (generic model)")
     seconds = {"round0_harvest": harvest_round(session, base_store, config, 0)}
-    reference, tag = None, ""
+    reference = None
     if args.cameras:
         cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
         reference = (session, finished_round_group(base_store, session.session_id, 0))
         session = load_session(camera_subset_session(session_path, cameras))
-        tag = "-" + "-".join(cameras)
+        tag += "-" + "-".join(cameras)
         base_store = str(args.workdir / f"store-round0{tag}")
         log(f"round 0 harvest from {cameras} (generic model)")
         seconds["round0_subset_harvest"] = harvest_round(session, base_store, config, 0)
@@ -191,6 +252,7 @@ def main() -> None:
         result["arms"][arm] = {
             "annotations": tuned.annotations, "reused_checkpoint": tuned.reused, "fine_tune": tuned.figures,
             "round1": round1, "round1_minus_round0": deltas(round0, round1),
+            "heldout": heldout_comparison(round0, round1),
             "seconds": {"fine_tune": fine_tune_s, "round1_harvest": harvest_s,
                         "round1_evaluation": round(time.perf_counter() - t, 1)},
         }
@@ -202,6 +264,7 @@ def main() -> None:
             for figure in ("reference_3d_mean_mm", "unseen_camera_median_px"):
                 result[f"ranking_by_{figure}"] = sorted(result["arms"], key=lambda a: result["arms"][a]["round1"]["reference"][figure])
     result["seconds"] = {**seconds, "total": round(time.perf_counter() - started, 1)}
+    print(markdown_table({arm: v["heldout"] for arm, v in result["arms"].items()}), file=sys.stderr, flush=True)
     print(json.dumps(result))
 
 
