@@ -1,6 +1,7 @@
 """The personalisation flow (docs/method.md, Personalisation): wiring only. For each session:
 harvest round 0, then `rounds` times fine-tune the 2D model on round k's annotations (fine-tune
-frames only) and harvest round k+1 with it; every round is evaluated on the held-out frames."""
+frames only, their selection ranked over them alone) and harvest round k+1 with it; every round is
+evaluated on the held-out frames (LOCO, reprojection, camera agreement, limb-length stability)."""
 
 from __future__ import annotations
 
