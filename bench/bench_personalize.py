@@ -150,7 +150,8 @@ def compare_figures(before: dict, after: dict) -> dict:
                   "change_pct": change_pct(before.get(name), after.get(name))} for name in COMPARED}
     for name in ("loco_median_px_per_joint", "camera_agreement_median_px_per_joint", "limb_stability_pct"):
         if name in before and name in after:
-            out[f"{name}_change_pct"] = {key: change_pct(value, after[name].get(key)) for key, value in before[name].items()}
+            out[f"{name}_change_pct"] = {key: change_pct(value, after[name].get(key))
+                                         for key, value in before[name].items()}
     return out
 
 

@@ -47,5 +47,6 @@ __all__ = [
     "augment_sample", "augmentation_affine", "camera_agreement_errors", "check_personalizable",
     "fine_tune", "gaussian_heatmaps", "heldout_figures", "limb_stability_pct", "loco_errors", "masked_heatmap_loss",
     "models_dir", "next_round_config", "personalize_round", "project_to_heatmaps", "read_context_crops",
-    "reprojection_errors", "spec_with_checkpoint", "split_frames", "training_selection", "training_step", "view_annotations",
+    "reprojection_errors", "spec_with_checkpoint", "split_frames", "training_selection", "training_step",
+    "view_annotations",
 ]

@@ -33,7 +33,7 @@ class PersonalizeConfig(BaseModel):
 
     Hold-out: the round's frames are cut into blocks of ``block_frames``; every ``holdout_every``-th
     block (counting from ``holdout_offset``) is held out, never fine-tuned on, and is where the
-    rounds are compared.
+    rounds are compared; ``ps-sel``'s selection is ranked over the fine-tune frames alone.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)

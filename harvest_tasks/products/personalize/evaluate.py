@@ -14,11 +14,11 @@ never used for fine-tuning).
 * Limb-length stability: per limb, the standard deviation of its length in the round's poses over
   the frames, in percent of its median length.
 
-LOCO and reprojection measure agreement with the round's own harvest, so they favour arms that train on more
-joints whatever those joints' accuracy. `reference_figures` measures against something the round
-did not produce: a reference harvest of the same recording from more cameras (the cameras a
-`cameras` list in session.toml left out), in 3D, and in the left-out cameras' images, which the
-round neither fine-tuned on nor harvested from.
+LOCO and reprojection measure agreement with the round's own harvest, so they favour arms that
+train on more joints whatever those joints' accuracy. `reference_figures` measures against
+something the round did not produce: a reference harvest of the same recording from more cameras
+(the cameras a `cameras` list in session.toml left out), in 3D, and in the left-out cameras'
+images, which the round neither fine-tuned on nor harvested from.
 """
 
 from __future__ import annotations
@@ -38,8 +38,9 @@ from harvest_tasks.session.loading import Session
 from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import PipelineConfig
 
-__all__ = ["loco_errors", "reprojection_errors", "camera_agreement_errors", "limb_stability_pct", "heldout_figures", "target_agreement", "round_crop_heatmaps",
-           "reference_joint_errors", "unseen_camera_errors", "reference_figures"]
+__all__ = ["loco_errors", "reprojection_errors", "camera_agreement_errors", "limb_stability_pct", "heldout_figures",
+           "target_agreement", "round_crop_heatmaps", "reference_joint_errors", "unseen_camera_errors",
+           "reference_figures"]
 
 
 def _stats(errors: np.ndarray, prefix: str) -> dict[str, float]:

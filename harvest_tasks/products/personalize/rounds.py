@@ -233,8 +233,8 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
         checkpoint=ckpt_uri, model_spec=spec_with_checkpoint(base_spec, local), base_model=base_spec,
         weights_sha256=sha, annotations=annotations.count, train_frames=[int(frame_start + f) for f in train],
         heldout_frames=[int(frame_start + f) for f in heldout], reused=False,
-        selection={"rule": config.selection.rule, "fraction": config.selection.fraction, "ranked_over": "fine-tune frames",
-                   "selected_joints": int(selected.sum())},
+        selection={"rule": config.selection.rule, "fraction": config.selection.fraction,
+                   "ranked_over": "fine-tune frames", "selected_joints": int(selected.sum())},
         figures={**figures, "total_seconds": round(time.perf_counter() - started, 2), "views": len(data)},
     )
     record = result.model_dump(mode="json")

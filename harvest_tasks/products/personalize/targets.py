@@ -134,7 +134,8 @@ class ViewAnnotations:
 
 
 def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarray, arm: str,
-                     heatmap_size: int, hm_fraction: float = 0.7, selected: np.ndarray | None = None) -> ViewAnnotations:
+                     heatmap_size: int, hm_fraction: float = 0.7,
+                     selected: np.ndarray | None = None) -> ViewAnnotations:
     """The targets of one arm (module doc) for every present person on store-local `frames` of a
     harvested round. `selected` (len(frames), P, J): the ps-sel selection (`training_selection`);
     None: the round's stored one."""
