@@ -63,8 +63,12 @@ class VideoPeople(PeopleCrops):
                 if chunk > 0 and done[chunk - 1]:
                     expected = expected_people(ctx, read_array(keypoints2d, local.start - 1))
                 for i, frame in enumerate(frames):
-                    found = frame_people(prefetch.get(frame), detector, model, joints, most, expected=expected,
-                                         up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
+                    images = prefetch.get(frame)
+                    # The decoder waits while the networks run: on 2 cores a thread beside torch's
+                    # pool stalls it (heatmaps/inference.py).
+                    with prefetch.paused():
+                        found = frame_people(images, detector, model, joints, most, expected=expected,
+                                             up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
                     for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
                         check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
                                              session.skeleton.joint_names)
