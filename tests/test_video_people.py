@@ -36,10 +36,10 @@ class _Detector:
         self.centres_per_view = centres_per_view
         self.calls = []
 
-    def detect(self, image_rgb, min_score=0.5, max_detections=None):
-        view = int(image_rgb[0, 0, 0])
-        self.calls.append(max_detections)
-        return [_Detection(c) for c in self.centres_per_view[view]][:max_detections]
+    def detect_many(self, images_rgb, min_score=0.5, max_detections=None):
+        views = [int(image[0, 0, 0]) for image in images_rgb]
+        self.calls += [(view, max_detections) for view in views]
+        return [[_Detection(c) for c in self.centres_per_view[view]][:max_detections] for view in views]
 
 
 def _image(view, spots):
@@ -68,7 +68,7 @@ def test_each_detection_is_one_person_at_its_heatmap_peak():
             cell = roi @ np.array([*spot, 1.0])
             peak = np.unravel_index(np.argmax(person_maps[0]), person_maps[0].shape)[::-1]
             np.testing.assert_allclose(peak, cell, atol=1.0)
-    assert detector.calls == [4, 4, 4]
+    assert detector.calls == [(0, 4), (1, 4), (2, 4)]
 
 
 def test_max_people_keeps_the_best_detections():
@@ -129,3 +129,54 @@ def test_tiles_find_a_person_too_small_for_the_whole_image_once():
     found = tile_detections(image, detector, 0.5, [main])
     assert len(detector.tiles) > 1 and len(found) == 1
     np.testing.assert_allclose([found[0].x_center, found[0].y_center], [80, 150], atol=1e-6)
+
+
+def _person_at(centre, spread=(30, 40)):
+    """(6, 2) joints of a person about `centre` in image pixels."""
+    square = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1], [0, 0], [0, 0.5]], float) * spread
+    return square + centre
+
+
+def test_detection_runs_only_where_the_projected_crops_cannot_serve():
+    from harvest_tasks.heatmaps.people import views_to_detect
+
+    size = (640, 480)
+    person, outside = _person_at((200, 150)), _person_at((900, 150))
+    expected = [np.stack([person]),  # projects into the view and was seen there: its crop serves
+                np.stack([person]),  # projects into the view, but the view lost it last frame
+                np.stack([outside]),  # projects outside the image: no crop to make
+                np.zeros((0, 6, 2)),  # nobody yet
+                np.stack([person, outside])]  # one seen inside, one outside: the crop serves
+    seen = [np.array([True]), np.array([False]), np.array([True]), np.zeros(0, bool), np.array([True, False])]
+    np.testing.assert_array_equal(views_to_detect(expected, seen, [size] * 5), [False, True, True, True, False])
+
+
+def test_a_view_that_skips_detection_finds_its_people_from_their_projections():
+    """The detector sees only the views of `detect`; a view without it finds the same person from
+    the projected crop as a detecting view does from its detection."""
+    spots = [[(200, 150)], [(200, 150)]]
+    model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
+    images = [_image(view, [(200, 150)]) for view in range(2)]
+    expected = [np.stack([_person_at((200, 150))])] * 2
+    detector = _Detector(spots)
+    found = frame_people(images, detector, model, joints=[0], max_people=4, expected=expected,
+                         detect=[False, True])
+    assert detector.calls == [(1, 4)]
+    assert [len(view) for view in found.points] == [1, 1]
+    np.testing.assert_allclose(found.points[0][:, 0, :2], found.points[1][:, 0, :2], atol=2.0)
+    np.testing.assert_allclose(found.points[0][0, 0, :2], [200, 150], atol=2.0)
+    detector.calls.clear()
+    (alone, _) = frame_people(images, detector, model, joints=[0], max_people=4, detect=[False, False]).points
+    assert detector.calls == [] and len(alone) == 0  # nothing expected and no detection: nobody
+
+
+def test_two_overlapping_expected_people_get_a_crop_each_without_detection():
+    """A projected crop stands aside only for a detection: two people whose projections overlap
+    (one behind the other in this view) are both cropped when the detector does not run there."""
+    model = HeatmapModel("brightness", _Brightness(), outputs_logits=False, device="cpu")
+    image = _image(0, [(200, 150), (215, 160)])
+    expected = [np.stack([_person_at((200, 150)), _person_at((215, 160))])]
+    detector = _Detector([[]])
+    (view,) = frame_people([image], detector, model, joints=[0], max_people=4, expected=expected,
+                           detect=[False]).points
+    assert detector.calls == [] and len(view) == 2

@@ -1,7 +1,7 @@
-"""Evidence `video-people`: a video of several people. Each view's 2D people are the detector's and
-the previous frame's people projected from 3D where it missed them, one crop each, with the 2D
-model's heatmaps, ROI and peaks of every crop (heatmaps/people.py). A person's views are the
-heatmaps of its own crop in each view it is in."""
+"""Evidence `video-people`: a video of several people. Each view's 2D people are the previous
+frame's people projected from 3D, and the detector's where those crops cannot serve, one crop
+each, with the 2D model's heatmaps, ROI and peaks of every crop (heatmaps/people.py). A person's
+views are the heatmaps of its own crop in each view it is in."""
 
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ from harvest_tasks.evidence.heatmap_sources import model_joints, pending_video_f
 from harvest_tasks.evidence.people import PeopleCrops, associate_stored_frame, keypoints2d_array
 from harvest_tasks.store.schema import ArraySpec
 
-# Frames (session frame indices divisible by this) on which the detector also searches tiles of
-# each image for people too small for it whole (heatmaps/people.py, tile_detections).
+# Frames (session frame indices divisible by this) on which the detector runs on every view and
+# also searches tiles of each image for people too small for it whole (heatmaps/people.py,
+# tile_detections): people who came in since are found there.
 SEARCH_EVERY = 25
 
 
@@ -34,7 +35,7 @@ class VideoPeople(PeopleCrops):
         return ctx.heatmap_model.weights_sha256
 
     def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
-        from harvest_tasks.heatmaps.people import frame_people
+        from harvest_tasks.heatmaps.people import frame_people, views_to_detect
         from harvest_tasks.heatmaps.shared_models import load_detector
         from harvest_tasks.store.done import done_flags, mark_done
         from harvest_tasks.store.reads import read_array
@@ -51,7 +52,8 @@ class VideoPeople(PeopleCrops):
         most = session.max_view_people
         floor = ctx.config.heatmaps.noise_floor
         done = done_flags(ctx.round, "evidence", ctx.plan.num_chunks)
-        with pending_video_frames(ctx, todo, depth=2) as (_, prefetch):
+        with pending_video_frames(ctx, todo, depth=2) as (sources, prefetch):
+            sizes = [source.size for source in sources]
             for n, chunk in enumerate(todo):
                 local, frames = ctx.plan.chunk(chunk), ctx.plan.session_frames(chunk)
                 block = np.full((len(frames), *keypoints2d.shape[1:]), np.nan, np.float32)
@@ -59,23 +61,25 @@ class VideoPeople(PeopleCrops):
                 block_rois = np.full((len(frames), *crop_rois.shape[1:]), np.nan)
                 # The previous frame's people guide this one's crops; a chunk after a done one starts
                 # from its stored last frame, so a resumed run crops as an uninterrupted one.
-                expected = None
+                expected = seen = None
                 if chunk > 0 and done[chunk - 1]:
-                    expected = expected_people(ctx, read_array(keypoints2d, local.start - 1))
+                    expected, seen = expected_people(ctx, read_array(keypoints2d, local.start - 1))
                 for i, frame in enumerate(frames):
                     images = prefetch.get(frame)
+                    search = frame % SEARCH_EVERY == 0
+                    detect = None if expected is None or search else views_to_detect(expected, seen, sizes)
                     # The decoder waits while the networks run: on 2 cores a thread beside torch's
                     # pool stalls it (heatmaps/inference.py).
                     with prefetch.paused():
                         found = frame_people(images, detector, model, joints, most, expected=expected,
-                                             up_joints=up_joints, search=frame % SEARCH_EVERY == 0)
+                                             up_joints=up_joints, search=search, detect=detect)
                     for view, (people, maps, rois) in enumerate(zip(found.points, found.heatmaps, found.rois)):
                         check_heatmap_values(maps[None], frame, [session.camera_names[view]] * len(maps),
                                              session.skeleton.joint_names)
                         block[i, view, :len(people)] = people
                         block_heatmaps[i, view, :len(people)] = np.where(maps < floor, 0, maps)
                         block_rois[i, view, :len(people)] = rois
-                    expected = expected_people(ctx, block[i])
+                    expected, seen = expected_people(ctx, block[i])
                     ctx.progress(f"people frames {frames.start}-{frames.stop - 1}", i + 1, len(frames))
                 crop_heatmaps[local], crop_rois[local], keypoints2d[local] = block_heatmaps, block_rois, block
                 mark_done(ctx.round, "evidence", ctx.plan.num_chunks, chunk)
@@ -83,15 +87,17 @@ class VideoPeople(PeopleCrops):
                 ctx.progress("evidence", n + 1, len(todo))
 
 
-def expected_people(ctx: RoundContext, views: np.ndarray) -> list[np.ndarray]:
-    """Per view (P, J, 2), the 3D people of one frame's stored 2D people (C, K, J, 3) projected into it."""
+def expected_people(ctx: RoundContext, views: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The 3D people of one frame's stored 2D people (C, K, J, 3): per view, their projections into
+    it (P, J, 2) and whether each had one of its 2D people (P,) bool."""
     found = associate_stored_frame(ctx, views)
     if not found:
-        return [np.zeros((0, views.shape[2], 2)) for _ in views]
+        return [np.zeros((0, views.shape[2], 2)) for _ in views], [np.zeros(0, bool) for _ in views]
     joints3d = np.stack([person.joints for person in found])  # (P, J, 3)
     pixels, depth = ctx.session.rig.project_with_depth(np.nan_to_num(joints3d))
     visible = (depth > 0) & np.isfinite(joints3d).all(-1)[None]
-    return list(np.where(visible[..., None], pixels, np.nan))
+    seen = np.array([[view in person.members for person in found] for view in range(len(views))], bool)
+    return list(np.where(visible[..., None], pixels, np.nan)), list(seen)
 
 
 EVIDENCE = VideoPeople()

@@ -1,5 +1,6 @@
-"""Every person in one frame of a multi-camera video: per view, the detector's people and the
-people of the previous frame projected from their 3D estimate where the detector missed them, the
+"""Every person in one frame of a multi-camera video: per view, the people of the previous frame
+projected from their 3D estimate, and the detector's people where those crops cannot serve (a
+view nobody projects into, or one that lost a person projecting into it: `views_to_detect`), the
 2D model on each one's crop, its heatmaps and their peaks, one 2D person per crop. People are grouped per
 view only, like the 2D keypoints a user brings; the `persons` stage associates them across views
 and tracks them (docs/method.md, Several people). A one-subject video session follows its subject
@@ -34,18 +35,44 @@ def _covered(points: np.ndarray, rois: Sequence[Roi]) -> bool:
     return any(low[0] <= roi.x_center <= high[0] and low[1] <= roi.y_center <= high[1] for roi in rois)
 
 
+def _inside(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(..., J) bool: which image points (..., J, 2) (NaN: behind the camera or unknown) lie in a
+    (width, height) image."""
+    width, height = size
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(points).all(-1) & (points[..., 0] >= 0) & (points[..., 0] < width) \
+            & (points[..., 1] >= 0) & (points[..., 1] < height)
+
+
+def views_to_detect(expected: Sequence[np.ndarray], seen: Sequence[np.ndarray],
+                    sizes: Sequence[tuple[int, int]]) -> np.ndarray:
+    """(C,) bool: the views whose projected crops cannot serve, so the detector runs there: no
+    expected person projects into the view (MIN_PROJECTED_JOINTS inside its image: no crop to
+    make, or no 3D people yet), or one that does was not among the view's 2D people of the previous
+    frame (its crop lost it there, as a one-subject tracker's view re-detects). Elsewhere the
+    projected crops follow everyone already found, and the tile search finds newcomers.
+
+    expected: per view (P, J, 2) the previous frame's 3D people projected into it; seen: per view
+    (P,) bool, whether each person had one of that view's 2D people; sizes: per view (width, height).
+    """
+    detect = []
+    for points, was_seen, size in zip(expected, seen, sizes):
+        projects = _inside(points, size).sum(-1) >= MIN_PROJECTED_JOINTS  # (P,)
+        detect.append(not projects.any() or bool((projects & ~np.asarray(was_seen, bool)).any()))
+    return np.array(detect, bool)
+
+
 def projected_rois(expected: np.ndarray, size: tuple[int, int], found: Sequence[Roi], up_joints) -> list[Roi]:
-    """Crops for the expected people of one view that no crop in `found` covers.
+    """Crops for the expected people of one view that no detection in `found` covers; each gets
+    its own, also where two overlap (one behind the other in this view: two people).
 
     expected (P, J, 2): people's joints projected into the view (NaN: behind it or unknown); size
     (width, height); up_joints: (lower, upper) joint index lists whose means point up in a crop.
     """
     rois = []
-    width, height = size
     for points in expected:
-        inside = np.isfinite(points).all(-1) & (points[:, 0] >= 0) & (points[:, 0] < width) \
-            & (points[:, 1] >= 0) & (points[:, 1] < height)
-        if inside.sum() < MIN_PROJECTED_JOINTS or _covered(points[inside], [*found, *rois]):
+        inside = _inside(points, size)
+        if inside.sum() < MIN_PROJECTED_JOINTS or _covered(points[inside], found):
             continue
         up = None
         if all(len(index) for index in up_joints) and np.isfinite(points[[*up_joints[0], *up_joints[1]]]).all():
@@ -99,22 +126,28 @@ def tile_detections(image_rgb: np.ndarray, detector, min_score: float, found: Se
 
 def frame_people(images_bgr: Sequence[np.ndarray], detector, model, joints: Sequence[int], max_people: int,
                  min_score: float = 0.5, expected: Sequence[np.ndarray] | None = None,
-                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ()), search: bool = False) -> ViewPeople:
+                 up_joints: tuple[Sequence[int], Sequence[int]] = ((), ()), search: bool = False,
+                 detect: Sequence[bool] | None = None) -> ViewPeople:
     """Per view, the 2D people of one frame, one crop each (the model's channels `joints`, in that
-    order), at most `max_people` per view: the detections, best first, then crops of the `expected`
-    people (per view (P, J, 2) projections of the previous frame's 3D people, in skeleton joint
-    order) that no detection covers; with `search`, then people only the detector on tiles of the
-    image finds (`tile_detections`).
+    order), at most `max_people` per view: the detections, best first, in the views of `detect`
+    ((C,) bool; None: every view), then crops of the `expected` people (per view (P, J, 2)
+    projections of the previous frame's 3D people, in skeleton joint order) that no detection
+    covers; with `search`, then people only the detector on tiles of the image finds
+    (`tile_detections`), in every view.
 
     images_bgr: one OpenCV BGR image per view; detector: a `BlazePoseDetector`; model: a
-    `HeatmapModel`. All views' crops go through the model in one batch.
+    `HeatmapModel`. The detecting views' images go through the detector in one batch, and all
+    views' crops through the model in one batch.
     """
+    detect = np.ones(len(images_bgr), bool) if detect is None else np.asarray(detect, bool)
+    images_rgb = [cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if detect[view] or search else None
+                  for view, image in enumerate(images_bgr)]
+    detected = iter(detector.detect_many([images_rgb[view] for view in np.flatnonzero(detect)],
+                                         min_score=min_score, max_detections=max_people))
     rois, owners = [], []
-    for view, image in enumerate(images_bgr):
+    for view, (image, image_rgb) in enumerate(zip(images_bgr, images_rgb)):
         height, width = image.shape[:2]
-        image_rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-        found = [detection.to_roi(width, height) for detection in detector.detect(
-            image_rgb, min_score=min_score, max_detections=max_people)]
+        found = [detection.to_roi(width, height) for detection in next(detected)] if detect[view] else []
         if expected is not None and len(expected[view]):
             found += projected_rois(expected[view], (width, height), found, up_joints)
         if search and len(found) < max_people:
