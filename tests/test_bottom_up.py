@@ -19,7 +19,7 @@ from harvest_tasks.multiperson.bottom_up import (
     bottom_up_people,
     joint_candidates,
     local_maxima,
-    person_crop_heatmaps,
+    view_people_crops,
 )
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
 from harvest_tasks.synthetic.multiperson import ViewNoise, full_frame_roi, make_multiperson_session, view_people
@@ -358,10 +358,22 @@ def _full_frame_cells(crop_rois: np.ndarray, rois: np.ndarray, size: int) -> np.
     return apply_affine(rois, image)
 
 
+def _person_views(heatmaps, rois, people, person, config, crop=PersonPSConfig()):
+    """The PS's views of `person` among people (P, C, J, 3) (NaN where unseen), as a full-frame
+    round makes them: each view's 2D people's crops (`view_people_crops`), then the person's own
+    (`member_crops`: blank, identity roi, where it has no joint) -> (C, J, S, S), (C, 2, 3)."""
+    from harvest_tasks.evidence.people import member_crops
+
+    crops, crop_rois = zip(*[view_people_crops(heatmaps[c], rois[c], people[:, c], config, crop)
+                             for c in range(len(rois))])
+    seen = np.isfinite(people[person, ..., :2]).all(-1).any(-1)  # (C,)
+    return member_crops(np.stack(crops), np.stack(crop_rois), np.where(seen, person, -1))
+
+
 def test_crop_heatmaps_keep_each_person_its_own_peak():
     heatmap, heatmaps, rois, peaks, own, cells = _two_peak_views()
     crop = PersonPSConfig(heatmap_size=16, heatmap_sigma=1e-3)  # no widening: the cells themselves
-    masked = [person_crop_heatmaps(heatmaps, rois, own[p], own[1 - p][:, None], CONFIG, crop) for p in range(2)]
+    masked = [_person_views(heatmaps, rois, np.stack(own), p, CONFIG, crop) for p in range(2)]
     assert masked[0][0].shape == (2, 1, 16, 16) and masked[0][0].dtype == np.float32
     for p in range(2):
         maps, crop_rois = masked[p]
@@ -381,8 +393,6 @@ def test_crop_heatmaps_keep_each_person_its_own_peak():
     full = np.round(_full_frame_cells(crop_rois[1], rois[1], 16)).astype(int)
     within = np.linalg.norm(cells - peaks[0], axis=-1) <= CONFIG.mask_radius
     assert np.allclose(maps[1, 0], np.where(within, heatmap, 0)[full[..., 1], full[..., 0]], atol=1e-6)
-    with pytest.raises(HarvestError, match="person heatmaps"):
-        person_crop_heatmaps(heatmaps, rois, own[0][0], own[1][:, None], CONFIG)
 
 
 def test_crop_heatmaps_of_a_large_person_sample_the_full_frame_maps():
@@ -395,8 +405,8 @@ def test_crop_heatmaps_of_a_large_person_sample_the_full_frame_maps():
     own = np.array([[[20.0, 30.0, 1.0], [50.0, 12.0, 1.0]]])  # two joints 36 cells apart
     heatmaps = np.stack([heatmap, heatmap])[None]  # (C=1, J=2, H, W)
     config = CONFIG.model_copy(update={"mask_radius": 100.0})
-    maps, crop_rois = person_crop_heatmaps(heatmaps, rois, own, np.zeros((1, 0, 2, 3)), config,
-                                           PersonPSConfig(heatmap_size=16, crop_margin=0.25, heatmap_sigma=1e-3))
+    maps, crop_rois = _person_views(heatmaps, rois, own[None], 0, config,
+                                    PersonPSConfig(heatmap_size=16, crop_margin=0.25, heatmap_sigma=1e-3))
     full = _full_frame_cells(crop_rois[0], rois[0], 16)
     assert (np.diff(full[0, :, 0]) > 1).all()  # coarser than the maps
     expected = map_coordinates(heatmap, [full[..., 1], full[..., 0]], order=1, mode="grid-constant", cval=0.0)
@@ -412,8 +422,8 @@ def test_crop_heatmaps_widen_narrow_peaks_keeping_their_place_and_height():
     heatmap = 0.8 * np.exp(-((u - 12.0) ** 2 + (v - 15.0) ** 2) / (2 * 0.5**2))
     rois = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
     own = np.array([[[12.0, 15.0, 0.8]]])
-    maps, crop_rois = person_crop_heatmaps(heatmap[None, None], rois, own, np.zeros((1, 0, 1, 3)), CONFIG,
-                                           PersonPSConfig(heatmap_size=16, heatmap_sigma=2.0))
+    maps, crop_rois = _person_views(heatmap[None, None], rois, own[None], 0, CONFIG,
+                                    PersonPSConfig(heatmap_size=16, heatmap_sigma=2.0))
     peak = np.unravel_index(maps[0, 0].argmax(), maps[0, 0].shape)
     assert np.allclose(apply_affine(crop_rois[0], own[0, :, :2])[0], peak[::-1])
     assert maps[0, 0].max() == pytest.approx(0.8, rel=1e-5)

@@ -112,11 +112,11 @@ def test_products_see_the_views_ps_solved_on(sessions, kind):
 
 def test_full_frame_products_see_each_persons_own_cells(sessions):
     """In a full-frame round, a person's view is the crop the first stage stored for its 2D person:
-    the full-frame maps cut around it to its own cells (what PS solved on), as `person_crop_heatmaps`
-    cuts them from the session's maps, not the whole map, which holds the other person's peaks too."""
+    the session's full-frame maps cut around it to its own cells (what PS solved on, `view_crop`),
+    blank where it is not seen, not the whole map, which holds the other person's peaks too."""
     from harvest_tasks.evidence.checks import read_external_chunk
     from harvest_tasks.evidence.people import other_people
-    from harvest_tasks.multiperson.bottom_up import person_crop_heatmaps
+    from harvest_tasks.multiperson.bottom_up import view_crop
 
     ctx = sessions["full-frame"]
     session, persons_config = ctx.session, ctx.config.persons
@@ -129,12 +129,15 @@ def test_full_frame_products_see_each_persons_own_cells(sessions):
     members = np.asarray(ctx.round["members"][frame], np.int64)  # (P, C)
     own = [person.heatmaps(frame) for person in persons]  # each a crop around the person (C, J, S, S)
     for p, view in enumerate(own):
-        peaks = np.where((members[p] >= 0)[:, None, None],
-                         keypoints2d[np.arange(len(members[p])), np.maximum(members[p], 0)], np.nan)
-        expected, _ = person_crop_heatmaps(whole, rois, peaks, other_people(keypoints2d, members[p]),
-                                           persons_config.bottom_up, persons_config.person_heatmaps)
-        expected = np.where(expected < ctx.config.heatmaps.noise_floor, 0, expected)
-        np.testing.assert_allclose(view, expected, atol=2e-3 * expected.max())  # stored as float16
+        others = other_people(keypoints2d, members[p])
+        for c, k in enumerate(members[p]):
+            if k < 0:
+                assert not view[c].any()
+                continue
+            expected, _ = view_crop(whole[c], rois[c], keypoints2d[c, k], others[c], persons_config.bottom_up,
+                                    persons_config.person_heatmaps)
+            expected = np.where(expected < ctx.config.heatmaps.noise_floor, 0, expected)
+            np.testing.assert_allclose(view[c], expected, atol=2e-3 * expected.max())  # stored as float16
     peak = whole.max(axis=(-1, -2))[..., None, None]
     assert all((view <= peak + 1e-3).all() for view in own)  # nothing but the maps' own values
     assert all(view.sum() < whole.sum() for view in own)  # not the whole maps

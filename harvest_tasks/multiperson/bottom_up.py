@@ -12,8 +12,8 @@ gives them, without its part affinity fields): per-view 2D people found in 3D fr
 4. Each person's supporting candidates are its 2D person in each view, in the skeleton's joint
    order, for `associate_frame`.
 
-`person_crop_heatmaps` then cuts one person's heatmaps out of the full-frame maps onto a crop around
-it, so that another person's peak cannot pull its pictorial structures.
+`view_people_crops` then cuts each view's 2D person its heatmaps out of the full-frame maps onto a
+crop around it, so that another person's peak cannot pull its pictorial structures.
 """
 
 from __future__ import annotations
@@ -276,32 +276,6 @@ def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGrou
             joints[person, joint] = joint_candidates[joint].points[picks[joint]]
     seen = np.isfinite(people2d[..., 0]).sum(-1) >= config.min_view_joints  # (C, K)
     return [people2d[camera, seen[camera]] for camera in range(num_cameras)], joints
-
-
-def person_crop_heatmaps(heatmaps: np.ndarray, rois: np.ndarray, own: np.ndarray, others: np.ndarray,
-                         config: BottomUpConfig = BottomUpConfig(),
-                         crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """One person's heatmaps cut out of full-frame bottom-up ones, on a crop around it, view by view.
-
-    heatmaps (C, J, H, W), rois (C, 2, 3) image -> heatmap affines, own (C, J, 3) this person's 2D
-    joints (x, y px, score; NaN where it has none), others (C, K, J, 3) the other 2D people of each
-    view -> heatmaps (C, J, S, S) float32 and their rois (C, 2, 3): `view_crop` of each view, the
-    whole view blank (identity roi) where the person has no joint.
-    """
-    heatmaps = np.asarray(heatmaps)
-    num_cameras, num_joints = heatmaps.shape[:2]
-    rois, own, others = (np.asarray(a, dtype=np.float64) for a in (rois, own, others))
-    if rois.shape != (num_cameras, 2, 3) or own.shape != (num_cameras, num_joints, 3) or (
-            others.ndim != 4 or others.shape[0] != num_cameras or others.shape[2:] != (num_joints, 3)):
-        raise HarvestError(f"person heatmaps: heatmaps {heatmaps.shape} need rois (C, 2, 3), own (C, J, 3) and "
-                           f"others (C, K, J, 3), got {rois.shape}, {own.shape} and {others.shape}")
-    size = crop.heatmap_size
-    crops = np.zeros((num_cameras, num_joints, size, size), np.float32)
-    crop_rois = np.tile(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), (num_cameras, 1, 1))
-    for view in range(num_cameras):
-        if np.isfinite(own[view, :, :2]).all(-1).any():
-            crops[view], crop_rois[view] = view_crop(heatmaps[view], rois[view], own[view], others[view], config, crop)
-    return crops, crop_rois
 
 
 def view_people_crops(heatmaps: np.ndarray, roi: np.ndarray, people: np.ndarray,
