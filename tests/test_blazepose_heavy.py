@@ -17,7 +17,6 @@ import tarfile
 import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -30,9 +29,9 @@ from harvest_tasks.heatmaps.models.cache import FetchError, IntegrityError, Mode
 from harvest_tasks.heatmaps.models.fetch import MEDIAPIPE_POSE_NPM, MODEL_MEMBERS, pull_models
 from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec
 from storage_schemas.configs import HeatmapConfig
+from test_models_blazepose import assert_heatmap_logits_match, opencv_outputs
 from test_models_blazepose import crops  # noqa: F401 - the fixture: four person crops of the demo
 
-HEATMAP_ATOL = 1e-3  # absolute, on the heatmap logits: the bound the full model's test holds
 HEAVY = MODEL_MEMBERS["pose_landmark_heavy"]
 NPM_FOLDER = HEAVY.cache_folder
 assert NPM_FOLDER == "mediapipe-pose-0.5.1675469404"
@@ -51,18 +50,6 @@ def heavy_files():
     return _real_files("pose_landmark_heavy")
 
 
-def _reference(tflite: Path, crops: np.ndarray) -> dict[str, np.ndarray]:
-    """OpenCV DNN outputs of the original .tflite for each crop (batch 1 each)."""
-    net = cv2.dnn.readNetFromTFLite(str(tflite))
-    names = list(net.getUnconnectedOutLayersNames())
-    refs = {n: [] for n in names}
-    for c in crops:
-        net.setInput(np.ascontiguousarray(to_input_tensor(c).numpy()))
-        for n, v in zip(names, net.forward(names)):
-            refs[n].append(v[0].copy())
-    return {n: np.stack(v) for n, v in refs.items()}
-
-
 @pytest.mark.parametrize("variant", ["blazepose-heavy", "blazepose-lite"])
 def test_conversion_matches_the_original_tflite(variant, crops):  # noqa: F811 - the imported fixture
     from harvest_tasks.heatmaps.models.blazepose import BlazePoseLandmark
@@ -71,16 +58,8 @@ def test_conversion_matches_the_original_tflite(variant, crops):  # noqa: F811 -
     model = BlazePoseLandmark.from_files(files.spec, files.state_dict).eval()
     with torch.inference_mode():
         ours = {k: v.numpy() for k, v in model(to_input_tensor(crops)).items()}
-    reference = _reference(files.tflite, crops)
-
-    hm, ref = ours["heatmap_logits"], reference["Identity_3"]
-    assert hm.shape == ref.shape == (4, 39, 64, 64)
-    diff = np.abs(hm - ref).max()
-    assert diff < HEATMAP_ATOL, f"{variant}: max |logit diff| = {diff}"
-    body = slice(0, 33)
-    ours_peak = hm[:, body].reshape(4, 33, -1).argmax(-1)
-    ref_peak = ref[:, body].reshape(4, 33, -1).argmax(-1)
-    assert (ours_peak == ref_peak).all(), f"argmax differs for {(ours_peak != ref_peak).sum()} landmarks"
+    reference = opencv_outputs(files.tflite, crops)
+    assert_heatmap_logits_match(ours["heatmap_logits"], reference["Identity_3"], variant)
     np.testing.assert_allclose(ours["landmarks"].reshape(4, -1), reference["Identity"], atol=5e-3, rtol=1e-4)
     np.testing.assert_allclose(ours["world_landmarks"].reshape(4, -1), reference["Identity_4"], atol=1e-4)
     np.testing.assert_allclose(ours["pose_presence"], reference["Identity_1"][:, 0], atol=1e-5)

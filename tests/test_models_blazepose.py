@@ -66,10 +66,9 @@ def crops():
     return np.stack(out)
 
 
-@pytest.fixture(scope="module")
-def reference(model_files, crops):
-    """OpenCV DNN outputs of the original .tflite for each crop (batch 1 each)."""
-    net = cv2.dnn.readNetFromTFLite(str(model_files.tflite))
+def opencv_outputs(tflite, crops: np.ndarray) -> dict[str, np.ndarray]:
+    """OpenCV DNN outputs of an original .tflite for each crop (batch 1 each), by output name."""
+    net = cv2.dnn.readNetFromTFLite(str(tflite))
     names = list(net.getUnconnectedOutLayersNames())
     refs = {n: [] for n in names}
     for c in crops:
@@ -79,6 +78,24 @@ def reference(model_files, crops):
     return {n: np.stack(v) for n, v in refs.items()}
 
 
+def assert_heatmap_logits_match(hm: np.ndarray, ref: np.ndarray, label: str = "") -> None:
+    """Our heatmap logits (4, 39, 64, 64) against OpenCV's: within HEATMAP_ATOL, and the same
+    argmax cell for each of the 33 body landmarks."""
+    assert hm.shape == ref.shape == (4, 39, 64, 64)
+    diff = np.abs(hm - ref).max()
+    assert diff < HEATMAP_ATOL, f"{label} max |logit diff| = {diff}"
+    body = slice(0, 33)
+    a = hm[:, body].reshape(4, 33, -1).argmax(-1)
+    b = ref[:, body].reshape(4, 33, -1).argmax(-1)
+    assert (a == b).all(), f"{label} argmax differs for {(a != b).sum()} of {a.size} landmarks"
+
+
+@pytest.fixture(scope="module")
+def reference(model_files, crops):
+    """OpenCV DNN outputs of the original .tflite for each crop (batch 1 each)."""
+    return opencv_outputs(model_files.tflite, crops)
+
+
 @pytest.fixture(scope="module")
 def ours(model, crops):
     with torch.inference_mode():
@@ -86,14 +103,7 @@ def ours(model, crops):
 
 
 def test_heatmap_logits_match_opencv(ours, reference):
-    hm, ref = ours["heatmap_logits"], reference["Identity_3"]
-    assert hm.shape == ref.shape == (4, 39, 64, 64)
-    diff = np.abs(hm - ref).max()
-    assert diff < HEATMAP_ATOL, f"max |logit diff| = {diff}"
-    body = slice(0, 33)
-    a = hm[:, body].reshape(4, 33, -1).argmax(-1)
-    b = ref[:, body].reshape(4, 33, -1).argmax(-1)
-    assert (a == b).all(), f"argmax differs for {(a != b).sum()} of {a.size} landmarks"
+    assert_heatmap_logits_match(ours["heatmap_logits"], reference["Identity_3"])
 
 
 def test_other_outputs_match_opencv(ours, reference):
