@@ -55,3 +55,22 @@ def select(rule: str, fraction: float, covariance: np.ndarray | None = None,
         shape = (covariance if covariance is not None else heatmap_scores).shape[:2]
         return np.ones(shape, dtype=bool) if valid is None else valid.copy()
     raise ValueError(f"unknown selection rule {rule!r} (covariance_det, heatmap_max, all)")
+
+
+def select_per_person(rule: str, fraction: float, covariance: np.ndarray, present: np.ndarray,
+                      peaks: np.ndarray | None = None) -> np.ndarray:
+    """`select` for every person over the frames it is present in, so that every person gets
+    annotations, not only the best seen one: covariance (F, P, J, 3, 3), present (F, P), peaks
+    (F, P, C, J, 3) the person's 2D joints per view (heatmap_max reads their scores, NaN in a view
+    it is not seen in) -> (F, P, J) bool; an empty joint (NaN covariance) is never selected."""
+    valid = np.isfinite(covariance).all(axis=(-1, -2))
+    # a view a person is not seen in has NaN scores: fmax passes them over
+    scores = np.fmax.reduce(np.asarray(peaks, np.float64)[..., 2], axis=2) if rule == "heatmap_max" else None
+    selected = np.zeros(valid.shape, bool)
+    for person in range(valid.shape[1]):
+        rows = present[:, person]
+        with np.errstate(invalid="ignore"):  # the determinants of empty joints' NaN covariances
+            selected[rows, person] = select(
+                rule, fraction, covariance=covariance[rows, person],
+                heatmap_scores=None if scores is None else scores[rows, person], valid=valid[rows, person])
+    return selected

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from harvest_tasks.selection.rules import select
+from harvest_tasks.selection.rules import select_per_person
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.done import mark_done
 from harvest_tasks.store.reads import read_array
@@ -23,15 +23,9 @@ def selection_stage(ctx: HarvestContext) -> StageResult:
     covariance = read_array(ctx.round["cov"]).astype(np.float64)  # (F, P, J, 3, 3)
     present = read_array(ctx.round["present"])  # (F, P)
     valid = np.isfinite(covariance).all(axis=(-1, -2))
-    if pending:  # a view a person is not seen in has NaN scores: fmax passes them over
-        scores = np.fmax.reduce(read_array(ctx.round["peaks"])[..., 2], axis=2) if cfg.rule == "heatmap_max" else None
-        selected = np.zeros(valid.shape, bool)
-        for person in range(valid.shape[1]):
-            frames = present[:, person]
-            with np.errstate(invalid="ignore"):  # the determinants of empty joints' NaN covariances
-                selected[frames, person] = select(
-                    cfg.rule, cfg.fraction, covariance=covariance[frames, person],
-                    heatmap_scores=None if scores is None else scores[frames, person], valid=valid[frames, person])
+    if pending:
+        peaks = read_array(ctx.round["peaks"]) if cfg.rule == "heatmap_max" else None
+        selected = select_per_person(cfg.rule, cfg.fraction, covariance, present, peaks)
         ctx.outputs("selection")["selected"][:] = selected
         mark_done(ctx.round, "selection", 1, 0)
     selected = read_array(ctx.round["selected"])

@@ -28,7 +28,7 @@ from harvest_tasks.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.personalize.config import ARMS
-from harvest_tasks.selection.rules import select, select_most_confident
+from harvest_tasks.selection.rules import select_most_confident, select_per_person
 from harvest_tasks.store.reads import read_array
 from harvest_tasks.evidence import round_evidence
 from harvest_tasks.products.rounds import RoundData
@@ -103,18 +103,8 @@ def training_selection(round_group: zarr.Group, frames: np.ndarray, config: Sele
     frames = np.asarray(frames, np.int64)
     covariance = np.asarray(read_array(round_group["cov"], frames), np.float64)  # (F, P, J, 3, 3)
     present = present_rows(round_group, frames)
-    valid = np.isfinite(covariance).all(axis=(-1, -2))
-    # a view a person is not seen in has NaN scores: fmax passes them over
-    scores = (np.fmax.reduce(np.asarray(read_array(round_group["peaks"], frames), np.float64)[..., 2], axis=2)
-              if config.rule == "heatmap_max" else None)
-    selected = np.zeros(valid.shape, bool)
-    for person in range(valid.shape[1]):
-        rows = present[:, person]
-        with np.errstate(invalid="ignore"):  # the determinants of empty joints' NaN covariances
-            selected[rows, person] = select(
-                config.rule, config.fraction, covariance=covariance[rows, person],
-                heatmap_scores=None if scores is None else scores[rows, person], valid=valid[rows, person])
-    return selected
+    peaks = read_array(round_group["peaks"], frames) if config.rule == "heatmap_max" else None
+    return select_per_person(config.rule, config.fraction, covariance, present, peaks)
 
 
 @dataclass
