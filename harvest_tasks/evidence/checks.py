@@ -11,6 +11,7 @@ import zarr
 
 from harvest_tasks.errors import HarvestError
 from harvest_tasks.chunk_plan import ChunkPlan
+from harvest_tasks.fusion.peaks import ordered_bits
 from harvest_tasks.store.reads import read_array
 
 # An image -> heatmap affine this ill-conditioned maps the image onto (nearly) a line: no point of
@@ -72,11 +73,9 @@ def non_negative_argmax(values: np.ndarray) -> np.ndarray:
     """values (..., N) all >= 0 (checked: check_heatmap_values) -> (...,) the index of each row's
     maximum, its first where tied, as `argmax` gives it. float16 and float32 rows are compared as
     their bits read as signed integers, which order like the floats for non-negative values (-0.0
-    reads as the smallest, and only ties with +0.0 at a row's maximum of zero)."""
-    integers = {np.dtype(np.float16): np.int16, np.dtype(np.float32): np.int32}.get(values.dtype)
-    if integers is None:
-        return values.argmax(-1)
-    return np.ascontiguousarray(values).view(integers).argmax(-1)
+    reads as the smallest, and only ties with +0.0 at a row's maximum of zero: `ordered_bits`)."""
+    bits = ordered_bits(values)
+    return values.argmax(-1) if bits is None else bits.argmax(-1)
 
 
 def check_rois(rois: np.ndarray, first_frame: int, camera_names: Sequence[str]) -> None:

@@ -5,6 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 
+_ORDERED_BITS = {np.dtype(np.float16): np.int16, np.dtype(np.float32): np.int32}
+
+
+def ordered_bits(values: np.ndarray) -> np.ndarray | None:
+    """float16 or float32 values (any shape) as their bits read as signed integers (a view where
+    they are contiguous), which order like the floats for non-negative values, a negative float
+    reading negative; None for other dtypes. Heatmaps are gigabytes of float16, which has no
+    hardware comparison: the integers compare several times faster, and exactly."""
+    integers = _ORDERED_BITS.get(values.dtype)
+    return None if integers is None else np.ascontiguousarray(values).view(integers)
+
+
 def invert_affine(affine: np.ndarray) -> np.ndarray:
     """(..., 2, 3) inverse of 2x3 affines [M | b]: x = M^-1 (u - b)."""
     linear = np.linalg.inv(affine[..., :2])

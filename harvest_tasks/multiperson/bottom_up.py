@@ -25,7 +25,7 @@ import numpy as np
 from scipy.ndimage import center_of_mass, label
 
 from harvest_tasks.errors import HarvestError
-from harvest_tasks.fusion.peaks import apply_affine, invert_affine, subpixel_offsets
+from harvest_tasks.fusion.peaks import apply_affine, invert_affine, ordered_bits, subpixel_offsets
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly
 from harvest_tasks.multiperson.association import (
@@ -123,15 +123,12 @@ def _peak_offsets(maps: np.ndarray, joint: np.ndarray, u: np.ndarray, v: np.ndar
 
 
 def _cells_above(maps: np.ndarray, threshold: float) -> np.ndarray:
-    """Flat indices of the cells of float maps (float16 or float32) above `threshold` >= 0. The
-    maps are compared as their bits read as signed integers, which order like the floats for
-    non-negative values (a negative float reads negative), with the largest map value not above the
-    threshold: several times faster than a float16 comparison, and exact."""
+    """Flat indices of the cells of float maps (float16 or float32) above `threshold` >= 0,
+    compared as `ordered_bits` with the largest map value not above the threshold."""
     floor = np.asarray(threshold, dtype=maps.dtype)
     if float(floor) > threshold:
         floor = np.nextafter(floor, np.asarray(-np.inf, dtype=maps.dtype))
-    integers = np.int16 if maps.dtype == np.float16 else np.int32
-    return np.flatnonzero(np.ascontiguousarray(maps).view(integers) > floor.view(integers))
+    return np.flatnonzero(ordered_bits(maps) > ordered_bits(floor))
 
 
 def _touching(v: np.ndarray, u: np.ndarray) -> bool:
