@@ -31,18 +31,14 @@ def heatmap_chunk_reader(ctx: RoundContext, todo: list[int]):
     return _model_heatmap_reader(ctx, model, todo)
 
 
-def write_heatmap_chunks(ctx: RoundContext, todo: list[int],
-                         people2d: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> None:
-    """The round's `heatmaps` and `rois` of the chunks `todo`, each chunk marked done once stored;
-    `people2d(heatmaps, rois)`, when given, also stores each view's 2D people (`keypoints2d`)."""
+def write_heatmap_chunks(ctx: RoundContext, todo: list[int]) -> None:
+    """The round's `heatmaps` and `rois` of the chunks `todo`, each chunk marked done once stored."""
     outputs = ctx.outputs("evidence")
     heatmaps, rois = outputs["heatmaps"], outputs["rois"]
     with heatmap_chunk_reader(ctx, todo) as read_chunk:
         for n, chunk in enumerate(todo):
             local = ctx.plan.chunk(chunk)
             block, block_rois = read_chunk(chunk, heatmaps, rois)
-            if people2d is not None:
-                outputs["keypoints2d"][local] = people2d(block, block_rois)
             block = np.where(block < ctx.config.heatmaps.noise_floor, 0, block).astype(np.float16)
             heatmaps[local] = block
             rois[local] = block_rois
