@@ -7,7 +7,8 @@ Scenes (harvest_tasks/synthetic/multiperson.py): `num_people` walking in a ring 
 of them passing 0.5 m apart, one entering late and leaving early, 15 % of the 2D joints dropped and
 15 % of the people occluded in a view, false 2D people. Each true person is matched to the track
 nearest to it; figures: tracks found, MPJPE and its 95th percentile, PCK at 10 cm, and the share of
-a person's frames with a joint the association could not triangulate. The same scenes are also
+a person's frames with a joint the association could not triangulate, and the share of its
+joints estimated at all (MPJPE is over those). The same scenes are also
 written as full-frame bottom-up heatmaps (one map holds every person's peaks), once clean and once
 with a real detector's faults (`DETECTOR_FAULTS`), and harvested through the people found in 3D
 (harvest_tasks/multiperson/bottom_up.py). Per person: its MPJPE and its identity switches (how
@@ -60,7 +61,10 @@ def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray
         per_person.append(round(float(np.nanmean(errors[-1])) * 1000, 1))
         switches.append(identity_switches(truth[:, person], poses))
     error = np.concatenate(errors)
-    return {"tracks": int(poses.shape[1]), "mpjpe_mm": round(float(np.nanmean(error)) * 1000, 1),
+    # MPJPE is over the joints estimated only: read it beside joints_estimated (a harvest that
+    # leaves its hardest joints empty scores a lower MPJPE); PCK counts an empty joint as missed.
+    return {"tracks": int(poses.shape[1]), "joints_estimated": round(float(np.isfinite(error).mean()), 4),
+            "mpjpe_mm": round(float(np.nanmean(error)) * 1000, 1),
             "p95_mm": round(float(np.nanpercentile(error, 95)) * 1000, 1),
             "pck_10cm": round(float(np.mean(np.nan_to_num(error, nan=1.0) < 0.1)), 4),
             "frames_with_untriangulated_joint": round(float(np.mean(incomplete)), 4),

@@ -175,10 +175,11 @@ class BottomUpConfig(StageConfig):
     max_people: int = Field(32, ge=1, description="most people per frame (those with the most joints): bounds K")
     min_view_joints: int = Field(1, ge=1, description="joints a person needs in a view to be a 2D person there")
     mask_radius: float = Field(4.0, gt=0, description="heatmap cells around a person's own joint its masked map keeps")
-    # Off: on the synthetic scenes it costs accuracy (docs/method.md, Several people); Shelf gains from it.
-    unowned_evidence: bool = Field(False, description="a joint the grouping gave a person none of in a view keeps "
-                                   "the cells of the person's box there that no other person's same joint owns, "
-                                   "for its PS to find")
+    # On: on the synthetic scenes it finds joints the grouping missed (PCK at 10 cm up 1.4-2.1
+    # points) and leaves the joints found without it where they were (docs/method.md, Several people).
+    unowned_evidence: bool = Field(True, description="a joint the grouping found for a person in no view keeps, in "
+                                   "every view, the cells of the person's box there that no other person's same "
+                                   "joint owns, for its PS to find")
     # People found in 3D (harvest_tasks/multiperson/assembly.py). "tree" is the default: on Shelf and
     # on the synthetic scenes the torso-first assembly did not beat it (docs/measurements.md).
     assembly: Literal["tree", "torso"] = Field("tree", description="how the 3D joint candidates become people: "

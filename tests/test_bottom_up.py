@@ -19,6 +19,7 @@ from harvest_tasks.multiperson.bottom_up import (
     bottom_up_people,
     joint_candidates,
     local_maxima,
+    view_crop,
     view_people_crops,
 )
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
@@ -393,6 +394,41 @@ def test_crop_heatmaps_keep_each_person_its_own_peak():
     full = np.round(_full_frame_cells(crop_rois[1], rois[1], 16)).astype(int)
     within = np.linalg.norm(cells - peaks[0], axis=-1) <= CONFIG.mask_radius
     assert np.allclose(maps[1, 0], np.where(within, heatmap, 0)[full[..., 1], full[..., 0]], atol=1e-6)
+
+
+def test_a_joint_the_grouping_found_nowhere_keeps_the_unowned_cells_of_its_box():
+    """A person's joint 2 the grouping gave it in no view: its crop keeps the cells of the person's
+    box (its own joints' extent, widened by mask_radius) farther than twice mask_radius from
+    another person's same joint, so its own missed peak stays, the other's peak and a peak outside
+    the box do not. A joint found in 3D but not in this view stays blank here."""
+    v, u = np.mgrid[0:64, 0:64]
+
+    def peak(pu, pv):
+        return np.exp(-((u - pu) ** 2 + (v - pv) ** 2) / (2 * 1.5**2))
+
+    roi = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # one image px per cell
+    own = np.array([[20.0, 20.0, 1.0], [20.0, 40.0, 1.0], [np.nan, np.nan, np.nan]])  # joint 2 unseen
+    other = np.full((1, 3, 3), np.nan)
+    other[0, 2] = [22.0, 42.0, 1.0]  # the other person's joint 2, inside own's box
+    heatmaps = np.stack([peak(20, 20), peak(20, 40), np.max([peak(22, 30), peak(22, 42), peak(40, 30)], axis=0)])
+    crop = PersonPSConfig(heatmap_size=64, heatmap_sigma=1e-3)  # whole cells, no widening
+    maps, crop_roi = view_crop(heatmaps, roi, own, other, CONFIG, crop, grouped=np.array([True, True, False]))
+    full = np.round(_full_frame_cells(crop_roi, roi, 64)).astype(int)  # (S, S, 2) full-frame u, v
+    in_box = ((full >= np.array([20, 20]) - CONFIG.mask_radius) & (full <= np.array([20, 40]) + CONFIG.mask_radius)).all(-1)
+    far = np.linalg.norm(full - other[0, 2, :2], axis=-1) > 2 * CONFIG.mask_radius
+    inside = ((full >= 0) & (full < 64)).all(-1)
+    expected = np.where(in_box & far & inside, heatmaps[2][np.clip(full[..., 1], 0, 63), np.clip(full[..., 0], 0, 63)], 0)
+    assert np.allclose(maps[2], expected, atol=1e-6)
+    at = apply_affine(crop_roi, np.array([[22.0, 30.0]]))[0].round().astype(int)
+    assert maps[2][at[1], at[0]] == pytest.approx(1.0, abs=1e-6)  # its own missed peak
+    assert maps[2].max() == pytest.approx(1.0, abs=1e-6) and (maps[2] < 0.5)[expected == 0].all()
+    # Without a 3D joint per person (grouped None), a joint unseen in this view counts as not found.
+    assert np.array_equal(view_crop(heatmaps, roi, own, other, CONFIG, crop)[0], maps)
+    # Found in 3D (other views place it): blank here; and nothing unowned when the option is off.
+    assert not view_crop(heatmaps, roi, own, other, CONFIG, crop, grouped=np.ones(3, bool))[0][2].any()
+    off = CONFIG.model_copy(update={"unowned_evidence": False})
+    assert not view_crop(heatmaps, roi, own, other, off, crop, grouped=np.array([True, True, False]))[0][2].any()
+    assert np.array_equal(view_crop(heatmaps, roi, own, other, off, crop)[0][:2], maps[:2])
 
 
 def test_crop_heatmaps_of_a_large_person_sample_the_full_frame_maps():

@@ -130,12 +130,15 @@ def test_full_frame_products_see_each_persons_own_cells(sessions):
     own = [person.heatmaps(frame) for person in persons]  # each a crop around the person (C, J, S, S)
     for p, view in enumerate(own):
         others = other_people(keypoints2d, members[p])
+        seen_in = np.flatnonzero(members[p] >= 0)
+        # The joints the grouping found for this person: those of its 2D person in any view.
+        grouped = np.isfinite(keypoints2d[seen_in, members[p][seen_in], :, 0]).any(0)
         for c, k in enumerate(members[p]):
             if k < 0:
                 assert not view[c].any()
                 continue
             expected, _ = view_crop(whole[c], rois[c], keypoints2d[c, k], others[c], persons_config.bottom_up,
-                                    persons_config.person_heatmaps)
+                                    persons_config.person_heatmaps, grouped)
             expected = np.where(expected < ctx.config.heatmaps.noise_floor, 0, expected)
             np.testing.assert_allclose(view[c], expected, atol=2e-3 * expected.max())  # stored as float16
     peak = whole.max(axis=(-1, -2))[..., None, None]

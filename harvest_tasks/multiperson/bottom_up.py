@@ -244,17 +244,17 @@ def joint_candidates_3d(candidates: Sequence[Sequence[np.ndarray]], rig: CameraG
     return out
 
 
-def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGroup, skeleton: Skeleton,
-                     config: BottomUpConfig = BottomUpConfig(),
-                     previous: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
-    """Each view's 2D people from every view's joint candidates, grouped in 3D by the rig's geometry.
+def bottom_up_frame(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGroup, skeleton: Skeleton,
+                    config: BottomUpConfig = BottomUpConfig(),
+                    previous: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Every view's joint candidates grouped into people in 3D by the rig's geometry.
 
     candidates[c][j]: view c's (N, 3) candidates (x, y px, score) of joint j (`joint_candidates`),
     views in the rig's order and joints in the skeleton's; previous (K', J, 3) the previous frame's
-    people, for the "torso" assembly to follow first (assembly.Assembler) -> per view a (K_v, J, 3) float64 array of 2D people
-    (x, y px, score; NaN where the joint is not assigned), one row per 3D person seen there with at
-    least `config.min_view_joints` joints, in the same person order in every view; and the people's
-    3D joints (K, J, 3), NaN where missing, the next frame's `previous`.
+    people, for the "torso" assembly to follow first (assembly.Assembler) -> people2d (C, K, J, 3)
+    float64, each 3D person's peaks in every view (x, y px, score; NaN where the joint is not
+    assigned there), and the people's 3D joints (K, J, 3), NaN where missing, the next frame's
+    `previous`.
     """
     num_cameras, num_joints = len(rig), skeleton.num_joints
     if len(candidates) != num_cameras or any(len(view) != num_joints for view in candidates):
@@ -271,37 +271,56 @@ def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGrou
         for joint in np.flatnonzero(picks >= 0):
             people2d[:, person, joint] = joint_candidates[joint].peaks[:, picks[joint]]
             joints[person, joint] = joint_candidates[joint].points[picks[joint]]
+    return people2d, joints
+
+
+def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGroup, skeleton: Skeleton,
+                     config: BottomUpConfig = BottomUpConfig(),
+                     previous: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Each view's 2D people from every view's joint candidates (`bottom_up_frame`): per view a
+    (K_v, J, 3) float64 array, one row per 3D person seen there with at least
+    `config.min_view_joints` joints, in the same person order in every view; and the people's 3D
+    joints (K, J, 3), NaN where missing.
+    """
+    people2d, joints = bottom_up_frame(candidates, rig, skeleton, config, previous)
     seen = np.isfinite(people2d[..., 0]).sum(-1) >= config.min_view_joints  # (C, K)
-    return [people2d[camera, seen[camera]] for camera in range(num_cameras)], joints
+    return [people2d[camera, seen[camera]] for camera in range(len(rig))], joints
 
 
 def view_people_crops(heatmaps: np.ndarray, roi: np.ndarray, people: np.ndarray,
                       config: BottomUpConfig = BottomUpConfig(),
-                      crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
+                      crop: PersonPSConfig = PersonPSConfig(),
+                      grouped: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every 2D person's crop of one view: heatmaps (J, H, W), roi (2, 3), people (K, J, 3) the view's
-    2D people (NaN rows past them) -> crops (K, J, S, S) float32 and their rois (K, 2, 3), NaN for a
+    2D people (NaN rows past them), grouped (K, J) bool whether the grouping found each person's
+    joints in 3D (`view_crop`) -> crops (K, J, S, S) float32 and their rois (K, 2, 3), NaN for a
     row without a person: `view_crop` of each person against all the others."""
     people = np.asarray(people, dtype=np.float64)
     size = crop.heatmap_size
     crops = np.zeros((len(people), people.shape[1], size, size), np.float32)
     crop_rois = np.full((len(people), 2, 3), np.nan)
     for k in np.flatnonzero(np.isfinite(people[..., :2]).all(-1).any(-1)):
-        crops[k], crop_rois[k] = view_crop(heatmaps, roi, people[k], np.delete(people, k, axis=0), config, crop)
+        crops[k], crop_rois[k] = view_crop(heatmaps, roi, people[k], np.delete(people, k, axis=0), config, crop,
+                                           None if grouped is None else grouped[k])
     return crops, crop_rois
 
 
 def view_crop(heatmaps: np.ndarray, roi: np.ndarray, own: np.ndarray, others: np.ndarray,
               config: BottomUpConfig = BottomUpConfig(),
-              crop: PersonPSConfig = PersonPSConfig()) -> tuple[np.ndarray, np.ndarray]:
+              crop: PersonPSConfig = PersonPSConfig(),
+              grouped: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One person's heatmaps of one view, on a crop around it.
 
     heatmaps (J, H, W), roi (2, 3) image -> heatmap affine, own (J, 3) the person's 2D joints there
     (x, y px, score; NaN where it has none, at least one seen), others (K, J, 3) the view's other 2D
-    people -> crop (J, S, S) float32 and its roi (2, 3). A cell keeps the full-frame map's value
-    where it is nearer (image px) to the person's own joint than to any other person's same joint,
-    and within `config.mask_radius` full-frame cells of it; for a joint the person has none of
-    (with `config.unowned_evidence`), the cells inside its own box farther than twice that radius
-    from every other person's same joint; zero elsewhere.
+    people, grouped (J,) bool whether the grouping found each of the person's joints in 3D (in
+    any view; None: those it has in this view) -> crop (J, S, S) float32 and its roi (2, 3). A cell
+    keeps the full-frame map's value where it is nearer (image px) to the person's own joint than
+    to any other person's same joint, and within `config.mask_radius` full-frame cells of it. For
+    a joint the grouping did not find (with `config.unowned_evidence`), the cells inside the
+    person's own box farther than twice that radius from every other person's same joint; zero
+    elsewhere: a joint the grouping found in other views only stays blank here, as the views
+    that saw it place it.
 
     The crop is a square of S = `crop.heatmap_size` cells around the person's own joints
     (`crop.crop_margin` of their extent on each side), at the full-frame maps' own resolution where
@@ -343,10 +362,13 @@ def view_crop(heatmaps: np.ndarray, roi: np.ndarray, own: np.ndarray, others: np
     kept = keep & inside
     index = np.nonzero(kept)
     out[joints[index[0]], rows[index[0], index[1]], columns[index[0], index[2]]] = samples[kept]
-    missing = np.flatnonzero(~seen)
+    # Only a joint the grouping found nowhere: where other views place it, this view's unowned
+    # cells add more spurious peaks and other people's missed joints than help (the synthetic
+    # scenes, docs/method.md).
+    missing = np.flatnonzero(~(seen if grouped is None else np.asarray(grouped, bool) | seen))
     if config.unowned_evidence and len(missing):
-        # A joint the grouping did not give this person here: whatever of its map in the crop no
-        # other person's same joint owns (farther than mask_radius from it), for the PS to find.
+        # Whatever of its map in the crop no other person's same joint owns (farther than twice
+        # mask_radius from it), for the PS to find.
         whole = np.broadcast_to(np.arange(size), (len(missing), size))
         samples = _bilinear_windows(heatmaps, missing, origin[1] + scale * whole, origin[0] + scale * whole)
         grid = origin + scale * np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1)  # (S, S, 2) u, v
