@@ -244,17 +244,41 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         for model in summary["models"]:
             print(f"{summary['session_id']} round {model['round_index']}: {model['model_spec']}"
                   f"{' (reused)' if model['reused'] else ''}")
-        for figures in summary["evaluation"]:
-            print(f"{summary['session_id']} round {figures['round']} held-out frames: {_error_medians(figures)}")
-            if len(figures.get("persons", [])) > 1:
-                for person in figures["persons"]:
-                    print(f"  person {person['person']} ({person['frames']} frames): {_error_medians(person)}")
+        print("\n".join(heldout_lines(summary["session_id"], summary["evaluation"])))
     return 0
 
 
+def heldout_lines(session_id: str, evaluation: list[dict]) -> list[str]:
+    """What `harvest personalize` prints of each round's held-out figures (`heldout_figures`):
+    a line per round (and per person where there are several) of medians, then each joint's
+    leave-one-camera-out error from the first round to the last."""
+    lines = []
+    for figures in evaluation:
+        lines.append(f"{session_id} round {figures['round']} held-out frames: {_error_medians(figures)}")
+        if len(figures.get("persons", [])) > 1:
+            for person in figures["persons"]:
+                lines.append(f"  person {person['person']} ({person['frames']} frames): {_error_medians(person)}")
+    first, last = (evaluation[0], evaluation[-1]) if evaluation else ({}, {})
+    before, after = first.get("loco_median_px_per_joint"), last.get("loco_median_px_per_joint")
+    if len(evaluation) > 1 and before and after:
+        changes = ", ".join(f"{joint} {_number(before[joint])} -> {_number(after.get(joint))}" for joint in before)
+        lines.append(f"{session_id} leave-one-camera-out per joint, round {first['round']} -> {last['round']} "
+                     f"(px, medians): {changes}")
+    return lines
+
+
+def _number(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
+
+
 def _error_medians(figures: dict) -> str:
-    return (f"reprojection {figures.get('reprojection_median_px', float('nan')):.2f} px, leave-one-camera-out "
-            f"{figures.get('loco_median_px', float('nan')):.2f} px (medians)")
+    def px(name: str) -> str:
+        value = figures.get(f"{name}_median_px")
+        return "n/a" if value is None else f"{value:.2f} px"
+
+    limbs = figures.get("limb_stability_pct_median")
+    return (f"reprojection {px('reprojection')}, leave-one-camera-out {px('loco')}, camera agreement "
+            f"{px('camera_agreement')}, limb-length variation {'n/a' if limbs is None else f'{limbs:.2f} %'} (medians)")
 
 
 def config_from_options(model: type, **options):

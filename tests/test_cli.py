@@ -303,3 +303,26 @@ def test_models_pull_takes_a_model_spec(capfd, monkeypatch):
     code, _, err = run_cli(capfd, "models", "pull", "--model", "blazepose-heavyy")
     assert_one_line_error(code, err, "blazepose-heavyy")
     assert len(pulled) == 4
+
+
+def test_personalize_prints_each_rounds_heldout_medians_and_each_joints_change():
+    from flows.cli import heldout_lines
+
+    def figures(round_index, loco, missing_agreement=False):
+        out = {"round": round_index, "reprojection_median_px": 10.0 + round_index, "loco_median_px": loco,
+               "limb_stability_pct_median": 1.25, "loco_median_px_per_joint": {"nose": loco, "left_wrist": None}}
+        if not missing_agreement:
+            out["camera_agreement_median_px"] = 4.5
+        return out
+
+    round0 = {**figures(0, 20.0), "persons": [{"person": 3, "frames": 7, **figures(0, 21.0)},
+                                              {"person": 5, "frames": 7, **figures(0, 19.0, True)}]}
+    lines = heldout_lines("demo", [round0, figures(1, 15.0)])
+    assert lines[0] == ("demo round 0 held-out frames: reprojection 10.00 px, leave-one-camera-out 20.00 px, "
+                        "camera agreement 4.50 px, limb-length variation 1.25 % (medians)")
+    assert lines[1].startswith("  person 3 (7 frames): reprojection 10.00 px, leave-one-camera-out 21.00 px")
+    assert "camera agreement n/a" in lines[2]  # a figure the round lacks says so
+    assert lines[3].startswith("demo round 1 held-out frames: reprojection 11.00 px, leave-one-camera-out 15.00 px")
+    assert lines[4] == ("demo leave-one-camera-out per joint, round 0 -> 1 (px, medians): nose 20.0 -> 15.0, "
+                        "left_wrist n/a -> n/a")
+    assert len(heldout_lines("demo", [figures(0, 20.0)])) == 1  # one round: nothing to compare
