@@ -61,7 +61,8 @@ class FullFrame(PeopleCrops):
         return f"bottom-up {persons.bottom_up.digest()} crops {persons.person_heatmaps.digest()}"
 
 
-def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, most: int) -> np.ndarray:
+def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray,
+                   most: int) -> tuple[np.ndarray, np.ndarray]:
     """(F, C, K, J, 3) each view's 2D people of full-frame heatmaps (F, C, J, H, W) and their rois
     (F, C, 2, 3) of one chunk, found in 3D frame after frame (each passed the one before's people,
     for the torso assembly to follow); at most `most` per view, those with the most joints; and
@@ -90,7 +91,8 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray, mo
 def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray,
                  config: PersonsConfig, grouped: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every view's 2D people's crops of one chunk: heatmaps (F, C, J, H, W), rois (F, C, 2, 3),
-    people2d (F, C, K, J, 3) (`grouped_people`) -> crops (F, C, K, J, S, S) float32, zero past a
+    people2d (F, C, K, J, 3) and grouped (F, C, K, J) (`grouped_people`; None: only the joints a
+    view's person has there count as found) -> crops (F, C, K, J, S, S) float32, zero past a
     view's people, and their rois (F, C, K, 2, 3), NaN there (`view_people_crops`)."""
     from harvest_tasks.multiperson.bottom_up import view_people_crops
 
