@@ -258,9 +258,11 @@ def heldout_lines(session_id: str, evaluation: list[dict]) -> list[str]:
         if len(figures.get("persons", [])) > 1:
             for person in figures["persons"]:
                 lines.append(f"  person {person['person']} ({person['frames']} frames): {_error_medians(person)}")
-    first, last = (evaluation[0], evaluation[-1]) if evaluation else ({}, {})
+    if len(evaluation) < 2:
+        return lines
+    first, last = evaluation[0], evaluation[-1]
     before, after = first.get("loco_median_px_per_joint"), last.get("loco_median_px_per_joint")
-    if len(evaluation) > 1 and before and after:
+    if before and after:
         changes = ", ".join(f"{joint} {_number(before[joint])} -> {_number(after.get(joint))}" for joint in before)
         lines.append(f"{session_id} leave-one-camera-out per joint, round {first['round']} -> {last['round']} "
                      f"(px, medians): {changes}")

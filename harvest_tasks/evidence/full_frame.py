@@ -47,7 +47,7 @@ class FullFrame(PeopleCrops):
             heatmaps, rois = read_external_chunk(session.external_heatmaps, ctx.plan, local,
                                                  session.external_camera_map, session.external_joint_map)
             people2d, grouped = grouped_people(ctx, heatmaps, rois, session.max_view_people)
-            crops, crop_rois = people_crops(heatmaps, rois, people2d, ctx.config.persons, grouped)
+            crops, crop_rois = people_crops(heatmaps, rois, people2d, grouped, ctx.config.persons)
             crops[crops < floor] = 0
             outputs["keypoints2d"][local] = people2d
             # torch converts to float16 in hardware, numpy value by value (ten times slower).
@@ -67,7 +67,7 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray,
     (F, C, 2, 3) of one chunk, found in 3D frame after frame (each passed the one before's people,
     for the torso assembly to follow); at most `most` per view, those with the most joints; and
     grouped (F, C, K, J) bool, which joints of each one's person the grouping found in 3D."""
-    from harvest_tasks.multiperson.bottom_up import bottom_up_frame, joint_candidates
+    from harvest_tasks.multiperson.bottom_up import bottom_up_frame, joint_candidates, seen_in_views
 
     cfg = ctx.config.persons.bottom_up
     session = ctx.session
@@ -80,20 +80,21 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray,
                       for c in range(heatmaps.shape[1])]
         frame_people, previous = bottom_up_frame(candidates, session.rig, session.skeleton, cfg, previous)
         found = np.isfinite(previous).all(-1)  # (K, J)
+        seen = seen_in_views(frame_people, cfg)  # (C, K)
         for view, people in enumerate(frame_people):
-            rows = np.flatnonzero(np.isfinite(people[..., 0]).sum(-1) >= cfg.min_view_joints)
+            rows = np.flatnonzero(seen[view])
             order = rows[np.argsort(-np.isfinite(people[rows, :, 0]).sum(-1), kind="stable")[:most]]
             people2d[f, view, :len(order)] = people[order]
             grouped[f, view, :len(order)] = found[order]
     return people2d, grouped
 
 
-def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray,
-                 config: PersonsConfig, grouped: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray, grouped: np.ndarray,
+                 config: PersonsConfig) -> tuple[np.ndarray, np.ndarray]:
     """Every view's 2D people's crops of one chunk: heatmaps (F, C, J, H, W), rois (F, C, 2, 3),
-    people2d (F, C, K, J, 3) and grouped (F, C, K, J) (`grouped_people`; None: only the joints a
-    view's person has there count as found) -> crops (F, C, K, J, S, S) float32, zero past a
-    view's people, and their rois (F, C, K, 2, 3), NaN there (`view_people_crops`)."""
+    people2d (F, C, K, J, 3) and grouped (F, C, K, J) (`grouped_people`) -> crops (F, C, K, J,
+    S, S) float32, zero past a view's people, and their rois (F, C, K, 2, 3), NaN there
+    (`view_people_crops`)."""
     from harvest_tasks.multiperson.bottom_up import view_people_crops
 
     size = config.person_heatmaps.heatmap_size
@@ -101,8 +102,7 @@ def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray,
     crop_rois = np.full((*people2d.shape[:3], 2, 3), np.nan)
     for f, view in zip(*np.nonzero(np.isfinite(people2d[..., :2]).all(-1).any(axis=(-1, -2)))):
         view_crops, view_rois = view_people_crops(heatmaps[f, view], rois[f, view], people2d[f, view],
-                                                  config.bottom_up, config.person_heatmaps,
-                                                  None if grouped is None else grouped[f, view])
+                                                  config.bottom_up, config.person_heatmaps, grouped[f, view])
         crops[f, view], crop_rois[f, view] = view_crops, view_rois
     return crops, crop_rois
 

@@ -283,8 +283,14 @@ def bottom_up_people(candidates: Sequence[Sequence[np.ndarray]], rig: CameraGrou
     joints (K, J, 3), NaN where missing.
     """
     people2d, joints = bottom_up_frame(candidates, rig, skeleton, config, previous)
-    seen = np.isfinite(people2d[..., 0]).sum(-1) >= config.min_view_joints  # (C, K)
+    seen = seen_in_views(people2d, config)
     return [people2d[camera, seen[camera]] for camera in range(len(rig))], joints
+
+
+def seen_in_views(people2d: np.ndarray, config: BottomUpConfig = BottomUpConfig()) -> np.ndarray:
+    """(C, K) bool: whether each 3D person of `bottom_up_frame`'s people2d (C, K, J, 3) is a 2D
+    person of each view, with at least `config.min_view_joints` joints there."""
+    return np.isfinite(people2d[..., 0]).sum(-1) >= config.min_view_joints
 
 
 def view_people_crops(heatmaps: np.ndarray, roi: np.ndarray, people: np.ndarray,
