@@ -151,7 +151,10 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
                           sequential_evidence=ctx.evidence.runs_model(ctx.session),
-                          sequential_ps=ctx.evidence.several_people, parallel_tasks=parallel_tasks)
+                          # PS chunks in this process run one at a time, each over the task's cores
+                          # through helper processes (harvest_tasks/helpers.py): chunk tasks side by
+                          # side at one thread each were held back by the GIL. Dask maps them.
+                          sequential_ps=parallel_tasks is not None, parallel_tasks=parallel_tasks)
 
 
 # The task's whole identity is its `call`; the request only says how to rebuild the context.
@@ -197,7 +200,7 @@ def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) 
     report_progress(stage, 0, len(calls))  # the terminal's bar starts with the stage, not at its first chunk
     results: list[stages.StageResult] = []
     if request.sequential(stage):
-        # Multi-person PS: see plan_session.
+        # PS in this process: see plan_session.
         for call in calls:
             results.append(_outcome(run_stage(call, request, return_state=True)))
             progress(stage, len(results), len(calls))

@@ -212,7 +212,9 @@ def test_round_1_with_round_0s_config_is_computed(two_rounds):
 
 def test_stage_tasks_use_the_threads_of_their_concurrency(two_rounds):
     threads = two_rounds[3]
-    assert threads["ps"] == {threads_per_task(2)}  # two chunks mapped at once
+    assert threads["evidence"] == {threads_per_task(2)}  # heatmaps.zarr evidence: two chunks mapped at once
+    # PS chunks run one at a time, each with every core (spent on helper processes)
+    assert threads["ps"] == {threads_per_task(1)}
     assert threads["cubes"] == {threads_per_task(1)}
 
 

@@ -4,24 +4,42 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from functools import partial
 
 import numpy as np
 import torch
 
 from harvest_tasks.evidence.base import RoundContext
 from harvest_tasks.fusion.unaries import fusion_cameras
+from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.helpers import shared_map
 from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.store.reads import read_array
+from storage_schemas.configs import FusionConfig, PSConfig
+
+
+def solve_person_frame(inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], rig: CameraGroup,
+                       parents: tuple[int, ...], fusion: FusionConfig, ps: PSConfig,
+                       device: torch.device | str = "cpu") -> FrameMarginals:
+    """harvest_frame of one person-frame's (heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,),
+    limb lengths (J,)), plain arrays: the unit of work a helper process is given."""
+    heatmaps, rois, cube, limb_lengths = inputs
+    device = torch.device(device)
+    return harvest_frame(torch.as_tensor(heatmaps, dtype=torch.float32, device=device),
+                         torch.as_tensor(rois, dtype=torch.float32, device=device), fusion_cameras(rig, device),
+                         torch.as_tensor(cube, dtype=torch.float32, device=device), parents, limb_lengths, fusion, ps)
 
 
 def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: np.ndarray,
-                          device: torch.device) -> Iterator[tuple[int, int, FrameMarginals]]:
+                          device: torch.device, helpers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
     """Yield (local frame, person, FrameMarginals) for the store-local frame indices `frames` and
     every person present in each with a cube, reading the inputs once; limb_lengths (P, J).
 
-    With `ps.batch_frames` > 1 each person's frames are solved that many at a time by exact dense
-    inference (harvest_tasks/ps/batched.py, the GPU path), person by person.
+    Frame by frame, the person-frames are solved in this thread and in `helpers` helper processes
+    (harvest_tasks/helpers.py), and yielded as they finish. With `ps.batch_frames` > 1 each
+    person's frames are solved that many at a time by exact dense inference
+    (harvest_tasks/ps/batched.py, the GPU path), person by person, in order.
     """
     evidence = ctx.evidence
     cameras = fusion_cameras(ctx.session.rig, device)
@@ -41,10 +59,13 @@ def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: n
                 torch.as_tensor(cubes[rows, person], dtype=torch.float32, device=device))
 
     if ps.batch_frames == 1:
-        for i, person in jobs:
-            views, view_rois, cube = inputs([i], person)
-            yield int(frames[i]), person, harvest_frame(views[0], view_rois[0], cameras, cube[0], parents,
-                                                        limb_lengths[person], fusion, ps)
+        solve = partial(solve_person_frame, rig=ctx.session.rig, parents=parents, fusion=fusion, ps=ps,
+                        device=str(device))
+        items = [(*evidence.own_views(arrays, i, person, ctx.config.persons), cubes[i, person], limb_lengths[person])
+                 for i, person in jobs]
+        for index, frame in shared_map(solve, items, helpers):
+            i, person = jobs[index]
+            yield int(frames[i]), person, frame
         return
     for person in sorted({person for _, person in jobs}):
         rows = [i for i, p in jobs if p == person]

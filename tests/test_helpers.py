@@ -1,0 +1,152 @@
+"""Helper processes (harvest_tasks/helpers.py): the same results as in this thread, their errors
+raised here, a killed helper's work done anyway, and none outliving its harvest."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from harvest_tasks import helpers
+from harvest_tasks.helpers import beside_helpers, helpers_for, shared_map
+
+
+def _square_sum(item):
+    """A pure function of a plain array, picklable by reference."""
+    values, seed = item
+    return float(np.sum(values.astype(np.float64) ** 2)) + seed, os.getpid()
+
+
+def _fails(item):
+    raise ValueError(f"bad item {item}")
+
+
+def _slow_pid(item):
+    time.sleep(0.2)
+    return os.getpid()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        return False
+    # A zombie (ended, not yet reaped by its parent) counts as gone.
+    with open(f"/proc/{pid}/stat") as stat:
+        return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_helpers_follow_the_task_threads_on_the_cpu_only():
+    assert helpers_for(1, torch.device("cpu")) == 0
+    assert helpers_for(2, torch.device("cpu")) == 1
+    assert helpers_for(64, torch.device("cpu")) == helpers.MAX_HELPERS
+    assert helpers_for(8, torch.device("cuda")) == 0
+
+
+def test_beside_helpers_runs_one_thread_and_restores_the_count():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with beside_helpers(1):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with beside_helpers(0):
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_shared_map_gives_every_item_once_with_the_same_values_as_here():
+    rng = np.random.default_rng(0)
+    items = [(rng.normal(size=(50, 50)).astype(np.float32), seed) for seed in range(12)]
+    here = dict(shared_map(_square_sum, items, helpers=0))
+    shared = list(shared_map(_square_sum, items, helpers=1))
+    assert sorted(index for index, _ in shared) == list(range(len(items)))
+    assert {index: value for index, (value, _) in shared} == {index: value for index, (value, _) in here.items()}
+    pids = {pid for _, (_, pid) in shared}
+    assert os.getpid() in pids  # this thread worked too
+
+
+def test_a_helper_does_part_of_the_work():
+    # Each item takes 0.2 s: while this thread sleeps through one, the helper (started by the
+    # test above or now) answers others.
+    items = list(range(16))
+    pids = [pid for _, pid in shared_map(_slow_pid, items, helpers=1)]
+    assert len(pids) == len(items)
+    assert len(set(pids)) == 2
+
+
+def test_an_error_in_a_helper_is_raised_here():
+    with pytest.raises(ValueError, match="bad item"):
+        list(shared_map(_fails, list(range(6)), helpers=1))
+
+
+def test_a_killed_helper_loses_no_item_and_is_replaced():
+    items = list(range(10))
+    killed = []
+
+    def kill_a_helper():
+        for helper in helpers._helpers:
+            if helper.alive:
+                os.kill(helper.process.pid, signal.SIGKILL)
+                killed.append(helper.process.pid)
+                return
+
+    done = []
+    for index, pid in shared_map(_slow_pid, items, helpers=1):
+        done.append(index)
+        if len(done) == 2:
+            kill_a_helper()
+    assert sorted(done) == items
+    assert killed
+    pids = {pid for _, pid in shared_map(_slow_pid, items, helpers=1)}
+    assert killed[0] not in pids and len(pids) == 2  # a new helper took part
+
+
+def test_no_helper_outlives_a_killed_harvest(tmp_path):
+    script = textwrap.dedent("""
+        import sys, time
+        from harvest_tasks import helpers
+        from tests.test_helpers import _slow_pid
+        pids = {pid for _, pid in helpers.shared_map(_slow_pid, list(range(8)), helpers=2)}
+        print(" ".join(str(h.process.pid) for h in helpers._helpers), flush=True)
+        time.sleep(60)
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                              cwd=os.path.dirname(os.path.dirname(__file__)))
+    try:
+        line = parent.stdout.readline()
+        helper_pids = [int(pid) for pid in line.split()]
+        assert len(helper_pids) == 2 and all(_pid_alive(pid) for pid in helper_pids)
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_pid_alive(pid) for pid in helper_pids):
+        time.sleep(0.1)
+    assert not any(_pid_alive(pid) for pid in helper_pids)
+
+
+def test_person_frames_solved_by_helpers_equal_those_solved_here(multiperson_demo_round):
+    from harvest_tasks.device import default_device
+    from harvest_tasks.evidence.person_frames import harvest_person_frames
+    from harvest_tasks.store.reads import read_array
+
+    ctx = multiperson_demo_round
+    frames = np.arange(ctx.plan.num_frames)
+    limb_lengths = read_array(ctx.round["limb_lengths"])
+    here = {(f, p): frame for f, p, frame in harvest_person_frames(ctx, frames, limb_lengths, default_device(), 0)}
+    shared = {(f, p): frame for f, p, frame in harvest_person_frames(ctx, frames, limb_lengths, default_device(), 1)}
+    assert len(here) > ctx.plan.num_frames  # several people
+    assert shared.keys() == here.keys()
+    for key, frame in here.items():  # both at one torch thread: the same arithmetic
+        np.testing.assert_array_equal(shared[key].mean, frame.mean)
+        np.testing.assert_array_equal(shared[key].window, frame.window)
+        np.testing.assert_array_equal(shared[key].window_origin, frame.window_origin)
