@@ -4,10 +4,11 @@ something else.
 `harvest run` waits 2-3 s for its temporary Prefect server to answer (the server imports itself
 in another process, on the other core). That time is idle in the command's own process, so the
 stage modules are imported there (torch with them: 1.5-2 s that the first task paid otherwise,
-whatever the session's kind of evidence), the 2D model and the person detector are loaded and run once
-on blank input (the first pass through a network also prepares its kernels), and the report's
-plotting library draws one tiny figure (imports, 3D axes, fonts). The models are the process-wide
-shared ones (`shared_models.inference_model`, `shared_models.load_detector`): the evidence stage then finds
+whatever the session's kind of evidence), the 2D model and the person detector are loaded and
+run once on blank input (the first pass through a network also prepares its kernels), the PS
+stage's helper processes start, and the report's plotting library draws one tiny figure
+(imports, 3D axes, fonts). The models are the process-wide shared ones
+(`shared_models.inference_model`, `shared_models.load_detector`): the evidence stage then finds
 them ready, or waits on their loading lock.
 
 Nothing here may fail a run: an error (a missing download, a broken checkpoint) is left for the
@@ -33,6 +34,7 @@ def _warm_up(session, config: PipelineConfig) -> None:
         _warm_up_stages()
         if session.inputs == "video":  # the first stage runs the 2D model on the videos
             _warm_up_models(config.heatmaps.model)
+        _start_ps_helpers()
         _warm_up_plots()
     except Exception:  # noqa: BLE001 - the stage reports it, with its context
         return
@@ -56,6 +58,17 @@ def _warm_up_plots() -> None:
     FigureCanvasAgg(figure)
     figure.add_subplot(projection="3d").set_title("warm-up")
     figure.savefig(io.BytesIO(), format="png", dpi=20)
+
+
+def _start_ps_helpers() -> None:
+    """The helper processes the PS stage will solve with (harvest_tasks/helpers.py), started now:
+    each imports torch on its own (about 2 s of a core) while the run starts and the evidence
+    stage runs, instead of while the PS waits for it."""
+    from harvest_tasks.device import default_device
+    from harvest_tasks.helpers import helpers_for, start_helpers
+    from harvest_tasks.threads import harvests_running, threads_per_task
+
+    start_helpers(helpers_for(threads_per_task(1, processes=harvests_running()), default_device()))
 
 
 def _warm_up_models(model_id: str) -> None:

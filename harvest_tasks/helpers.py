@@ -138,6 +138,12 @@ def _running_helpers(count: int) -> list[Helper]:
         return _helpers[:count]
 
 
+def start_helpers(count: int) -> None:
+    """Have `count` helpers running (started now where fewer are), for a task that will use them:
+    each starts (imports torch) on its own while this process goes on."""
+    _running_helpers(count)
+
+
 @atexit.register
 def _stop_helpers() -> None:
     with _helpers_lock:

@@ -58,3 +58,14 @@ def test_warm_up_imports_the_stages_for_every_kind_of_session():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                           cwd=Path(__file__).parents[1])
     assert done.stdout.strip() == "True"
+
+
+def test_warm_up_starts_the_helpers_the_ps_stage_will_use(monkeypatch):
+    from harvest_tasks import helpers, threads
+
+    started = []
+    monkeypatch.setattr(helpers, "_running_helpers", started.append)
+    monkeypatch.setattr(threads, "available_cores", lambda: 4)
+    monkeypatch.setattr(threads, "harvests_running", lambda: 1)
+    warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig()).join(timeout=120)
+    assert started == [helpers.helpers_for(4, "cpu")] == [3]
