@@ -5,6 +5,11 @@ joints, its limb lengths are medians over its track of the limbs the association
 
 from __future__ import annotations
 
+import hashlib
+import threading
+import weakref
+from collections import OrderedDict
+
 import numpy as np
 import zarr
 
@@ -21,14 +26,50 @@ def keypoints2d_array(ctx: RoundContext) -> dict[str, ArraySpec]:
                                       session.skeleton.num_joints, 3), np.float32, np.nan)}
 
 
+# Frames associated in this process, by their inputs: the video evidence associates every frame
+# it stores (its people guide the next frame's crops) and the persons stage then associates the
+# same stored frames again, in the same process (1.5-2 s of the balancing trial's run).
+_ASSOCIATED: OrderedDict[bytes, list] = OrderedDict()
+_ASSOCIATED_FRAMES = 4096
+_ASSOCIATED_LOCK = threading.Lock()
+_RIG_KEYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _rig_key(rig) -> bytes:
+    """The content of a camera rig, once per rig object."""
+    key = _RIG_KEYS.get(rig)
+    if key is None:
+        key = _RIG_KEYS[rig] = hashlib.sha256(rig.to_spec().model_dump_json().encode()).digest()
+    return key
+
+
 def associate_stored_frame(ctx: RoundContext, views: np.ndarray) -> list:
     """The 3D people (association.Person3D) of one frame's stored 2D people `views` (C, K, J, 3)
-    (`keypoints2d`: a view's people come first along K, then rows all NaN)."""
+    (`keypoints2d`: a view's people come first along K, then rows all NaN). The same inputs (the
+    frame's values, rig, skeleton and association config) are associated once per process; the
+    people returned then are shared, their arrays read-only."""
     from harvest_tasks.multiperson.association import associate_frame
 
-    people2d = [view[:int((~np.isnan(view).all(axis=(-1, -2))).sum())].astype(np.float64) for view in views]
-    return associate_frame(people2d, ctx.session.rig, ctx.session.skeleton.edge_indices,
-                           ctx.config.persons.association)
+    views = np.array(views, dtype=np.float64, order="C")  # what is associated, whatever the stored dtype
+    views[np.isnan(views)] = np.nan  # one NaN bit pattern: the store's fill and numpy's own differ
+    config = ctx.config.persons.association
+    edges = ctx.session.skeleton.edge_indices
+    key = hashlib.blake2b(b"".join([_rig_key(ctx.session.rig), config.digest().encode(), repr(edges).encode(),
+                                    repr(views.shape).encode(), views.tobytes()])).digest()
+    with _ASSOCIATED_LOCK:
+        if key in _ASSOCIATED:
+            _ASSOCIATED.move_to_end(key)
+            return _ASSOCIATED[key]
+    people2d = [view[:int((~np.isnan(view).all(axis=(-1, -2))).sum())] for view in views]
+    found = associate_frame(people2d, ctx.session.rig, edges, config)
+    for person in found:
+        person.joints.flags.writeable = False
+        person.view_counts.flags.writeable = False
+    with _ASSOCIATED_LOCK:
+        _ASSOCIATED[key] = found
+        while len(_ASSOCIATED) > _ASSOCIATED_FRAMES:
+            _ASSOCIATED.popitem(last=False)
+    return found
 
 
 def other_people(people2d: np.ndarray, members: np.ndarray) -> np.ndarray:
