@@ -180,3 +180,12 @@ def test_two_overlapping_expected_people_get_a_crop_each_without_detection():
     (view,) = frame_people([image], detector, model, joints=[0], max_people=4, expected=expected,
                            detect=[False]).points
     assert detector.calls == [] and len(view) == 2
+
+
+def test_tiles_are_searched_once_a_second_and_every_view_detected_every_25th_frame():
+    from harvest_tasks.evidence.video_people import DETECT_EVERY, search_every
+
+    assert [f for f in range(100) if f % search_every(60.0) == 0] == [0, 60]
+    assert [f for f in range(100) if f % search_every(25.0) == 0] == [0, 25, 50, 75]
+    assert search_every(None) == DETECT_EVERY == 25  # no frame rate: as often as the detection
+    assert search_every(0.5) == 1  # slower than a frame a second: every frame

@@ -13,10 +13,20 @@ from harvest_tasks.evidence.heatmap_sources import model_joints, pending_video_f
 from harvest_tasks.evidence.people import PeopleCrops, associate_stored_frame, keypoints2d_array
 from harvest_tasks.store.schema import ArraySpec
 
-# Frames (session frame indices divisible by this) on which the detector runs on every view and
-# also searches tiles of each image for people too small for it whole (heatmaps/people.py,
-# tile_detections): people who came in since are found there.
-SEARCH_EVERY = 25
+# Frames (session frame indices divisible by this) on which the detector runs on every view: each
+# person's crop is taken from its box there, not projected from the previous frame.
+DETECT_EVERY = 25
+# Seconds of video between the frames (session frame indices divisible by that many frames) whose
+# images are searched tile by tile for people too small for the detector whole (heatmaps/people.py,
+# tile_detections): people who came in since are found there. Once a second rather than every
+# DETECT_EVERY frames: on the 60 fps balancing trial that is 2 searches instead of 4, 2-3 s of its
+# run, with the same store. Sessions without a frame rate search every DETECT_EVERY frames.
+SEARCH_EVERY_S = 1.0
+
+
+def search_every(fps: float | None) -> int:
+    """Frames from one tile search to the next."""
+    return DETECT_EVERY if fps is None else max(1, round(SEARCH_EVERY_S * fps))
 
 
 class VideoPeople(PeopleCrops):
@@ -32,7 +42,8 @@ class VideoPeople(PeopleCrops):
                 "crop_rois": ArraySpec((frames, cameras, most, 2, 3), np.float64, np.nan)}
 
     def evidence_digest(self, ctx: RoundContext) -> str:
-        return ctx.heatmap_model.weights_sha256
+        # Which frames re-detect and search decides which 2D people a frame stores.
+        return f"{ctx.heatmap_model.weights_sha256}|detect {DETECT_EVERY}|search {SEARCH_EVERY_S} s"
 
     def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
         from harvest_tasks.heatmaps.people import frame_people, views_to_detect
@@ -52,6 +63,7 @@ class VideoPeople(PeopleCrops):
         most = session.max_view_people
         floor = ctx.config.heatmaps.noise_floor
         done = done_flags(ctx.round, "evidence", ctx.plan.num_chunks)
+        every = search_every(session.manifest.fps)
         with pending_video_frames(ctx, todo, depth=2) as (sources, prefetch):
             sizes = [source.size for source in sources]
             for n, chunk in enumerate(todo):
@@ -66,8 +78,9 @@ class VideoPeople(PeopleCrops):
                     expected, seen = expected_people(ctx, read_array(keypoints2d, local.start - 1))
                 for i, frame in enumerate(frames):
                     images = prefetch.get(frame)
-                    search = frame % SEARCH_EVERY == 0
-                    detect = None if expected is None or search else views_to_detect(expected, seen, sizes)
+                    search = frame % every == 0
+                    redetect = expected is None or frame % DETECT_EVERY == 0
+                    detect = None if redetect else views_to_detect(expected, seen, sizes)
                     # The decoder waits while the networks run: on 2 cores a thread beside torch's
                     # pool stalls it (heatmaps/inference.py).
                     with prefetch.paused():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
@@ -22,10 +23,10 @@ from pydantic import BaseModel
 
 from harvest_tasks.device import default_device
 from harvest_tasks.errors import HarvestError
-from harvest_tasks.fusion.unaries import fusion_cameras
+from harvest_tasks.evidence.person_frames import solve_person_frame
+from harvest_tasks.helpers import beside_helpers, helpers_for, shared_map
 from harvest_tasks.products.report.figures import RoundData, RoundFigures, round_figures
 from harvest_tasks.products.rounds import as_persons
-from harvest_tasks.ps.frame import harvest_frame
 from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import PipelineConfig
 
@@ -100,18 +101,18 @@ def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], confi
     device = default_device(device)
     others = [c for c in data.camera_names if c != held_out]
     index = [data.camera_names.index(c) for c in others]
-    cameras = fusion_cameras(rig.subset(others), device)
+    # As the ps stage solves them: in this thread and the task's helper processes.
+    helpers = helpers_for(torch.get_num_threads(), device)
+    solve = partial(solve_person_frame, rig=rig.subset(others), parents=data.skeleton.parents, fusion=config.fusion,
+                    ps=config.ps, device=str(device))
+    items = [(views.heatmaps[n][index], views.rois[n][index], views.cubes[n], data.limb_lengths)
+             for n in range(len(views.rows))]
     out = np.full((len(frames), data.num_joints, 3), np.nan)
-    for n, row in enumerate(views.rows):
-        result = harvest_frame(
-            torch.as_tensor(views.heatmaps[n][index], device=device),
-            torch.as_tensor(views.rois[n][index], dtype=torch.float32, device=device),
-            cameras, torch.as_tensor(views.cubes[n], dtype=torch.float32, device=device),
-            data.skeleton.parents, data.limb_lengths, config.fusion, config.ps,
-        )
-        out[row] = result.mean
-        if progress is not None:
-            progress(n + 1, len(views.rows))
+    with beside_helpers(helpers):
+        for done, (n, result) in enumerate(shared_map(solve, items, helpers)):
+            out[views.rows[n]] = result.mean
+            if progress is not None:
+                progress(done + 1, len(views.rows))
     return out
 
 
