@@ -5,7 +5,7 @@ each, instead of in one process at several threads.
 Why processes: one PS solve at 64^3 splits badly over torch's threads (on the 2-core VM 112 ms a
 person-frame at one thread, 99 ms at two), and two Python threads at one torch thread each are
 held back by the GIL (75 ms); this thread and one helper process come near half the one-thread
-time (docs/measurements.md, PS in helper processes).
+time (docs/measurements.md, Single-person demo through harvest run).
 
 A helper is `python -m harvest_tasks.helpers`: a fresh interpreter (a fork of a process that runs
 OpenMP's pool and Prefect's threads is not safe, and multiprocessing's spawn imports the main
