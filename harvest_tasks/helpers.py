@@ -225,7 +225,8 @@ def shared_map(function: Callable[[Any], Any], items: Sequence[Any], helpers: in
 
 def serve() -> None:
     """A helper process's loop: pickled (function, item) pairs from stdin, (ok, result or
-    exception) to stdout, each a length-prefixed message, until stdin ends. Anything printed goes to stderr, off the protocol's pipe."""
+    exception) to stdout, each a length-prefixed message, until stdin ends. Anything printed
+    goes to stderr, off the protocol's pipe."""
     requests, replies = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr
     import torch

@@ -74,9 +74,18 @@ def test_shared_map_gives_every_item_once_with_the_same_values_as_here():
     assert os.getpid() in pids  # this thread worked too
 
 
+def _ready_helper() -> int:
+    """A running helper that has answered (started, imported torch): its pid. A helper still
+    starting takes no part, and on a loaded machine it may start slower than a test's items run."""
+    (helper,) = helpers._running_helpers(1)
+    ok, pid = helper.call(_slow_pid, None)
+    assert ok
+    return pid
+
+
 def test_a_helper_does_part_of_the_work():
-    # Each item takes 0.2 s: while this thread sleeps through one, the helper (started by the
-    # test above or now) answers others.
+    # Each item takes 0.2 s: while this thread sleeps through one, the helper answers others.
+    _ready_helper()
     items = list(range(16))
     pids = [pid for _, pid in shared_map(_slow_pid, items, helpers=1)]
     assert len(pids) == len(items)
@@ -89,6 +98,7 @@ def test_an_error_in_a_helper_is_raised_here():
 
 
 def test_a_killed_helper_loses_no_item_and_is_replaced():
+    _ready_helper()
     items = list(range(10))
     killed = []
 
@@ -106,8 +116,10 @@ def test_a_killed_helper_loses_no_item_and_is_replaced():
             kill_a_helper()
     assert sorted(done) == items
     assert killed
+    replacement = _ready_helper()
+    assert replacement != killed[0]
     pids = {pid for _, pid in shared_map(_slow_pid, items, helpers=1)}
-    assert killed[0] not in pids and len(pids) == 2  # a new helper took part
+    assert pids == {os.getpid(), replacement}  # the new helper took part
 
 
 def test_no_helper_outlives_a_killed_harvest(tmp_path):
