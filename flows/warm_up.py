@@ -68,7 +68,7 @@ def _start_ps_helpers() -> None:
     from harvest_tasks.helpers import helpers_for, start_helpers
     from harvest_tasks.threads import harvests_running, threads_per_task
 
-    start_helpers(helpers_for(threads_per_task(1, processes=harvests_running()), default_device()))
+    start_helpers(helpers_for(default_device(), threads_per_task(1, processes=harvests_running())))
 
 
 def _warm_up_models(model_id: str) -> None:

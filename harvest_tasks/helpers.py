@@ -38,11 +38,16 @@ from harvest_tasks.threads import SHARE_ENV, thread_env
 MAX_HELPERS = 7
 
 
-def helpers_for(threads: int, device) -> int:
-    """How many helper processes a task that may use `threads` threads on `device` runs beside its
-    own thread: threads - 1 on the CPU (at most MAX_HELPERS), none on an accelerator."""
+def helpers_for(device, threads: int | None = None) -> int:
+    """How many helper processes a task that may use `threads` threads (default: the torch threads
+    its task was given, harvest_tasks/threads.py) on `device` runs beside its own thread:
+    threads - 1 on the CPU (at most MAX_HELPERS), none on an accelerator."""
     if getattr(device, "type", str(device)) != "cpu":
         return 0
+    if threads is None:
+        import torch
+
+        threads = torch.get_num_threads()
     return max(0, min(int(threads) - 1, MAX_HELPERS))
 
 
@@ -156,7 +161,7 @@ def shared_map(function: Callable[[Any], Any], items: Sequence[Any], helpers: in
     """Yield (index, function(items[index])) for every item, in the order they finish: computed in
     this thread and by `helpers` helper processes (none: here, in order). `function` and the items
     must pickle (plain arrays rather than tensors); an exception `function` raises, anywhere, is
-    raised here.
+    raised here. While it works beside helpers, this thread runs one torch thread.
 
     The helpers take items from the front, this thread from the back, so nobody waits while work is
     left, and a first call does not wait for its helpers to start (this thread works meanwhile)."""
@@ -192,33 +197,27 @@ def shared_map(function: Callable[[Any], Any], items: Sequence[Any], helpers: in
         feeder.start()
     outstanding = len(items)
     try:
-        while outstanding:
-            while True:
-                try:
-                    index, ok, value = finished.get_nowait()
-                except Empty:
-                    break
-                if not ok:
-                    raise value
-                outstanding -= 1
-                yield index, value
-            if not outstanding:
-                break
-            index = take(front=False)
-            if index is not None:
-                yield index, function(items[index])
-                outstanding -= 1
-            elif any(feeder.is_alive() for feeder in feeders):
-                try:
-                    index, ok, value = finished.get(timeout=0.5)
-                except Empty:
-                    continue
-                if not ok:
-                    raise value
-                outstanding -= 1
-                yield index, value
-            elif finished.empty() and not pending:
-                raise RuntimeError("shared_map: items lost")  # a bug, never a state to wait in
+        with beside_helpers(helpers):
+            while outstanding:
+                index = take(front=False)
+                if index is not None:
+                    yield index, function(items[index])
+                    outstanding -= 1
+                # The helpers' results so far; with nothing left to take here, wait for the next.
+                wait = index is None
+                while outstanding:
+                    try:
+                        index, ok, value = finished.get(timeout=0.5) if wait else finished.get_nowait()
+                    except Empty:
+                        if wait and not pending and not any(feeder.is_alive() for feeder in feeders) \
+                                and finished.empty():
+                            raise RuntimeError("shared_map: items lost") from None  # a bug, never a state to wait in
+                        break
+                    if not ok:
+                        raise value
+                    outstanding -= 1
+                    wait = False
+                    yield index, value
     finally:
         stop.set()
 

@@ -44,10 +44,16 @@ def _pid_alive(pid: int) -> bool:
 
 
 def test_helpers_follow_the_task_threads_on_the_cpu_only():
-    assert helpers_for(1, torch.device("cpu")) == 0
-    assert helpers_for(2, torch.device("cpu")) == 1
-    assert helpers_for(64, torch.device("cpu")) == helpers.MAX_HELPERS
-    assert helpers_for(8, torch.device("cuda")) == 0
+    assert helpers_for(torch.device("cpu"), 1) == 0
+    assert helpers_for(torch.device("cpu"), 2) == 1
+    assert helpers_for(torch.device("cpu"), 64) == helpers.MAX_HELPERS
+    assert helpers_for(torch.device("cuda"), 8) == 0
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert helpers_for(torch.device("cpu")) == 1  # the threads the task was given
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_beside_helpers_runs_one_thread_and_restores_the_count():
@@ -59,6 +65,23 @@ def test_beside_helpers_runs_one_thread_and_restores_the_count():
         assert torch.get_num_threads() == 2
         with beside_helpers(0):
             assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def _threads_pid(_):
+    return torch.get_num_threads(), os.getpid()
+
+
+def test_this_thread_runs_one_torch_thread_beside_helpers_only():
+    _ready_helper()
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        beside = list(shared_map(_threads_pid, list(range(8)), helpers=1))
+        assert {threads for _, (threads, pid) in beside if pid == os.getpid()} == {1}
+        assert torch.get_num_threads() == 2  # restored once the map is done
+        assert {threads for _, (threads, _) in shared_map(_threads_pid, list(range(8)), helpers=0)} == {2}
     finally:
         torch.set_num_threads(before)
 

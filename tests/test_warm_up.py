@@ -68,4 +68,4 @@ def test_warm_up_starts_the_helpers_the_ps_stage_will_use(monkeypatch):
     monkeypatch.setattr(threads, "available_cores", lambda: 4)
     monkeypatch.setattr(threads, "harvests_running", lambda: 1)
     warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig()).join(timeout=120)
-    assert started == [helpers.helpers_for(4, "cpu")] == [3]
+    assert started == [helpers.helpers_for("cpu", 4)] == [3]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterator
 from functools import partial
 
@@ -19,6 +20,18 @@ from harvest_tasks.store.reads import read_array
 from storage_schemas.configs import FusionConfig, PSConfig
 
 
+# A rig's fusion cameras by device, once per rig object: every person-frame solved in this process
+# names the same rig (a helper gets a copy with each item, and builds them again).
+_RIG_CAMERAS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _fusion_cameras(rig: CameraGroup, device: torch.device) -> list:
+    by_device = _RIG_CAMERAS.setdefault(rig, {})
+    if str(device) not in by_device:
+        by_device[str(device)] = fusion_cameras(rig, device)
+    return by_device[str(device)]
+
+
 def solve_person_frame(inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], rig: CameraGroup,
                        parents: tuple[int, ...], fusion: FusionConfig, ps: PSConfig,
                        device: torch.device | str = "cpu") -> FrameMarginals:
@@ -27,7 +40,7 @@ def solve_person_frame(inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     heatmaps, rois, cube, limb_lengths = inputs
     device = torch.device(device)
     return harvest_frame(torch.as_tensor(heatmaps, dtype=torch.float32, device=device),
-                         torch.as_tensor(rois, dtype=torch.float32, device=device), fusion_cameras(rig, device),
+                         torch.as_tensor(rois, dtype=torch.float32, device=device), _fusion_cameras(rig, device),
                          torch.as_tensor(cube, dtype=torch.float32, device=device), parents, limb_lengths, fusion, ps)
 
 
@@ -42,7 +55,6 @@ def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: n
     (harvest_tasks/ps/batched.py, the GPU path), person by person, in order.
     """
     evidence = ctx.evidence
-    cameras = fusion_cameras(ctx.session.rig, device)
     frames = np.asarray(frames)
     group = ctx.round
     cubes, present = read_array(group["cubes"], frames), read_array(group["present"], frames)
@@ -77,7 +89,7 @@ def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: n
             for start in range(0, len(same_side), ps.batch_frames):
                 batch = same_side[start:start + ps.batch_frames]
                 views, view_rois, batch_cubes = inputs(batch, person)
-                solved = harvest_frames_dense(views, view_rois, cameras, batch_cubes, parents, limb_lengths[person],
-                                              fusion, ps)
+                solved = harvest_frames_dense(views, view_rois, _fusion_cameras(ctx.session.rig, device), batch_cubes,
+                                              parents, limb_lengths[person], fusion, ps)
                 for i, frame in zip(batch, solved):
                     yield int(frames[i]), person, frame

@@ -74,10 +74,8 @@ class OneSubject(Evidence):
         """Medians over confidently triangulated frames, then refined on the means of the most
         confident PS joints of a sample of frames."""
         from harvest_tasks.device import default_device
-        import torch
-
         from harvest_tasks.evidence.person_frames import harvest_person_frames
-        from harvest_tasks.helpers import helpers_for, beside_helpers
+        from harvest_tasks.helpers import helpers_for
         from harvest_tasks.ps.limbs import estimate_limb_lengths
         from harvest_tasks.selection.rules import covariance_uncertainty, select_most_confident
         from harvest_tasks.store.reads import read_array
@@ -91,18 +89,17 @@ class OneSubject(Evidence):
         sample = np.unique(np.linspace(0, ctx.plan.num_frames - 1, min(ctx.config.limbs.refine_frames,
                                                                         ctx.plan.num_frames)).round().astype(int))
         device = default_device()
-        helpers = helpers_for(torch.get_num_threads(), device)
+        helpers = helpers_for(device)
         row = {int(frame): i for i, frame in enumerate(sample)}
         for refine in range(ctx.config.limbs.refine_passes):
             means = np.empty((len(sample), skeleton.num_joints, 3))
             uncertainty = np.empty((len(sample), skeleton.num_joints))
-            with beside_helpers(helpers):
-                solved = harvest_person_frames(ctx, sample, lengths[None], device, helpers)
-                for n, (frame_index, _, frame) in enumerate(solved):
-                    i = row[frame_index]
-                    with np.errstate(invalid="ignore"):  # an empty joint's NaN covariance: NaN, never confident
-                        means[i], uncertainty[i] = frame.mean, covariance_uncertainty(frame.covariance)
-                    ctx.progress(f"limbs (refine {refine + 1})", n + 1, len(sample))
+            solved = harvest_person_frames(ctx, sample, lengths[None], device, helpers)
+            for n, (frame_index, _, frame) in enumerate(solved):
+                i = row[frame_index]
+                with np.errstate(invalid="ignore"):  # an empty joint's NaN covariance: NaN, never confident
+                    means[i], uncertainty[i] = frame.mean, covariance_uncertainty(frame.covariance)
+                ctx.progress(f"limbs (refine {refine + 1})", n + 1, len(sample))
             confident = select_most_confident(uncertainty, ctx.config.selection.fraction)
             lengths, counts = estimate_limb_lengths(means, confident, skeleton.parents, skeleton.joint_names,
                                                     min(ctx.config.limbs.min_confident_frames, len(sample)))

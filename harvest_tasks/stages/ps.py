@@ -7,11 +7,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 
 from harvest_tasks.device import default_device
 from harvest_tasks.evidence.person_frames import harvest_person_frames
-from harvest_tasks.helpers import helpers_for, beside_helpers
+from harvest_tasks.helpers import helpers_for
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.done import mark_done
 from harvest_tasks.store.reads import read_array
@@ -32,15 +31,14 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
     limb_lengths = read_array(ctx.round["limb_lengths"])
     device = default_device()
     # The cores this task may use go to helper processes at one thread each (harvest_tasks/helpers.py).
-    helpers = helpers_for(torch.get_num_threads(), device)
+    helpers = helpers_for(device)
     empty_frames = empty_joints = 0
     for n, chunk in enumerate(todo):
         local = ctx.plan.chunk(chunk)
         out = {name: np.full((local.stop - local.start, *array.shape[1:]), array.fill_value, array.dtype)
                for name, array in arrays.items()}
-        with beside_helpers(helpers):
-            solved = list(harvest_person_frames(ctx, np.arange(local.start, local.stop), limb_lengths, device, helpers))
-        for f, person, frame in solved:
+        for f, person, frame in harvest_person_frames(ctx, np.arange(local.start, local.stop), limb_lengths, device,
+                                                      helpers):
             i = (f - local.start, person)
             out["marginals"][i], out["marginal_origin"][i] = frame.window, frame.window_origin
             out["marginal_mass"][i], out["mean"][i], out["cov"][i] = frame.window_mass, frame.mean, frame.covariance
