@@ -67,22 +67,32 @@ def beside_helpers(helpers: int) -> Iterator[None]:
             torch.set_num_threads(before)
 
 
-def _write_frame(stream, data: bytes) -> None:
-    stream.write(len(data).to_bytes(8, "little"))
-    stream.write(data)
-    stream.flush()
+def _write_frame(fd: int, data: bytes) -> None:
+    """One length-prefixed message, written with plain write(2) calls until every byte is out."""
+    view = memoryview(len(data).to_bytes(8, "little") + data)
+    while view:
+        view = view[os.write(fd, view):]
 
 
-def _read_frame(stream) -> bytes:
-    """One length-prefixed message; EOFError where the stream ends before it does."""
-    header = stream.read(8)
-    if len(header) < 8:
-        raise EOFError("end of stream")
-    size = int.from_bytes(header, "little")
-    data = stream.read(size)
-    if len(data) < size:
-        raise EOFError("end of stream inside a message")
-    return data
+def _read_exactly(fd: int, size: int) -> bytes:
+    buffer = bytearray(size)
+    view, done = memoryview(buffer), 0
+    while done < size:
+        count = os.readv(fd, [view[done:]])
+        if count == 0:
+            raise EOFError("end of stream")
+        done += count
+    return bytes(buffer)
+
+
+def _read_frame(fd: int) -> bytes:
+    """One length-prefixed message; EOFError where the stream ends before it does.
+
+    Plain read(2) calls on the descriptor rather than a buffered file object: under a tracer that
+    stops the processes (py-spy), Python's buffered pipe reader and writer lost part of a reply and
+    both ends then waited on each other (docs/measurements.md, Throughput of harvest run)."""
+    size = int.from_bytes(_read_exactly(fd, 8), "little")
+    return _read_exactly(fd, size)
 
 
 class HelperDied(RuntimeError):
@@ -109,8 +119,8 @@ class Helper:
         request = pickle.dumps((function, item), protocol=pickle.HIGHEST_PROTOCOL)
         with self.lock:
             try:
-                _write_frame(self.process.stdin, request)
-                reply = _read_frame(self.process.stdout)
+                _write_frame(self.process.stdin.fileno(), request)
+                reply = _read_frame(self.process.stdout.fileno())
             except (OSError, EOFError) as err:
                 self.stop()
                 raise HelperDied(f"helper process {self.process.pid} ended: {err}") from None
@@ -226,7 +236,13 @@ def serve() -> None:
     """A helper process's loop: pickled (function, item) pairs from stdin, (ok, result or
     exception) to stdout, each a length-prefixed message, until stdin ends. Anything printed
     goes to stderr, off the protocol's pipe."""
-    requests, replies = sys.stdin.buffer, sys.stdout.buffer
+    # The protocol keeps descriptors of its own; the usual 0 and 1 then point elsewhere, so that
+    # nothing else a solve prints or reads, from Python or from C, can reach the protocol's pipes.
+    requests, replies = os.dup(0), os.dup(1)
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.dup2(2, 1)
+    os.close(null)
     sys.stdout = sys.stderr
     import torch
 

@@ -115,6 +115,27 @@ def test_a_helper_does_part_of_the_work():
     assert len(set(pids)) == 2
 
 
+def _prints_below_python(item):
+    """Writes to descriptors 1 and 0 as C code would (os.write, not print), then returns a reply
+    larger than a pipe's buffer."""
+    os.write(1, b"noise on stdout\n")
+    try:
+        os.read(0, 1)  # a solve that reads its stdin finds nothing there
+    except OSError:
+        pass
+    return np.full((17, 16, 16, 16), item, np.float32), os.getpid()
+
+
+def test_what_a_solve_prints_does_not_reach_the_protocol():
+    helper_pid = _ready_helper()
+    results = dict(shared_map(_prints_below_python, list(range(8)), helpers=1))
+    assert sorted(results) == list(range(8))
+    for item, (values, _) in results.items():
+        assert values.shape == (17, 16, 16, 16) and (values == item).all()
+    assert helper_pid in {pid for _, pid in results.values()}
+    assert _ready_helper() == helper_pid  # the same helper, still in step with this process
+
+
 def test_an_error_in_a_helper_is_raised_here():
     with pytest.raises(ValueError, match="bad item"):
         list(shared_map(_fails, list(range(6)), helpers=1))
