@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Iterator
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -44,52 +45,70 @@ def solve_person_frame(inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
                          torch.as_tensor(cube, dtype=torch.float32, device=device), parents, limb_lengths, fusion, ps)
 
 
+@dataclass(frozen=True)
+class PersonFrameInputs:
+    """What the PS of a block of frames reads from the store: every person present in a frame with
+    a cube, as jobs[k] = (row of `frames`, person) with its own views and cube."""
+
+    frames: np.ndarray  # (F,) store-local frame indices
+    jobs: list[tuple[int, int]]
+    views: list[tuple[np.ndarray, np.ndarray]]  # per job: heatmaps (C, J, H, W), rois (C, 2, 3)
+    cubes: np.ndarray  # (len(jobs), 4)
+
+
+def read_person_frames(ctx: RoundContext, frames: np.ndarray) -> PersonFrameInputs:
+    """The PersonFrameInputs of store-local `frames`, each array read once."""
+    evidence = ctx.evidence
+    frames = np.asarray(frames)
+    group = ctx.round
+    cubes, present = read_array(group["cubes"], frames), read_array(group["present"], frames)
+    arrays = evidence.read_view_inputs(group, frames)
+    jobs = [(i, int(person)) for i in range(len(frames))
+            for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1))]
+    views = [evidence.own_views(arrays, i, person, ctx.config.persons) for i, person in jobs]
+    return PersonFrameInputs(frames, jobs, views, np.array([cubes[i, person] for i, person in jobs]).reshape(-1, 4))
+
+
 def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: np.ndarray,
                           device: torch.device, helpers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
-    """Yield (local frame, person, FrameMarginals) for the store-local frame indices `frames` and
-    every person present in each with a cube, reading the inputs once; limb_lengths (P, J).
+    """solve_person_frames of read_person_frames(ctx, frames)."""
+    return solve_person_frames(ctx, read_person_frames(ctx, frames), limb_lengths, device, helpers)
+
+
+def solve_person_frames(ctx: RoundContext, inputs: PersonFrameInputs, limb_lengths: np.ndarray,
+                        device: torch.device, helpers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
+    """Yield (local frame, person, FrameMarginals) for every job of `inputs`; limb_lengths (P, J).
 
     Frame by frame, the person-frames are solved in this thread and in `helpers` helper processes
     (harvest_tasks/helpers.py), and yielded as they finish. With `ps.batch_frames` > 1 each
     person's frames are solved that many at a time by exact dense inference
     (harvest_tasks/ps/batched.py, the GPU path), person by person, in order.
     """
-    evidence = ctx.evidence
-    frames = np.asarray(frames)
-    group = ctx.round
-    cubes, present = read_array(group["cubes"], frames), read_array(group["present"], frames)
-    arrays = evidence.read_view_inputs(group, frames)
     parents = ctx.session.skeleton.parents
     fusion, ps = ctx.config.fusion, ctx.config.ps
-    jobs = [(i, int(person)) for i in range(len(frames))
-            for person in np.flatnonzero(present[i] & np.isfinite(cubes[i]).all(-1))]
-
-    def inputs(rows: list[int], person: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        views = [evidence.own_views(arrays, i, person, ctx.config.persons) for i in rows]
-        return (torch.as_tensor(np.stack([v for v, _ in views]), device=device).float(),
-                torch.as_tensor(np.stack([r for _, r in views]), dtype=torch.float32, device=device),
-                torch.as_tensor(cubes[rows, person], dtype=torch.float32, device=device))
-
+    frames, jobs, cubes = inputs.frames, inputs.jobs, inputs.cubes
     if ps.batch_frames == 1:
         solve = partial(solve_person_frame, rig=ctx.session.rig, parents=parents, fusion=fusion, ps=ps,
                         device=str(device))
-        items = [(*evidence.own_views(arrays, i, person, ctx.config.persons), cubes[i, person], limb_lengths[person])
-                 for i, person in jobs]
+        items = [(*views, cube, limb_lengths[person]) for (_, person), views, cube in zip(jobs, inputs.views, cubes)]
         for index, frame in shared_map(solve, items, helpers):
             i, person = jobs[index]
             yield int(frames[i]), person, frame
         return
     for person in sorted({person for _, person in jobs}):
-        rows = [i for i, p in jobs if p == person]
         # One batch holds frames of one voxel size (the shells are measured in voxels).
         by_side: dict[float, list[int]] = {}
-        for i in rows:
-            by_side.setdefault(float(cubes[i, person, 3]), []).append(i)
+        for k, (_, p) in enumerate(jobs):
+            if p == person:
+                by_side.setdefault(float(cubes[k, 3]), []).append(k)
         for same_side in by_side.values():
             for start in range(0, len(same_side), ps.batch_frames):
                 batch = same_side[start:start + ps.batch_frames]
-                views, view_rois, batch_cubes = inputs(batch, person)
+                views = torch.as_tensor(np.stack([inputs.views[k][0] for k in batch]), device=device).float()
+                view_rois = torch.as_tensor(np.stack([inputs.views[k][1] for k in batch]), dtype=torch.float32,
+                                            device=device)
+                batch_cubes = torch.as_tensor(cubes[batch], dtype=torch.float32, device=device)
                 solved = harvest_frames_dense(views, view_rois, _fusion_cameras(ctx.session.rig, device), batch_cubes,
                                               parents, limb_lengths[person], fusion, ps)
-                for i, frame in zip(batch, solved):
-                    yield int(frames[i]), person, frame
+                for k, frame in zip(batch, solved):
+                    yield int(frames[jobs[k][0]]), person, frame
