@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -105,11 +106,14 @@ def build_report(
     if gt_path is not None and gt_path.exists():
         people = load_groundtruth_persons(gt_path, first.joint_names)
         truths = person_truths(persons, align_groundtruth(people, first.frame_start, first.num_frames))
-    figures = round_figures(persons, session.rig, truths, stage_results)
     frame = default_frame(persons) if frame is None else frame
-    backgrounds = video_backgrounds(session, frame)
-    pngs = render_pictures(persons, session.rig, frame, truths, backgrounds)
-    notes = [] if backgrounds or first.rois is not None else [BLANK_OVERLAYS_NOTE]
+    # The overlays' video frames are decoded (in FFmpeg, without the GIL) while the figures and
+    # the plots are made.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="harvest-report-video") as pool:
+        backgrounds = pool.submit(video_backgrounds, session, frame)
+        figures = round_figures(persons, session.rig, truths, stage_results)
+        pngs = render_pictures(persons, session.rig, frame, truths, backgrounds)
+    notes = [] if backgrounds.result() or first.rois is not None else [BLANK_OVERLAYS_NOTE]
     out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)
     pictures = write_pictures(pngs, out_dir)
     figures_json = write_bytes(figures.model_dump_json(indent=1).encode(), join(out_dir, FIGURES_NAME))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import io
 import os
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import cv2
@@ -303,30 +303,31 @@ def uncertainty_png(data: RoundData, width_px: int = 900, title: str = "") -> by
 
 def render_pictures(data: RoundData | Sequence[RoundData], rig, frame: int | None = None,
                     groundtruth: np.ndarray | Sequence[np.ndarray | None] | None = None,
-                    backgrounds: Mapping[str, np.ndarray] | None = None, show_cameras: bool = False) -> dict[str, bytes]:
+                    backgrounds: Mapping[str, np.ndarray] | Future | None = None,
+                    show_cameras: bool = False) -> dict[str, bytes]:
     """{file name: PNG bytes}: one overlay per view and the 3D skeletons of `frame` (default:
     default_frame; cameras drawn if `show_cameras`, which makes the bodies small), and the
     uncertainty plot (`uncertainty.png` of one person, `uncertainty-person-<id>.png` of each of
-    several). `backgrounds`: RGB images per camera name (see `video_backgrounds`); `groundtruth`:
-    as skeleton3d_png."""
+    several). `backgrounds`: RGB images per camera name (see `video_backgrounds`), or a Future of
+    them, awaited only once the plots without them are drawn; `groundtruth`: as skeleton3d_png."""
     persons = as_persons(data)
     first = persons[0]
     frame = default_frame(persons) if frame is None else int(frame)
     if not 0 <= frame < first.num_frames:
         raise ValueError(f"frame {frame} is outside the round's {first.num_frames} frames")
-    backgrounds = backgrounds or {}
     tag = f"f{first.frame_start + frame:06d}"
-    out = {}
-    for cam in rig:
-        image = reprojection_overlay(persons, rig, frame, cam.name, backgrounds.get(cam.name))
-        out[f"overlay-{safe_file_name('camera', cam.name)}-{tag}.png"] = encode_png(image)
-    out[f"skeleton3d-{tag}.png"] = skeleton3d_png(persons, frame, rig if show_cameras else None, groundtruth)
+    plots = {f"skeleton3d-{tag}.png": skeleton3d_png(persons, frame, rig if show_cameras else None, groundtruth)}
     if len(persons) == 1:
-        out["uncertainty.png"] = uncertainty_png(first)
+        plots["uncertainty.png"] = uncertainty_png(first)
     else:
         for person in persons:
-            out[f"uncertainty-person-{person.person_id}.png"] = uncertainty_png(person, title=f"person {person.person_id}: ")
-    return out
+            plots[f"uncertainty-person-{person.person_id}.png"] = uncertainty_png(person, title=f"person {person.person_id}: ")
+    backgrounds = (backgrounds.result() if isinstance(backgrounds, Future) else backgrounds) or {}
+    overlays = {}
+    for cam in rig:
+        image = reprojection_overlay(persons, rig, frame, cam.name, backgrounds.get(cam.name))
+        overlays[f"overlay-{safe_file_name('camera', cam.name)}-{tag}.png"] = encode_png(image)
+    return {**overlays, **plots}
 
 
 def write_pictures(pictures: Mapping[str, bytes], out_dir: str | os.PathLike) -> dict[str, str]:
