@@ -203,6 +203,8 @@ def test_corrupt_round_chunk_read_by_a_stage_is_named(finished_copy):
     ctx.round["done/ps"][:] = False  # as if the PS stage had not run: it reads the heatmaps
     with pytest.raises(ChunkError, match=f"array round-0/heatmaps: chunk {bad} cannot be read.*harvest run"):
         stages.ps_stage(ctx)
+    # The chunks before it were solved and kept, though the stage reads a chunk ahead.
+    assert ctx.round["done/ps"][:].tolist()[:3] == [True, True, False]
 
 
 @pytest.mark.parametrize(("array", "block", "recomputed"), [
