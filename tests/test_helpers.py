@@ -4,6 +4,7 @@ raised here, a killed helper's work done anyway, and none outliving its harvest.
 from __future__ import annotations
 
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -116,13 +117,16 @@ def test_a_helper_does_part_of_the_work():
 
 
 def _prints_below_python(item):
-    """Writes to descriptors 1 and 0 as C code would (os.write, not print), then returns a reply
-    larger than a pipe's buffer."""
+    """Writes to descriptor 1 and reads descriptor 0 as C code would (os.write, os.read, not
+    print), then returns a reply larger than a pipe's buffer."""
     os.write(1, b"noise on stdout\n")
-    try:
-        os.read(0, 1)  # a solve that reads its stdin finds nothing there
-    except OSError:
-        pass
+    # Only where something waits there: the items this test's own process solves must not block
+    # on a terminal's stdin.
+    if select.select([0], [], [], 0)[0]:
+        try:
+            os.read(0, 1)
+        except OSError:
+            pass
     return np.full((17, 16, 16, 16), item, np.float32), os.getpid()
 
 
