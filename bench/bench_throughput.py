@@ -99,7 +99,7 @@ def startup_seconds() -> dict:
 
     env = {**os.environ, "PREFECT_API_URL": "http://127.0.0.1:9/api"}  # configured: nothing hooks a server
     started = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import flows.cli, flows.finished, flows.harvest_session"], env=env,
+    subprocess.run([sys.executable, "-c", "import flows.cli, flows.already_harvested, flows.harvest_session"], env=env,
                    check=True)
     imports = time.perf_counter() - started
     started = time.perf_counter()

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.geometry.rotation import matrix_to_rodrigues
 from harvest_tasks.session.calibration._fields import camera_from_fields, numbers, read_json_document, where

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from harvest_tasks.errors import HarvestError, user_error
+from storage_schemas.errors import HarvestError, user_error
 from harvest_tasks.store.uris import DEFAULT_STORE
 
 
@@ -29,7 +29,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run_session(args: argparse.Namespace, server) -> int:
-    from flows.finished import finished_run
+    from flows.already_harvested import finished_run
     from harvest_tasks.session.loading import load_session
     from storage_schemas.configs import load_config
     from storage_schemas.manifest import FrameRange

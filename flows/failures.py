@@ -1,7 +1,7 @@
 """How the Prefect layer treats a task's failure: retry only what may go away by itself, and keep
 the user's errors to their one line.
 
-A user error (bad input, a bad environment: what harvest_tasks.errors.user_error recognises, as
+A user error (bad input, a bad environment: what storage_schemas.errors.user_error recognises, as
 the CLI does) fails the same way on every try, so it is never retried, and Prefect logs it without
 a traceback: the CLI prints it as one `harvest: error:` line, and the UI shows the same message.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 
-from harvest_tasks.errors import user_error
+from storage_schemas.errors import user_error
 
 # Prefect's loggers of task and flow runs (the failure messages with their tracebacks).
 RUN_LOGGERS = ("prefect.task_runs", "prefect.flow_runs")

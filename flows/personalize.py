@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from flows.harvest_session import harvest_session, run_name_of
 from flows.progress import report
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.products.personalize import (
     ARMS,
     PersonalizeConfig,

@@ -8,7 +8,7 @@ from urllib.parse import urlsplit
 
 from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 
 DASK_SCHEDULER_PORT = 8786
 

@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 
 
 class StageConfig(BaseModel):

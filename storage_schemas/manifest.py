@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from harvest_tasks.errors import HarvestError
-from harvest_tasks.names import name_problem
+from storage_schemas.errors import HarvestError
+from storage_schemas.file_names import name_problem
 
 
 class FrameRange(BaseModel):

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from harvest_tasks.names import name_problem
+from storage_schemas.file_names import name_problem
 
 SKELETON_DIR = Path(__file__).parent / "skeletons"
 

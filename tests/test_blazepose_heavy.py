@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from conftest import skip_or_fail
-from harvest_tasks.errors import user_error
+from storage_schemas.errors import user_error
 from harvest_tasks.heatmaps.models import cache as cache_mod
 from harvest_tasks.heatmaps.models.blazepose import BLAZEPOSE_VARIANTS, COCO17_NAMES, to_input_tensor
 from harvest_tasks.heatmaps.models.cache import FetchError, IntegrityError, ModelError

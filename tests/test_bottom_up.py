@@ -9,7 +9,7 @@ import zarr
 from pydantic import ValidationError
 from scipy.ndimage import map_coordinates
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly
@@ -568,7 +568,7 @@ def test_a_rig_whose_cameras_share_no_view_is_refused_before_anything_is_written
     import torch
 
     from harvest_tasks.geometry.camera import CameraGroup
-    from harvest_tasks.geometry.capture import shared_view_fraction
+    from harvest_tasks.geometry.capture_volume import shared_view_fraction
     from harvest_tasks.geometry.rotation import matrix_to_rodrigues
     from harvest_tasks.session.calibration import save_calibration_toml
     from harvest_tasks.session.loading import SessionError, load_session

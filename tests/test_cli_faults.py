@@ -13,7 +13,7 @@ import zarr.storage
 
 from flows.cli import main
 from harvest_tasks import stages
-from harvest_tasks.errors import HarvestError, user_error
+from storage_schemas.errors import HarvestError, user_error
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from storage_schemas.configs import FusionConfig, PipelineConfig

@@ -114,7 +114,7 @@ def test_full_frame_products_see_each_persons_own_cells(sessions):
     """In a full-frame round, a person's view is the crop the first stage stored for its 2D person:
     the session's full-frame maps cut around it to its own cells (what PS solved on, `view_crop`),
     blank where it is not seen, not the whole map, which holds the other person's peaks too."""
-    from harvest_tasks.evidence.checks import read_external_chunk
+    from harvest_tasks.evidence.heatmap_checks import read_external_chunk
     from harvest_tasks.evidence.people import other_people
     from harvest_tasks.multiperson.bottom_up import view_crop
 

@@ -15,7 +15,7 @@ from pycocotools.cocoeval import COCOeval
 from flows.cli import main
 from harvest_tasks import stages
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.names import UnsafeNameError
+from storage_schemas.file_names import UnsafeNameError
 from harvest_tasks.products.exports import (
     ExportError,
     coco_dataset,

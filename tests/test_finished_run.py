@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from flows.cli import main
-from flows.finished import finished_run
+from flows.already_harvested import finished_run
 from harvest_tasks import stages
 from harvest_tasks.products.report import default_report_dir, report_is_current
 from harvest_tasks.session.loading import load_session
@@ -132,7 +132,7 @@ def test_answering_a_finished_session_does_not_import_torch(finished_copy):
     finished_run(load_session(session), str(store), CONFIG)  # the report, once
     script = (
         "import sys\n"
-        "from flows.finished import finished_run\n"
+        "from flows.already_harvested import finished_run\n"
         "from harvest_tasks.session.loading import load_session\n"
         "from storage_schemas.configs import PipelineConfig\n"
         f"config = PipelineConfig.model_validate_json({CONFIG.model_dump_json()!r})\n"

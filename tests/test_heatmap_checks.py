@@ -4,7 +4,7 @@ writes anything: exact on float16 and float32 maps read as integers, as on the f
 import numpy as np
 import pytest
 
-from harvest_tasks.evidence.checks import HeatmapError, check_heatmap_values, non_negative_argmax
+from harvest_tasks.evidence.heatmap_checks import HeatmapError, check_heatmap_values, non_negative_argmax
 
 CAMERAS, JOINTS = ["cam0", "cam1"], ["nose", "neck", "hip"]
 

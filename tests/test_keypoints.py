@@ -8,7 +8,7 @@ import random
 import numpy as np
 import pytest
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.geometry.crops import Roi, heatmap_affine
 from harvest_tasks.session.keypoints import (

@@ -120,6 +120,34 @@ def test_no_package_cycle():
     assert find_cycle(packages) is None
 
 
+# The top-level packages in layers: each may import only those below it (bench and tests sit above).
+TOP_LEVEL_LAYERS = ["storage_schemas", "harvest_tasks", "flows"]
+
+
+def top_level_imports(folder: str) -> set[str]:
+    """The top-level packages of ours that the modules under `folder` import, themselves left out."""
+    ours = {"storage_schemas", "harvest_tasks", "flows", "bench"}
+    found = set()
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        for imported in imported_names(path, module_name(path)):
+            top = imported.split(".")[0]
+            if top in ours and top != folder:
+                found.add(top)
+    return found
+
+
+def test_top_level_packages_import_only_the_layers_below():
+    """storage_schemas depends on nothing of ours; harvest_tasks only on storage_schemas; flows on
+    both (and bench only inside the bench command, checked below)."""
+    assert "storage_schemas" in top_level_imports("harvest_tasks")  # it sees real imports
+    for depth, folder in enumerate(TOP_LEVEL_LAYERS):
+        above = set(TOP_LEVEL_LAYERS[depth + 1:]) | {"bench"}
+        offenders = top_level_imports(folder) & above
+        if folder == "flows":
+            offenders -= {"bench"}
+        assert offenders == set(), f"{folder} imports {sorted(offenders)}"
+
+
 def test_no_source_cites_a_file_the_repository_does_not_have():
     cited = re.compile(r"\b(DESIGN|PAPER)\.md\b")
     offenders = [str(path.relative_to(ROOT)) for folder in (PACKAGE, "flows", "bench", "storage_schemas", "tests")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson import association
 from harvest_tasks.multiperson.association import AssociationConfig, associate_frame, plausible_joints

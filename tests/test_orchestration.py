@@ -29,7 +29,7 @@ from flows.harvest_session import (
 from flows.progress import report, reporting_to
 from flows.runners import check_dask_address
 from harvest_tasks import stages
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.synthetic.scenes import make_synthetic_session
 from harvest_tasks.threads import threads_per_task
 from storage_schemas.configs import PipelineConfig

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.products.report import (
     BLANK_OVERLAYS_NOTE,
     RoundFigures,

@@ -18,7 +18,7 @@ from bench.shelf_data import (
     read_shelf_calibration,
     read_shelf_groundtruth,
 )
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import look_at_rotation
 from harvest_tasks.session.calibration.errors import CalibrationError
 

@@ -11,7 +11,7 @@ import zarr
 
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
-from harvest_tasks.evidence.checks import HeatmapError
+from harvest_tasks.evidence.heatmap_checks import HeatmapError
 from harvest_tasks.store.errors import StoreError
 from harvest_tasks.store.layout import STORE_FORMAT_VERSION, open_session
 from harvest_tasks.store.reads import ChunkError

@@ -32,8 +32,8 @@ class FullFrame(PeopleCrops):
                 "crop_rois": ArraySpec((frames, cameras, most, 2, 3), np.float64, np.nan)}
 
     def write_evidence(self, ctx: RoundContext, todo: list[int]) -> None:
-        from harvest_tasks.evidence.checks import read_external_chunk
-        from harvest_tasks.geometry.capture import shared_view_fraction
+        from harvest_tasks.evidence.heatmap_checks import read_external_chunk
+        from harvest_tasks.geometry.capture_volume import shared_view_fraction
         from harvest_tasks.store.done import mark_done
 
         session = ctx.session

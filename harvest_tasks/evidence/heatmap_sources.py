@@ -12,7 +12,7 @@ import zarr
 
 from harvest_tasks.evidence.base import RoundContext
 from harvest_tasks.session.loading import SessionError
-from harvest_tasks.evidence.checks import check_heatmap_values, check_rois, read_external_chunk
+from harvest_tasks.evidence.heatmap_checks import check_heatmap_values, check_rois, read_external_chunk
 from harvest_tasks.store.done import done_flags, mark_done
 from harvest_tasks.store.reads import read_array
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from harvest_tasks.evidence.base import RoundContext
-from harvest_tasks.evidence.checks import check_heatmap_values
+from harvest_tasks.evidence.heatmap_checks import check_heatmap_values
 from harvest_tasks.evidence.heatmap_sources import model_joints, pending_video_frames, record_model
 from harvest_tasks.evidence.people import PeopleCrops, associate_stored_frame, keypoints2d_array
 from harvest_tasks.store.schema import ArraySpec

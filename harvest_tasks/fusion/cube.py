@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from storage_schemas.configs import CubeConfig
 
 

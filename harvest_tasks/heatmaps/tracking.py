@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.geometry.crops import Roi, crop_images, heatmap_affine, image_roi, roi_from_points

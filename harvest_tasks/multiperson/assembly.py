@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.multiperson.limbs import limb_length_ranges, tree_distances
 from storage_schemas.configs import BottomUpConfig
 from storage_schemas.skeleton import Skeleton

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import DEFAULT_UNDISTORT_ITERATIONS, CameraGroup
 from harvest_tasks.geometry.projection import undistort_pixels
 from harvest_tasks.geometry.triangulation import projection_matrices, triangulate_dlt, triangulate_ransac

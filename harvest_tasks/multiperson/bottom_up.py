@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.ndimage import center_of_mass, label
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine, ordered_bits, subpixel_offsets
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly

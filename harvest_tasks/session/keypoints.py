@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from storage_schemas.skeleton import load_skeleton
 

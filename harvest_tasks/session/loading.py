@@ -16,9 +16,9 @@ import numpy as np
 import zarr
 from pydantic import ValidationError
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.names import check_name
+from storage_schemas.file_names import check_name
 from harvest_tasks.session.calibration import CalibrationError, find_calibration, load_calibration
 from storage_schemas.manifest import FrameRange, SessionManifest
 from storage_schemas.skeleton import Skeleton, load_skeleton

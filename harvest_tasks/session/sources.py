@@ -10,7 +10,7 @@ from pathlib import Path
 import fsspec
 from pydantic import BaseModel
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.store.uris import local_path, storage_options
 
 # A directory is a session when it holds one of these (docs/formats.md, Session directory).

@@ -52,7 +52,7 @@ def __getattr__(name: str):
         if name == function:
             return getattr(importlib.import_module(module), function)
     if name == "HeatmapError":
-        from harvest_tasks.evidence.checks import HeatmapError
+        from harvest_tasks.evidence.heatmap_checks import HeatmapError
 
         return HeatmapError
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

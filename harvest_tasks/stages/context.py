@@ -17,7 +17,7 @@ from pydantic import BaseModel
 
 from harvest_tasks import __version__
 from harvest_tasks.evidence import Evidence, evidence_adapter, every_evidence_array
-from harvest_tasks.evidence.checks import check_external_heatmaps
+from harvest_tasks.evidence.heatmap_checks import check_external_heatmaps
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.chunk_plan import ChunkPlan
 from harvest_tasks.store.done import done_flags, mark_done, pending_chunks, reset_stage, stage_record

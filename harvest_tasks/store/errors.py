@@ -3,7 +3,7 @@ arrays). The base of the store's other errors (`reads.ChunkError`, `lock.StoreLo
 
 from __future__ import annotations
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 
 __all__ = ["StoreError"]
 

@@ -11,7 +11,7 @@ from typing import Any
 import fsspec
 import zarr.storage
 
-from harvest_tasks.names import safe_file_name
+from storage_schemas.file_names import safe_file_name
 
 __all__ = ["DEFAULT_STORE", "S3_CLIENT_CONFIG", "storage_options", "local_path", "open_zarr_store",
            "session_file_uri", "session_uri"]

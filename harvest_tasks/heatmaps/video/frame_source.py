@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 
 __all__ = ["VideoError", "FrameSource"]
 

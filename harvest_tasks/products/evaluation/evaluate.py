@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.products.evaluation import metrics
 from harvest_tasks.products.evaluation.no_groundtruth import DEFAULT_MAX_FRAMES, LocoResult, leave_one_camera_out
 from harvest_tasks.products.report import default_report_dir

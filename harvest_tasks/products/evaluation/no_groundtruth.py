@@ -22,7 +22,7 @@ import torch
 from pydantic import BaseModel
 
 from harvest_tasks.device import default_device
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.evidence.person_frames import solve_person_frame
 from harvest_tasks.helpers import helpers_for, shared_map
 from harvest_tasks.products.report.figures import RoundData, RoundFigures, round_figures

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.store.atomic import atomic_file  # noqa: F401  (re-exported for the exports)
 from harvest_tasks.store.uris import local_path

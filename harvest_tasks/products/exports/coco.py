@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from harvest_tasks import __version__
-from harvest_tasks.names import safe_file_name
+from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.exports._common import (
     ExportError,
     atomic_dir,

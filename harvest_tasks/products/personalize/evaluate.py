@@ -29,7 +29,7 @@ from itertools import combinations
 import numpy as np
 import torch
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.evaluation import no_groundtruth
 from harvest_tasks.products.report.figures import limb_length_series

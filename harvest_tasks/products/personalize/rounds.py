@@ -31,11 +31,11 @@ import torch
 from pydantic import BaseModel
 
 from harvest_tasks.device import default_device
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.heatmaps.checkpoints import state_dict_sha256
 from harvest_tasks.heatmaps.registry import load_heatmap_model, parse_model_spec
-from harvest_tasks.names import safe_file_name
+from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.personalize.config import PersonalizeConfig
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune

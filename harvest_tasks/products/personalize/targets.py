@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import zarr
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.personalize.config import ARMS

@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-from harvest_tasks.names import safe_file_name
+from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.report._io import exists, join, read_bytes, write_bytes
 from harvest_tasks.products.report.figures import (
     JointFigures,

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from harvest_tasks.names import safe_file_name
+from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
 from harvest_tasks.products.report.figures import RoundData
 from harvest_tasks.products.rounds import as_persons

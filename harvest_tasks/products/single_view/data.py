@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.crops import crop_affine
 from harvest_tasks.products.personalize.crops import read_context_crops

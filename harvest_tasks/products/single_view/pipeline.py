@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.products.single_view.data import SingleViewSet, latest_round, single_view_samples
 from harvest_tasks.products.single_view.train import (
     SingleViewConfig,

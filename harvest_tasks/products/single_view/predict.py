@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.crops import Roi
 from harvest_tasks.products.single_view.train import load_single_view
 

@@ -15,7 +15,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from harvest_tasks.device import default_device
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.crops import crop_roi
 from harvest_tasks.products.personalize.augment import augment_sample, augmentation_affine, draw_augmentation
 from harvest_tasks.products.single_view.data import SingleViewSet

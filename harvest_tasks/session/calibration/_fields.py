@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from harvest_tasks.geometry.camera import Camera
-from harvest_tasks.names import check_name
+from storage_schemas.file_names import check_name
 from harvest_tasks.session.calibration.errors import CalibrationError
 from storage_schemas.camera import CameraSpec
 

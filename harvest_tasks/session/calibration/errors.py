@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 
 
 class CalibrationError(HarvestError):

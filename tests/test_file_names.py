@@ -2,8 +2,8 @@
 
 import pytest
 
-from harvest_tasks.errors import HarvestError
-from harvest_tasks.names import UnsafeNameError, check_name, name_problem, safe_file_name
+from storage_schemas.errors import HarvestError
+from storage_schemas.file_names import UnsafeNameError, check_name, name_problem, safe_file_name
 
 
 @pytest.mark.parametrize("name", ["cam01", "1", "Camera 2", "left_hip", "demo-single-person", "a.b", "kamera-é"])

@@ -12,7 +12,7 @@ outside the folder meant for it, so
 
 from __future__ import annotations
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 
 # The longest file name most file systems take (ext4, APFS, NTFS in UTF-16 units: fewer bytes).
 MAX_NAME_BYTES = 255

@@ -9,7 +9,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import zarr
 
-from harvest_tasks.errors import HarvestError
+from storage_schemas.errors import HarvestError
 from harvest_tasks.chunk_plan import ChunkPlan
 from harvest_tasks.fusion.peaks import ordered_bits
 from harvest_tasks.store.reads import read_array
