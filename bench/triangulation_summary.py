@@ -12,7 +12,8 @@ import numpy as np
 
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.heatmaps.tracking import TrackingParams, triangulate_heatmaps
+from harvest_tasks.heatmaps.heatmap_triangulation import triangulate_heatmaps
+from harvest_tasks.heatmaps.tracker_state import TrackingParams
 
 __all__ = ["TriangulationSummary", "triangulation_summary"]
 

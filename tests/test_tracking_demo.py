@@ -13,7 +13,7 @@ from conftest import demo_inputs
 
 from bench.triangulation_summary import triangulation_summary
 from harvest_tasks.heatmaps.inference import infer_heatmaps
-from harvest_tasks.heatmaps.tracking import tracker_state_from_heatmaps
+from harvest_tasks.heatmaps.heatmap_triangulation import tracker_state_from_heatmaps
 from storage_schemas.configs import HeatmapConfig
 
 FRAMES = range(0, 100, 4)

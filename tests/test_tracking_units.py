@@ -11,13 +11,9 @@ from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.geometry.crops import heatmap_affine, roi_from_points
 from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES
 from harvest_tasks.heatmaps.models.blazepose_detector import PoseDetection
-from harvest_tasks.heatmaps.tracking import (
-    Tracker,
-    TrackerState,
-    TrackingParams,
-    tracker_state_from_heatmaps,
-    triangulate_heatmaps,
-)
+from harvest_tasks.heatmaps.heatmap_triangulation import tracker_state_from_heatmaps, triangulate_heatmaps
+from harvest_tasks.heatmaps.tracker_state import TrackerState, TrackingParams
+from harvest_tasks.heatmaps.tracking import Tracker
 from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.skeleton import load_skeleton
 

@@ -76,7 +76,7 @@ def _model_heatmap_reader(ctx: RoundContext, model, todo: list[int]) -> Iterator
     with one decoder thread through all of them (pending_video_frames), so the model does not wait
     for each chunk's first frames."""
     from harvest_tasks.heatmaps.inference import infer_heatmaps
-    from harvest_tasks.heatmaps.tracking import tracker_state_from_heatmaps
+    from harvest_tasks.heatmaps.heatmap_triangulation import tracker_state_from_heatmaps
 
     session = ctx.session
     joints = model_joints(session, model)

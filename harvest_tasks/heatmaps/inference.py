@@ -14,7 +14,7 @@ queue of one batch) while the calling thread crops and tracks. It holds back whi
 detector runs: torch's OpenMP pool takes every core, and one more busy thread beside it stalls its
 barriers (on 2 cores one detection took 0.2 to 1.2 s beside a decoding thread, 27 ms alone).
 The returned `TrackerState` resumes tracking in the next chunk (the heatmaps stage rebuilds one
-from the stored last frame instead, with `tracking.tracker_state_from_heatmaps`).
+from the stored last frame instead, with `heatmap_triangulation.tracker_state_from_heatmaps`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ import torch
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.geometry.crops import crop_images, heatmap_affine
 from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
-from harvest_tasks.heatmaps.tracking import Tracker, TrackerState, TrackingParams
+from harvest_tasks.heatmaps.tracker_state import TrackerState, TrackingParams
+from harvest_tasks.heatmaps.tracking import Tracker
 from harvest_tasks.heatmaps.video.frame_source import FrameSource, VideoError
 from storage_schemas.configs import HeatmapConfig
 

@@ -4,8 +4,9 @@
   each pair of views proposes 3D points (mid-hip, mid-shoulder) from a pair of detections, every
   view votes with its closest detection, and the subject is the proposal most views agree on --
   or, when there is a previous 3D estimate, the agreeing proposal closest to it (bystanders are
-  never preferred over the person tracked so far). The heatmap model then runs on the chosen
-  detections' crops and robust triangulation of their peaks gives the first 3D pose.
+  never preferred over the person tracked so far; `subject_choice.py`). The heatmap model then
+  runs on the chosen detections' crops and robust triangulation of their peaks
+  (`heatmap_triangulation.py`) gives the first 3D pose.
 * Tracking: the crops of the next frames come from the current 3D pose (extrapolated with its
   velocity) projected into every view: a square around the projected joints' box with
   `crop_margin` of its size added on every side, turned so the body is upright (hips below
@@ -20,56 +21,31 @@
 ROIs follow docs/formats.md, Heatmap convention: a 2x3 affine A with [u, v] = A @ [x, y, 1] from
 image pixels (OpenCV, pixel centres at integers) to heatmap pixels; the crops themselves are
 `harvest_tasks.geometry.crops`. A later chunk resumes where the previous one stopped from its
-`TrackerState`, or from one rebuilt from the stored heatmaps of its last frame
-(`tracker_state_from_heatmaps`).
+`TrackerState` (`tracker_state.py`), or from one rebuilt from the stored heatmaps of its last frame
+(`heatmap_triangulation.tracker_state_from_heatmaps`).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
-from itertools import combinations
 from typing import TYPE_CHECKING, Sequence
 
 import cv2
 import numpy as np
 import torch
 
-from storage_schemas.errors import HarvestError
-from harvest_tasks.fusion.peaks import heatmap_peaks
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.geometry.crops import Roi, crop_images, heatmap_affine, image_roi, roi_from_points
-from harvest_tasks.heatmaps.models.blazepose import COCO17_NAMES
+from harvest_tasks.heatmaps.heatmap_triangulation import FrameEstimate, triangulate_heatmaps
 from harvest_tasks.heatmaps.shared_models import load_detector
+from harvest_tasks.heatmaps.subject_choice import choose_subject, detection_points
+from harvest_tasks.heatmaps.tracker_state import TrackerState, TrackingParams
 
 if TYPE_CHECKING:
     from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
     from harvest_tasks.heatmaps.models.blazepose_detector import BlazePoseDetector, PoseDetection
 
-__all__ = [
-    "TrackingParams",
-    "TrackerState",
-    "Tracker",
-    "triangulate_heatmaps",
-    "tracker_state_from_heatmaps",
-]
-
-
-@dataclass(frozen=True)
-class TrackingParams:
-    """Tracking thresholds. Distances are in world units (metres for Pose2Sim/Qualisys rigs)."""
-
-    peak_threshold: float = 0.3  # heatmap peaks below this score are not triangulated
-    ransac_threshold_hm: float = 2.5  # RANSAC inlier threshold in heatmap pixels (converted per frame)
-    min_joints: int = 6  # triangulated joints for a 3D pose
-    min_view_joints: int = 5  # inlier joints for a view to keep the subject
-    max_jump: float = 0.5  # largest plausible median joint move per frame
-    min_visible: float = 0.3  # share of a view's projected box inside the image for the view to see the subject
-    detection_score: float = 0.5  # detector score threshold
-    max_detections: int = 5  # per view, best first
-    consistency: float = 0.4  # bootstrap: reprojection error / torso length for a detection to agree
-    redetect_interval: int = 5  # frames between re-detections in a view that stays lost
-    upright_crops: bool = True  # turn crops so that the body is upright (False: rotation 0)
+__all__ = ["Tracker"]
 
 
 # --------------------------------------------------------------------------- visibility
@@ -85,106 +61,8 @@ def _visible_share(points: np.ndarray, size: tuple[int, int]) -> float:
     return float(ix * iy / ((x1 - x0) * (y1 - y0)))
 
 
-# --------------------------------------------------------------------------- state
-
 def _joint_index(joint_names: Sequence[str], names: Sequence[str]) -> list[int]:
     return [joint_names.index(n) for n in names if n in joint_names]
-
-
-@dataclass
-class TrackerState:
-    """The subject's latest 3D pose and which views see it.
-
-    `frame`: frame of `joints3d` (-1: none yet). `lost`: frames since the last accepted pose.
-    `view_ok[c]`: view c had the subject in its last frame. `detected[c]`: last frame a
-    re-detection ran in view c.
-    """
-
-    num_cameras: int
-    frame: int = -1
-    joints3d: np.ndarray | None = None  # (J, 3), NaN where unknown
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world units per frame
-    view_ok: np.ndarray | None = None  # (C,) bool
-    detected: np.ndarray | None = None  # (C,) int
-    lost: int = 0
-
-    def __post_init__(self) -> None:
-        c = self.num_cameras
-        self.view_ok = np.zeros(c, bool) if self.view_ok is None else np.asarray(self.view_ok, bool).reshape(c)
-        self.detected = (np.full(c, -(10**9), np.int64) if self.detected is None
-                         else np.asarray(self.detected, np.int64).reshape(c))
-        self.velocity = np.asarray(self.velocity, np.float64).reshape(3)
-        if self.joints3d is not None:
-            self.joints3d = np.asarray(self.joints3d, np.float64).reshape(-1, 3)
-
-    @property
-    def has_pose(self) -> bool:
-        return self.joints3d is not None and bool(np.isfinite(self.joints3d).all(-1).any())
-
-    @property
-    def tracking(self) -> bool:
-        """A current pose seen by at least two views: the next frames need no bootstrap."""
-        return self.has_pose and self.lost == 0 and int(self.view_ok.sum()) >= min(2, self.num_cameras)
-
-    def predicted(self, frame: int) -> np.ndarray:
-        """joints3d extrapolated to `frame` with the velocity."""
-        steps = max(frame - self.frame, 0) if self.lost == 0 else 0
-        return self.joints3d + self.velocity * steps
-
-    @classmethod
-    def coerce(cls, state: "TrackerState | None", num_cameras: int) -> "TrackerState":
-        """A copy of `state` (a fresh state when None) for a rig of `num_cameras`."""
-        if state is None:
-            return cls(num_cameras)
-        if state.num_cameras != num_cameras:
-            raise HarvestError(f"tracker state is for {state.num_cameras} cameras, the rig has {num_cameras}")
-        return replace(state, joints3d=None if state.joints3d is None else state.joints3d.copy(),
-                       view_ok=state.view_ok.copy(), detected=state.detected.copy())
-
-
-# --------------------------------------------------------------------------- triangulation
-
-@dataclass
-class FrameEstimate:
-    points3d: np.ndarray  # (J, 3), NaN where not triangulated
-    inliers: np.ndarray  # (C, J) bool
-    pixels: np.ndarray  # (C, J, 2) heatmap peaks in image pixels
-    scores: np.ndarray  # (C, J)
-
-    @property
-    def num_joints(self) -> int:
-        return int(np.isfinite(self.points3d).all(-1).sum())
-
-    @property
-    def view_joints(self) -> np.ndarray:
-        return self.inliers.sum(1)
-
-
-def triangulate_heatmaps(rig: CameraGroup, heatmaps: np.ndarray, rois: np.ndarray,
-                         params: TrackingParams = TrackingParams(), views: np.ndarray | None = None) -> FrameEstimate:
-    """One frame's heatmaps (C, J, H, W) with rois (C, 2, 3) -> robustly triangulated joints.
-
-    Peaks below `params.peak_threshold`, and views not in `views` (bool (C,)), are left out; the
-    RANSAC threshold is `ransac_threshold_hm` heatmap pixels in the median view's image pixels.
-    """
-    heatmaps = np.asarray(heatmaps, np.float32)
-    rois = np.asarray(rois, np.float64)
-    pixels, scores = heatmap_peaks(heatmaps, rois)
-    use = np.isfinite(scores) & (scores >= params.peak_threshold)
-    if views is not None:
-        use &= np.asarray(views, bool)[:, None]
-    points2d = np.where(use[..., None], pixels, np.nan)
-    hm_per_px = np.sqrt(np.abs(np.linalg.det(rois[:, :, :2])))
-    threshold = params.ransac_threshold_hm / float(np.median(hm_per_px if views is None else hm_per_px[views]))
-    result = rig.triangulate_ransac(points2d, np.where(use, scores, 0.0), threshold_px=threshold, min_views=2)
-    return FrameEstimate(result.points3d, result.inliers, pixels, scores)
-
-
-# --------------------------------------------------------------------------- detector
-
-def _detection_points(d: "PoseDetection", size: tuple[int, int]) -> np.ndarray:
-    """(2, 2) mid-hip and mid-shoulder in pixel indices."""
-    return d.keypoints[[0, 2]] * np.asarray(size, np.float64) - 0.5
 
 
 # --------------------------------------------------------------------------- the tracker
@@ -358,95 +236,17 @@ class Tracker:
             torso = max(float(np.linalg.norm(expected[1] - expected[0])), 1.0)
             best, best_error = None, self.params.consistency
             for d in self._detect(images[c]):
-                error = float(np.linalg.norm(_detection_points(d, self.sizes[c]) - expected, axis=-1).mean()) / torso
+                error = float(np.linalg.norm(detection_points(d, self.sizes[c]) - expected, axis=-1).mean()) / torso
                 if error < best_error:
                     best, best_error = d, error
             if best is not None:
                 overrides[c] = best.to_roi(*self.sizes[c])
         return overrides
 
-    def _vote(self, points: list[list[np.ndarray]], projected: np.ndarray, depth: np.ndarray) -> dict[int, tuple[int, float]]:
-        """Per view the detection closest to a projected (mid-hip, mid-shoulder) pair (C, 2, 2), if
-        within `consistency` torso lengths: {view: (detection, error)}."""
-        votes: dict[int, tuple[int, float]] = {}
-        for c in range(self.num_cameras):
-            if not (depth[c] > 0).all() or not np.isfinite(projected[c]).all():
-                continue
-            for k, pts in enumerate(points[c]):
-                torso = max(float(np.linalg.norm(pts[1] - pts[0])), 1.0)
-                error = float(np.linalg.norm(projected[c] - pts, axis=-1).mean()) / torso
-                if error < self.params.consistency and (c not in votes or error < votes[c][1]):
-                    votes[c] = (k, error)
-        return votes
-
-    def _triangulate_votes(self, points, votes) -> np.ndarray:
-        observed = np.full((self.num_cameras, 2, 2), np.nan)
-        for c, (k, _) in votes.items():
-            observed[c] = points[c][k]
-        return self.rig.triangulate(observed)
-
     def choose_subject(self, detections: list[list["PoseDetection"]], prior: np.ndarray | None) -> dict[int, "PoseDetection"]:
-        """One detection per agreeing view: the cross-view consistent person (closest to `prior`
-        (3,), the previous mid-torso point, when given). Empty when no two views agree.
-
-        Every pair of detections in two views proposes (mid-hip, mid-shoulder) in 3D; each view
-        votes with its closest detection; a proposal's voters are refitted and re-vote until
-        stable, so a proposal mixing two people converges to one of them."""
-        num_cameras = self.num_cameras
-        points = [[_detection_points(d, self.sizes[c]) for d in dets] for c, dets in enumerate(detections)]
-        proposals = [(a, i, b, j) for a, b in combinations(range(num_cameras), 2)
-                     for i in range(len(points[a])) for j in range(len(points[b]))]
-        if not proposals:
-            return {}
-        observed = np.full((num_cameras, len(proposals), 2, 2), np.nan)
-        for n, (a, i, b, j) in enumerate(proposals):
-            observed[a, n], observed[b, n] = points[a][i], points[b][j]
-        hyp = self.rig.triangulate(observed)  # (N, 2, 3)
-        projected, depth = self.rig.project_with_depth(np.nan_to_num(hyp))
-        seeds: set[tuple] = set()
-        for n, (a, i, b, j) in enumerate(proposals):
-            if not np.isfinite(hyp[n]).all():
-                continue
-            votes = self._vote(points, projected[:, n], depth[:, n])
-            if votes.get(a, (None,))[0] == i and votes.get(b, (None,))[0] == j:  # the pair itself agrees
-                seeds.add(tuple(sorted((c, k) for c, (k, _) in votes.items())))
-        people: dict[tuple, tuple[np.ndarray, dict]] = {}
-        for seed in seeds:
-            votes = {c: (k, 0.0) for c, k in seed}
-            for _ in range(4):
-                if len(votes) < 2:
-                    break
-                x = self._triangulate_votes(points, votes)
-                if not np.isfinite(x).all():
-                    votes = {}
-                    break
-                pix, dep = self.rig.project_with_depth(x)
-                new = self._vote(points, pix, dep)
-                same = {c: k for c, (k, _) in new.items()} == {c: k for c, (k, _) in votes.items()}
-                votes = new
-                if same:
-                    break
-            if len(votes) >= 2:
-                key = tuple(sorted((c, k) for c, (k, _) in votes.items()))
-                people[key] = (self._triangulate_votes(points, votes), votes)
-        if not people:
-            return {}
-
-        def strength(item) -> tuple:
-            _, votes = item
-            total = sum(detections[c][k].score for c, (k, _) in votes.items())
-            return (len(votes), total, -sum(e for _, e in votes.values()))
-
-        items = list(people.values())
-        if prior is not None and np.isfinite(prior).all():
-            def key(item):
-                x, votes = item
-                distance = float(np.linalg.norm(x.mean(0) - prior))
-                return (distance + 0.25 * (num_cameras - len(votes)),) + tuple(-v for v in strength(item))
-            _, chosen = min(items, key=key)
-        else:
-            _, chosen = max(items, key=strength)
-        return {c: detections[c][k] for c, (k, _) in chosen.items()}
+        """One detection per agreeing view, by this tracker's rig, image sizes and `consistency`
+        (`subject_choice.choose_subject`). Empty when no two views agree."""
+        return choose_subject(self.rig, self.sizes, detections, prior, self.params.consistency)
 
     def bootstrap(self, state: TrackerState, frame: int, images: Sequence[np.ndarray]) -> tuple[TrackerState, list[Roi] | None]:
         """Find the subject at `frame` from detections in every view.
@@ -486,21 +286,3 @@ class Tracker:
             for c, dets in enumerate(detections):
                 fallback.append(dets[0].to_roi(*self.sizes[c]) if dets else image_roi(self.sizes[c]))
         return state, fallback
-
-
-def tracker_state_from_heatmaps(rig: CameraGroup, heatmaps_last_frame: np.ndarray, rois_last_frame: np.ndarray,
-                                frame: int = -1, params: TrackingParams | None = None,
-                                joint_names: Sequence[str] = COCO17_NAMES) -> TrackerState:
-    """Rebuild a tracker state from stored outputs of one frame: heatmaps (C, J, H, W), rois (C, 2, 3).
-
-    `frame` is that frame's index (the next chunk starts at frame + 1). Without enough triangulated
-    joints the state has no pose and the next chunk bootstraps."""
-    params = params or TrackingParams()
-    estimate = triangulate_heatmaps(rig, heatmaps_last_frame, rois_last_frame, params)
-    state = TrackerState(len(rig), frame=frame)
-    if estimate.num_joints >= min(params.min_joints, len(joint_names)):
-        state.joints3d = estimate.points3d
-        state.view_ok = estimate.view_joints >= params.min_view_joints
-    else:
-        state.lost = 1
-    return state
