@@ -152,7 +152,7 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
                           sequential_evidence=ctx.evidence.runs_model(ctx.session),
                           # PS chunks in this process run one at a time, each over the task's cores
-                          # through helper processes (harvest_tasks/helpers.py): chunk tasks side by
+                          # through worker processes (harvest_tasks/solve_pool.py): chunk tasks side by
                           # side at one thread each were held back by the GIL. Dask maps them.
                           sequential_ps=parallel_tasks is not None, parallel_tasks=parallel_tasks)
 

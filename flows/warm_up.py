@@ -6,7 +6,7 @@ in another process, on the other core). That time is idle in the command's own p
 stage modules are imported there (torch with them: 1.5-2 s that the first task paid otherwise,
 whatever the session's kind of evidence), the 2D model and the person detector are loaded and
 run once on blank input (the first pass through a network also prepares its kernels), the PS
-stage's helper processes start, and the report's plotting library draws one tiny figure
+stage's worker processes start, and the report's plotting library draws one tiny figure
 (imports, 3D axes, fonts). The models are the process-wide shared ones
 (`shared_models.inference_model`, `shared_models.load_detector`): the evidence stage then finds
 them ready, or waits on their loading lock.
@@ -34,7 +34,7 @@ def _warm_up(session, config: PipelineConfig) -> None:
         _warm_up_stages()
         if session.inputs == "video":  # the first stage runs the 2D model on the videos
             _warm_up_models(config.heatmaps.model)
-        _start_ps_helpers()
+        _start_ps_workers()
         _warm_up_plots()
     except Exception:  # noqa: BLE001 - the stage reports it, with its context
         return
@@ -60,15 +60,15 @@ def _warm_up_plots() -> None:
     figure.savefig(io.BytesIO(), format="png", dpi=20)
 
 
-def _start_ps_helpers() -> None:
-    """The helper processes the PS stage will solve with (harvest_tasks/helpers.py), started now:
+def _start_ps_workers() -> None:
+    """The worker processes the PS stage will solve with (harvest_tasks/solve_pool.py), started now:
     each imports torch on its own (about 2 s of a core) while the run starts and the evidence
     stage runs, instead of while the PS waits for it."""
     from harvest_tasks.device import default_device
-    from harvest_tasks.helpers import helpers_for, start_helpers
+    from harvest_tasks.solve_pool import workers_for, start_workers
     from harvest_tasks.threads import harvests_running, threads_per_task
 
-    start_helpers(helpers_for(default_device(), threads_per_task(1, processes=harvests_running())))
+    start_workers(workers_for(default_device(), threads_per_task(1, processes=harvests_running())))
 
 
 def _warm_up_models(model_id: str) -> None:

@@ -60,12 +60,12 @@ def test_warm_up_imports_the_stages_for_every_kind_of_session():
     assert done.stdout.strip() == "True"
 
 
-def test_warm_up_starts_the_helpers_the_ps_stage_will_use(monkeypatch):
-    from harvest_tasks import helpers, threads
+def test_warm_up_starts_the_workers_the_ps_stage_will_use(monkeypatch):
+    from harvest_tasks import solve_pool, threads
 
     started = []
-    monkeypatch.setattr(helpers, "_running_helpers", started.append)
+    monkeypatch.setattr(solve_pool.POOL, "start", started.append)
     monkeypatch.setattr(threads, "available_cores", lambda: 4)
     monkeypatch.setattr(threads, "harvests_running", lambda: 1)
     warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig()).join(timeout=120)
-    assert started == [helpers.helpers_for("cpu", 4)] == [3]
+    assert started == [solve_pool.workers_for("cpu", 4)] == [3]

@@ -14,7 +14,7 @@ import torch
 from harvest_tasks.evidence.base import RoundContext
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.geometry.camera import CameraGroup
-from harvest_tasks.helpers import shared_map
+from harvest_tasks.solve_pool import shared_map
 from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame
 from harvest_tasks.store.reads import read_array
@@ -22,7 +22,7 @@ from storage_schemas.configs import FusionConfig, PSConfig
 
 
 # A rig's fusion cameras by device, once per rig object: every person-frame solved in this process
-# names the same rig (a helper gets a copy with each item, and builds them again).
+# names the same rig (a worker gets a copy with each item, and builds them again).
 _RIG_CAMERAS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -37,7 +37,7 @@ def solve_person_frame(inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
                        parents: tuple[int, ...], fusion: FusionConfig, ps: PSConfig,
                        device: torch.device | str = "cpu") -> FrameMarginals:
     """harvest_frame of one person-frame's (heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,),
-    limb lengths (J,)), plain arrays: the unit of work a helper process is given."""
+    limb lengths (J,)), plain arrays: the unit of work a worker process is given."""
     heatmaps, rois, cube, limb_lengths = inputs
     device = torch.device(device)
     return harvest_frame(torch.as_tensor(heatmaps, dtype=torch.float32, device=device),
@@ -70,17 +70,17 @@ def read_person_frames(ctx: RoundContext, frames: np.ndarray) -> PersonFrameInpu
 
 
 def harvest_person_frames(ctx: RoundContext, frames: np.ndarray, limb_lengths: np.ndarray,
-                          device: torch.device, helpers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
+                          device: torch.device, workers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
     """solve_person_frames of read_person_frames(ctx, frames)."""
-    return solve_person_frames(ctx, read_person_frames(ctx, frames), limb_lengths, device, helpers)
+    return solve_person_frames(ctx, read_person_frames(ctx, frames), limb_lengths, device, workers)
 
 
 def solve_person_frames(ctx: RoundContext, inputs: PersonFrameInputs, limb_lengths: np.ndarray,
-                        device: torch.device, helpers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
+                        device: torch.device, workers: int = 0) -> Iterator[tuple[int, int, FrameMarginals]]:
     """Yield (local frame, person, FrameMarginals) for every job of `inputs`; limb_lengths (P, J).
 
-    Frame by frame, the person-frames are solved in this thread and in `helpers` helper processes
-    (harvest_tasks/helpers.py), and yielded as they finish. With `ps.batch_frames` > 1 each
+    Frame by frame, the person-frames are solved in this thread and in `workers` worker processes
+    (harvest_tasks/solve_pool.py), and yielded as they finish. With `ps.batch_frames` > 1 each
     person's frames are solved that many at a time by exact dense inference
     (harvest_tasks/ps/batched.py, the GPU path), person by person, in order.
     """
@@ -91,7 +91,7 @@ def solve_person_frames(ctx: RoundContext, inputs: PersonFrameInputs, limb_lengt
         solve = partial(solve_person_frame, rig=ctx.session.rig, parents=parents, fusion=fusion, ps=ps,
                         device=str(device))
         items = [(*views, cube, limb_lengths[person]) for (_, person), views, cube in zip(jobs, inputs.views, cubes)]
-        for index, frame in shared_map(solve, items, helpers):
+        for index, frame in shared_map(solve, items, workers):
             i, person = jobs[index]
             yield int(frames[i]), person, frame
         return

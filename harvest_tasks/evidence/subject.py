@@ -75,7 +75,7 @@ class OneSubject(Evidence):
         confident PS joints of a sample of frames."""
         from harvest_tasks.device import default_device
         from harvest_tasks.evidence.person_frames import harvest_person_frames
-        from harvest_tasks.helpers import helpers_for
+        from harvest_tasks.solve_pool import workers_for
         from harvest_tasks.ps.limbs import estimate_limb_lengths
         from harvest_tasks.selection.rules import covariance_uncertainty, select_most_confident
         from harvest_tasks.store.reads import read_array
@@ -89,12 +89,12 @@ class OneSubject(Evidence):
         sample = np.unique(np.linspace(0, ctx.plan.num_frames - 1, min(ctx.config.limbs.refine_frames,
                                                                         ctx.plan.num_frames)).round().astype(int))
         device = default_device()
-        helpers = helpers_for(device)
+        workers = workers_for(device)
         row = {int(frame): i for i, frame in enumerate(sample)}
         for refine in range(ctx.config.limbs.refine_passes):
             means = np.empty((len(sample), skeleton.num_joints, 3))
             uncertainty = np.empty((len(sample), skeleton.num_joints))
-            solved = harvest_person_frames(ctx, sample, lengths[None], device, helpers)
+            solved = harvest_person_frames(ctx, sample, lengths[None], device, workers)
             for n, (frame_index, _, frame) in enumerate(solved):
                 i = row[frame_index]
                 with np.errstate(invalid="ignore"):  # an empty joint's NaN covariance: NaN, never confident

@@ -11,7 +11,7 @@ import numpy as np
 
 from harvest_tasks.device import default_device
 from harvest_tasks.evidence.person_frames import read_person_frames, solve_person_frames
-from harvest_tasks.helpers import helpers_for
+from harvest_tasks.solve_pool import workers_for
 from harvest_tasks.stages.context import HarvestContext, StageResult
 from harvest_tasks.store.done import mark_done
 from harvest_tasks.store.reads import read_array
@@ -31,8 +31,8 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
     arrays = ctx.outputs("ps")
     limb_lengths = read_array(ctx.round["limb_lengths"])
     device = default_device()
-    # The cores this task may use go to helper processes at one thread each (harvest_tasks/helpers.py).
-    helpers = helpers_for(device)
+    # The cores this task may use go to worker processes at one thread each (harvest_tasks/solve_pool.py).
+    workers = workers_for(device)
     empty_frames = empty_joints = 0
 
     def read(chunk: int):
@@ -40,7 +40,7 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
         return read_person_frames(ctx, np.arange(local.start, local.stop))
 
     # The next chunk's inputs are read (and decompressed) while this one is solved: read between
-    # chunks, they left the helpers idle for about a tenth of the stage.
+    # chunks, they left the workers idle for about a tenth of the stage.
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="harvest-ps-read") as reader:
         upcoming = reader.submit(read, todo[0]) if todo else None
         for n, chunk in enumerate(todo):
@@ -49,7 +49,7 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
             local = ctx.plan.chunk(chunk)
             out = {name: np.full((local.stop - local.start, *array.shape[1:]), array.fill_value, array.dtype)
                    for name, array in arrays.items()}
-            for f, person, frame in solve_person_frames(ctx, inputs, limb_lengths, device, helpers):
+            for f, person, frame in solve_person_frames(ctx, inputs, limb_lengths, device, workers):
                 i = (f - local.start, person)
                 out["marginals"][i], out["marginal_origin"][i] = frame.window, frame.window_origin
                 out["marginal_mass"][i], out["mean"][i], out["cov"][i] = frame.window_mass, frame.mean, frame.covariance

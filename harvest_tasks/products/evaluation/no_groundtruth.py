@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from harvest_tasks.device import default_device
 from storage_schemas.errors import HarvestError
 from harvest_tasks.evidence.person_frames import solve_person_frame
-from harvest_tasks.helpers import helpers_for, shared_map
+from harvest_tasks.solve_pool import workers_for, shared_map
 from harvest_tasks.products.report.figures import RoundData, RoundFigures, round_figures
 from harvest_tasks.products.rounds import as_persons
 from harvest_tasks.store.reads import read_array
@@ -101,14 +101,14 @@ def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], confi
     device = default_device(device)
     others = [c for c in data.camera_names if c != held_out]
     index = [data.camera_names.index(c) for c in others]
-    # As the ps stage solves them: in this thread and the task's helper processes.
-    helpers = helpers_for(device)
+    # As the ps stage solves them: in this thread and the task's worker processes.
+    workers = workers_for(device)
     solve = partial(solve_person_frame, rig=rig.subset(others), parents=data.skeleton.parents, fusion=config.fusion,
                     ps=config.ps, device=str(device))
     items = [(views.heatmaps[n][index], views.rois[n][index], views.cubes[n], data.limb_lengths)
              for n in range(len(views.rows))]
     out = np.full((len(frames), data.num_joints, 3), np.nan)
-    for done, (n, result) in enumerate(shared_map(solve, items, helpers)):
+    for done, (n, result) in enumerate(shared_map(solve, items, workers)):
         out[views.rows[n]] = result.mean
         if progress is not None:
             progress(done + 1, len(views.rows))

@@ -1,5 +1,5 @@
-"""Helper processes (harvest_tasks/helpers.py): the same results as in this thread, their errors
-raised here, a killed helper's work done anyway, and none outliving its harvest."""
+"""The solve pool (harvest_tasks/solve_pool.py): the same results as in this thread, the workers'
+errors raised here, a killed worker's work done anyway, and no process outliving its harvest."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_tasks import helpers
-from harvest_tasks.helpers import beside_helpers, helpers_for, shared_map
+from harvest_tasks import solve_pool
+from harvest_tasks.solve_pool import beside_workers, shared_map, workers_for
 
 
 def _square_sum(item):
@@ -44,27 +44,27 @@ def _pid_alive(pid: int) -> bool:
         return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def test_helpers_follow_the_task_threads_on_the_cpu_only():
-    assert helpers_for(torch.device("cpu"), 1) == 0
-    assert helpers_for(torch.device("cpu"), 2) == 1
-    assert helpers_for(torch.device("cpu"), 64) == helpers.MAX_HELPERS
-    assert helpers_for(torch.device("cuda"), 8) == 0
+def test_workers_follow_the_task_threads_on_the_cpu_only():
+    assert workers_for(torch.device("cpu"), 1) == 0
+    assert workers_for(torch.device("cpu"), 2) == 1
+    assert workers_for(torch.device("cpu"), 64) == solve_pool.MAX_WORKERS
+    assert workers_for(torch.device("cuda"), 8) == 0
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        assert helpers_for(torch.device("cpu")) == 1  # the threads the task was given
+        assert workers_for(torch.device("cpu")) == 1  # the threads the task was given
     finally:
         torch.set_num_threads(before)
 
 
-def test_beside_helpers_runs_one_thread_and_restores_the_count():
+def test_beside_workers_runs_one_thread_and_restores_the_count():
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        with beside_helpers(1):
+        with beside_workers(1):
             assert torch.get_num_threads() == 1
         assert torch.get_num_threads() == 2
-        with beside_helpers(0):
+        with beside_workers(0):
             assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
@@ -74,15 +74,15 @@ def _threads_pid(_):
     return torch.get_num_threads(), os.getpid()
 
 
-def test_this_thread_runs_one_torch_thread_beside_helpers_only():
-    _ready_helper()
+def test_this_thread_runs_one_torch_thread_beside_workers_only():
+    _ready_worker()
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        beside = list(shared_map(_threads_pid, list(range(8)), helpers=1))
+        beside = list(shared_map(_threads_pid, list(range(8)), workers=1))
         assert {threads for _, (threads, pid) in beside if pid == os.getpid()} == {1}
         assert torch.get_num_threads() == 2  # restored once the map is done
-        assert {threads for _, (threads, _) in shared_map(_threads_pid, list(range(8)), helpers=0)} == {2}
+        assert {threads for _, (threads, _) in shared_map(_threads_pid, list(range(8)), workers=0)} == {2}
     finally:
         torch.set_num_threads(before)
 
@@ -90,28 +90,27 @@ def test_this_thread_runs_one_torch_thread_beside_helpers_only():
 def test_shared_map_gives_every_item_once_with_the_same_values_as_here():
     rng = np.random.default_rng(0)
     items = [(rng.normal(size=(50, 50)).astype(np.float32), seed) for seed in range(12)]
-    here = dict(shared_map(_square_sum, items, helpers=0))
-    shared = list(shared_map(_square_sum, items, helpers=1))
+    here = dict(shared_map(_square_sum, items, workers=0))
+    shared = list(shared_map(_square_sum, items, workers=1))
     assert sorted(index for index, _ in shared) == list(range(len(items)))
     assert {index: value for index, (value, _) in shared} == {index: value for index, (value, _) in here.items()}
     pids = {pid for _, (_, pid) in shared}
     assert os.getpid() in pids  # this thread worked too
 
 
-def _ready_helper() -> int:
-    """A running helper that has answered (started, imported torch): its pid. A helper still
+def _ready_worker() -> int:
+    """A running worker that has answered (started, imported torch): its pid. A worker still
     starting takes no part, and on a loaded machine it may start slower than a test's items run."""
-    (helper,) = helpers._running_helpers(1)
-    ok, pid = helper.call(_slow_pid, None)
-    assert ok
+    pid = solve_pool.POOL.executor(1).submit(_slow_pid, None).result(timeout=120)
+    assert pid != os.getpid()
     return pid
 
 
-def test_a_helper_does_part_of_the_work():
-    # Each item takes 0.2 s: while this thread sleeps through one, the helper answers others.
-    _ready_helper()
+def test_a_worker_does_part_of_the_work():
+    # Each item takes 0.2 s: while this thread sleeps through one, the worker answers others.
+    _ready_worker()
     items = list(range(16))
-    pids = [pid for _, pid in shared_map(_slow_pid, items, helpers=1)]
+    pids = [pid for _, pid in shared_map(_slow_pid, items, workers=1)]
     assert len(pids) == len(items)
     assert len(set(pids)) == 2
 
@@ -131,70 +130,93 @@ def _prints_below_python(item):
 
 
 def test_what_a_solve_prints_does_not_reach_the_protocol():
-    helper_pid = _ready_helper()
-    results = dict(shared_map(_prints_below_python, list(range(8)), helpers=1))
+    worker_pid = _ready_worker()
+    results = dict(shared_map(_prints_below_python, list(range(8)), workers=1))
     assert sorted(results) == list(range(8))
     for item, (values, _) in results.items():
         assert values.shape == (17, 16, 16, 16) and (values == item).all()
-    assert helper_pid in {pid for _, pid in results.values()}
-    assert _ready_helper() == helper_pid  # the same helper, still in step with this process
+    assert worker_pid in {pid for _, pid in results.values()}
+    assert _ready_worker() == worker_pid  # the same worker, still in step with this process
 
 
-def test_an_error_in_a_helper_is_raised_here():
+def test_an_error_in_a_worker_is_raised_here():
     with pytest.raises(ValueError, match="bad item"):
-        list(shared_map(_fails, list(range(6)), helpers=1))
+        list(shared_map(_fails, list(range(6)), workers=1))
 
 
-def test_a_killed_helper_loses_no_item_and_is_replaced():
-    _ready_helper()
+def test_a_killed_worker_loses_no_item_and_is_replaced():
+    _ready_worker()
     items = list(range(10))
     killed = []
 
-    def kill_a_helper():
-        for helper in helpers._helpers:
-            if helper.alive:
-                os.kill(helper.process.pid, signal.SIGKILL)
-                killed.append(helper.process.pid)
-                return
+    def kill_a_worker():
+        for pid in solve_pool.POOL.worker_pids():
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            return
 
     done = []
-    for index, pid in shared_map(_slow_pid, items, helpers=1):
+    for index, pid in shared_map(_slow_pid, items, workers=1):
         done.append(index)
         if len(done) == 2:
-            kill_a_helper()
+            kill_a_worker()
     assert sorted(done) == items
     assert killed
-    replacement = _ready_helper()
+    replacement = _ready_worker()
     assert replacement != killed[0]
-    pids = {pid for _, pid in shared_map(_slow_pid, items, helpers=1)}
-    assert pids == {os.getpid(), replacement}  # the new helper took part
+    pids = {pid for _, pid in shared_map(_slow_pid, items, workers=1)}
+    assert pids == {os.getpid(), replacement}  # the new worker took part
 
 
-def test_no_helper_outlives_a_killed_harvest(tmp_path):
+def _descendants(pid: int) -> set[int]:
+    """Every live process below `pid` (its children, theirs, ...), from /proc."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as stat:
+                    parent = int(stat.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            children.setdefault(parent, []).append(int(entry))
+    found, frontier = set(), [pid]
+    while frontier:
+        for child in children.get(frontier.pop(), []):
+            found.add(child)
+            frontier.append(child)
+    return found
+
+
+def test_no_process_outlives_a_killed_harvest(tmp_path):
     script = textwrap.dedent("""
-        import sys, time
-        from harvest_tasks import helpers
-        from tests.test_helpers import _slow_pid
-        pids = {pid for _, pid in helpers.shared_map(_slow_pid, list(range(8)), helpers=2)}
-        print(" ".join(str(h.process.pid) for h in helpers._helpers), flush=True)
+        import time
+        from harvest_tasks import solve_pool
+        from tests.test_solve_pool import _slow_pid
+        pool = solve_pool.POOL.executor(2)
+        # Two items at once, each 0.2 s: both workers are up when both have answered.
+        while len(set(f.result() for f in [pool.submit(_slow_pid, None) for _ in range(2)])) < 2:
+            pass
+        print(" ".join(str(pid) for pid in solve_pool.POOL.worker_pids()), flush=True)
         time.sleep(60)
     """)
     parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
                               cwd=os.path.dirname(os.path.dirname(__file__)))
     try:
         line = parent.stdout.readline()
-        helper_pids = [int(pid) for pid in line.split()]
-        assert len(helper_pids) == 2 and all(_pid_alive(pid) for pid in helper_pids)
+        worker_pids = [int(pid) for pid in line.split()]
+        below = _descendants(parent.pid)
+        assert len(worker_pids) == 2 and set(worker_pids) <= below
+        assert len(below) > len(worker_pids)  # the forkserver they came from too
     finally:
         parent.kill()
         parent.wait()
     deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(_pid_alive(pid) for pid in helper_pids):
+    while time.monotonic() < deadline and any(_pid_alive(pid) for pid in below):
         time.sleep(0.1)
-    assert not any(_pid_alive(pid) for pid in helper_pids)
+    assert [pid for pid in below if _pid_alive(pid)] == []
 
 
-def test_person_frames_solved_by_helpers_equal_those_solved_here(multiperson_demo_round):
+def test_person_frames_solved_by_workers_equal_those_solved_here(multiperson_demo_round):
     from harvest_tasks.device import default_device
     from harvest_tasks.evidence.person_frames import harvest_person_frames
     from harvest_tasks.store.reads import read_array
