@@ -24,6 +24,8 @@ import numpy as np
 
 from harvest_tasks.geometry.camera import CameraGroup, random_rig
 from harvest_tasks.multiperson import association
+from harvest_tasks.multiperson.observations import view_observations
+from harvest_tasks.multiperson.pair_proposals import own_fits, pair_proposals, screened_pairs
 from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.configs import AssociationConfig
 from storage_schemas.skeleton import Skeleton, load_skeleton
@@ -103,10 +105,10 @@ def bench_association(fakes: int = 80, cameras: int = 4, frames: int = 5, seed: 
             right.append(ok)
             mpjpe += errors
             # Where the time goes: how many pairs of 2D people reach the DLT, and how many fit.
-            observations = association.view_observations(views, rig, config.min_confidence)
-            pairs = association.screened_pairs(observations, config.support_distance, config.min_common_joints)
-            pairs, points = association.pair_proposals(observations, pairs)
-            fits = association.own_fits(pairs, points, observations, config.min_common_joints)
+            observations = view_observations(views, rig, config.min_confidence)
+            pairs = screened_pairs(observations, config.support_distance, config.min_common_joints)
+            pairs, points = pair_proposals(observations, pairs)
+            fits = own_fits(pairs, points, observations, config.min_common_joints)
             screened.append(len(pairs))
             fitting.append(int((fits < config.support_distance).sum()))
         people_per_view = 2 + count

@@ -6,9 +6,13 @@ import pytest
 from storage_schemas.errors import HarvestError
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson import association
-from harvest_tasks.multiperson.association import AssociationConfig, associate_frame, plausible_joints
+from harvest_tasks.multiperson.association import associate_frame
+from harvest_tasks.multiperson.observations import view_observations
+from harvest_tasks.multiperson.pair_proposals import own_fits, pair_proposals, screened_pairs
+from harvest_tasks.multiperson.person_skeletons import plausible_joints
 from harvest_tasks.synthetic.multiperson import ViewNoise, multiperson_walks, view_people
 from harvest_tasks.synthetic.scenes import body_frame_pose
+from storage_schemas.configs import AssociationConfig
 from storage_schemas.skeleton import load_skeleton
 
 SKELETON = load_skeleton("coco17")
@@ -149,8 +153,8 @@ def test_wrong_number_of_views_is_a_user_error(ring):
 
 
 def every_pair(observations, *_) -> np.ndarray:
-    """The brute-force reference of `association.screened_pairs`: every pair of 2D people of two views."""
-    return association.pair_proposals(observations)[0]
+    """The brute-force reference of `screened_pairs`: every pair of 2D people of two views."""
+    return pair_proposals(observations)[0]
 
 
 def ordinary_frames(seed: int, noise: ViewNoise, num_frames: int = 12):
@@ -171,10 +175,10 @@ def test_screened_pairs_keep_every_pair_that_fits_its_own_views(seed, noise):
     config = AssociationConfig()
     kept = 0
     for views, rig in ordinary_frames(seed, noise):
-        observations = association.view_observations(views, rig, config.min_confidence)
-        pairs, points = association.pair_proposals(observations)
-        fits = association.own_fits(pairs, points, observations, config.min_common_joints)
-        screened = association.screened_pairs(observations, config.support_distance, config.min_common_joints)
+        observations = view_observations(views, rig, config.min_confidence)
+        pairs, points = pair_proposals(observations)
+        fits = own_fits(pairs, points, observations, config.min_common_joints)
+        screened = screened_pairs(observations, config.support_distance, config.min_common_joints)
         fitting = {tuple(p) for p in pairs[fits < config.support_distance]}
         assert fitting <= {tuple(p) for p in screened}
         assert len(screened) < len(pairs)

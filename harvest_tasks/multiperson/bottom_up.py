@@ -4,7 +4,7 @@ gives them, without its part affinity fields): per-view 2D people found in 3D fr
 1. Candidates: per view and joint, the heatmap's local maxima above a score, sub-pixel, in image px.
 2. 3D joints: per joint type, the candidates of different views are matched by triangulation
    consistency, with the association's proposals, fit errors and greedy support
-   (`association.py`) on one-joint "people": a true joint is supported by every view that sees it,
+   (`pair_proposals.py`, `reprojection_fit.py`, `greedy_selection.py`) on one-joint "people": a true joint is supported by every view that sees it,
    a chance match of two people's joints along an epipolar line by its own two views only.
 3. People: the 3D joints are assembled into people in 3D (`assembly.py`): along the skeleton tree
    from its root by optimal assignments (the default), or torso first, the previous frame's people
@@ -28,14 +28,10 @@ from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine, invert_affine, ordered_bits, subpixel_offsets
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly
-from harvest_tasks.multiperson.association import (
-    Observations,
-    depth_distances,
-    greedy_clusters,
-    pair_proposals,
-    triangulate_observations,
-    view_observations,
-)
+from harvest_tasks.multiperson.greedy_selection import greedy_clusters
+from harvest_tasks.multiperson.observations import Observations, triangulate_observations, view_observations
+from harvest_tasks.multiperson.pair_proposals import pair_proposals
+from harvest_tasks.multiperson.reprojection_fit import depth_distances
 from storage_schemas.configs import BottomUpConfig, PersonPSConfig
 from storage_schemas.skeleton import Skeleton
 
