@@ -37,7 +37,7 @@ def test_shelf_heatmaps_hold_every_candidate_as_a_peak(shelf_dir, tmp_path):
     candidates of it, within a fifth of a pixel, with their scores."""
     from bench.shelf_data import read_shelf
     from bench.shelf_heatmaps import SIGMA, write_shelf_heatmaps
-    from harvest_tasks.multiperson.bottom_up import joint_candidates
+    from harvest_tasks.multiperson.full_frame_peaks import joint_candidates
     from harvest_tasks.session.keypoints import KEYPOINT_LAYOUTS
     import zarr
 

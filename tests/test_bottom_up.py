@@ -15,13 +15,9 @@ from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.multiperson.assembly import Assembler, JointCandidates, tree_assembly
 from harvest_tasks.multiperson.association import associate_frame
 from harvest_tasks.multiperson.limbs import limb_length_ranges
-from harvest_tasks.multiperson.bottom_up import (
-    bottom_up_people,
-    joint_candidates,
-    local_maxima,
-    view_crop,
-    view_people_crops,
-)
+from harvest_tasks.multiperson.bottom_up import bottom_up_people
+from harvest_tasks.multiperson.full_frame_crops import view_crop, view_people_crops
+from harvest_tasks.multiperson.full_frame_peaks import joint_candidates, local_maxima
 from harvest_tasks.session.keypoints import render_keypoint_heatmaps
 from harvest_tasks.synthetic.multiperson import ViewNoise, full_frame_roi, make_multiperson_session, view_people
 from harvest_tasks.synthetic.scenes import body_frame_pose

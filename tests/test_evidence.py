@@ -116,7 +116,7 @@ def test_full_frame_products_see_each_persons_own_cells(sessions):
     blank where it is not seen, not the whole map, which holds the other person's peaks too."""
     from harvest_tasks.evidence.heatmap_checks import read_external_chunk
     from harvest_tasks.evidence.people import other_people
-    from harvest_tasks.multiperson.bottom_up import view_crop
+    from harvest_tasks.multiperson.full_frame_crops import view_crop
 
     ctx = sessions["full-frame"]
     session, persons_config = ctx.session, ctx.config.persons

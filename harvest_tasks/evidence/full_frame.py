@@ -67,7 +67,8 @@ def grouped_people(ctx: RoundContext, heatmaps: np.ndarray, rois: np.ndarray,
     (F, C, 2, 3) of one chunk, found in 3D frame after frame (each passed the one before's people,
     for the torso assembly to follow); at most `most` per view, those with the most joints; and
     grouped (F, C, K, J) bool, which joints of each one's person the grouping found in 3D."""
-    from harvest_tasks.multiperson.bottom_up import bottom_up_frame, joint_candidates, seen_in_views
+    from harvest_tasks.multiperson.bottom_up import bottom_up_frame, seen_in_views
+    from harvest_tasks.multiperson.full_frame_peaks import joint_candidates
 
     cfg = ctx.config.persons.bottom_up
     session = ctx.session
@@ -95,7 +96,7 @@ def people_crops(heatmaps: np.ndarray, rois: np.ndarray, people2d: np.ndarray, g
     people2d (F, C, K, J, 3) and grouped (F, C, K, J) (`grouped_people`) -> crops (F, C, K, J,
     S, S) float32, zero past a view's people, and their rois (F, C, K, 2, 3), NaN there
     (`view_people_crops`)."""
-    from harvest_tasks.multiperson.bottom_up import view_people_crops
+    from harvest_tasks.multiperson.full_frame_crops import view_people_crops
 
     size = config.person_heatmaps.heatmap_size
     crops = np.zeros((*people2d.shape[:4], size, size), np.float32)
