@@ -1,7 +1,9 @@
 """The project's own docs hold together: every `docs/<page>.md, <Section>` the code cites, every
-link and every repository path that README.md and docs/ name, exists; the data-flow diagram and
-the store table name every stage and every array the code has; the README's figures and
-docs/measurements.md's entries each name their command."""
+link (to a file, and to a heading by its GitHub anchor) and every repository path that README.md
+and docs/ name, exists; the README stays a front page; the data-flow diagram and the store table
+name every stage and every array the code has; docs/figures.md's figures and
+docs/measurements.md's entries each name their command, and the README's headline figures are
+figures.md's."""
 
 from __future__ import annotations
 
@@ -37,6 +39,19 @@ def anchor(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.lower()).replace(" ", "-")
 
 
+def anchors(page: Path) -> set[str]:
+    """Every anchor GitHub gives `page`'s headings: a heading whose anchor an earlier one already
+    took gets `-1`, `-2`, ... appended, so a link to the bare anchor reaches the first of them."""
+    seen: dict[str, int] = {}
+    found = set()
+    for heading in headings(page):
+        base = anchor(heading)
+        count = seen.get(base, 0)
+        seen[base] = count + 1
+        found.add(base if count == 0 else f"{base}-{count}")
+    return found
+
+
 def citations(text: str) -> list[tuple[str, list[str]]]:
     """Each `docs/<page>.md, <Section>` of `text`: the page, and what the section may be: up to the
     line's end, or on to the next punctuation when a line break splits the section's name."""
@@ -59,6 +74,14 @@ def test_citation_pattern_reads_the_section():
 def test_anchor_follows_github():
     assert anchor("Marginals, mean and covariance") == "marginals-mean-and-covariance"
     assert anchor("Sum-product on the tree") == "sum-product-on-the-tree"
+    assert anchor("2026-12-21 19:20-20:33, BlazePose lite / full / heavy") == "2026-12-21-1920-2033-blazepose-lite--full--heavy"
+    assert anchor("`harvest run`'s cost") == "harvest-runs-cost"
+
+
+def test_repeated_headings_get_numbered_anchors(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("# Title\n## Notes\n```\n## not a heading\n```\n## Notes\n### Notes\n")
+    assert anchors(page) == {"title", "notes", "notes-1", "notes-2"}
 
 
 def test_docs_exist():
@@ -76,19 +99,36 @@ def test_every_cited_section_exists():
     assert missing == []
 
 
-@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
-def test_every_link_resolves(page):
+def broken_links(page: Path, root: Path = ROOT) -> list[str]:
+    """The relative links of `page` that reach no file of the repository at `root`, or a markdown
+    page's anchor that none of its headings has."""
     broken = []
     for target in LINK.findall(page.read_text(encoding="utf-8")):
-        if re.match(r"[a-z]+://", target):
+        if re.match(r"[a-z]+:", target):
             continue
         path, _, fragment = target.partition("#")
-        resolved = (page.parent / path) if path else page
-        if not resolved.exists():
+        resolved = (page.parent / path).resolve() if path else page
+        if not resolved.is_relative_to(root.resolve()) or not resolved.exists():
             broken.append(target)
-        elif fragment and resolved.suffix == ".md" and fragment not in {anchor(h) for h in headings(resolved)}:
+        elif fragment and resolved.suffix == ".md" and fragment not in anchors(resolved):
             broken.append(target)
-    assert broken == []
+    return broken
+
+
+def test_broken_links_are_found(tmp_path):
+    repo = tmp_path / "repo"
+    (repo / "docs").mkdir(parents=True)
+    (repo / "docs" / "other.md").write_text("# Other\n## Part two\n")
+    (tmp_path / "outside.md").write_text("# Outside\n")
+    page = repo / "README.md"
+    page.write_text("[a](docs/other.md#part-two) [b](docs/other.md#part-three) [c](docs/gone.md) "
+                    "[d](#front) [e](#back) [f](../outside.md) [g](https://example.org/x#y)\n# Front\n")
+    assert broken_links(page, root=repo) == ["docs/other.md#part-three", "docs/gone.md", "#back", "../outside.md"]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_link_resolves(page):
+    assert broken_links(page) == []
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
@@ -241,13 +281,58 @@ def test_every_measurement_has_its_date_machine_and_command():
     assert bad == []
 
 
-def test_every_readme_figure_has_its_command_and_its_measurement():
-    rows = [line for line in section_text(ROOT / "README.md", "Figures").splitlines()
+def table_rows(text: str) -> list[list[str]]:
+    """The cells of each body row of the markdown tables in `text` (header and rule rows left out)."""
+    return [[cell.strip() for cell in line.strip().strip("|").split(" | ")]
+            for line in text.splitlines()
             if line.startswith("| ") and not line.startswith("| claim")]
+
+
+def test_every_figure_has_its_command_and_its_measurement():
+    rows = table_rows(section_text(DOCS / "figures.md", "Figures"))
     assert len(rows) >= 10
-    bad = []
-    for row in rows:
-        cells = [cell.strip() for cell in row.strip("|").split(" | ")]
-        if len(cells) != 4 or "`" not in cells[2] or "](docs/measurements.md#" not in cells[3]:
-            bad.append(row[:80])
+    bad = [" | ".join(cells)[:80] for cells in rows
+           if len(cells) != 4 or "`" not in cells[2] or "](measurements.md#" not in cells[3]]
     assert bad == []
+
+
+README_LINES = 150
+HEADLINE_FIGURES = 10
+NUMBER = re.compile(r"\d+(?:\.\d+)?")
+MEASUREMENT_LINK = re.compile(r"\]\((?:docs/)?measurements\.md#([^)\s]+)\)")
+
+
+def test_readme_is_a_front_page():
+    assert len((ROOT / "README.md").read_text(encoding="utf-8").splitlines()) <= README_LINES
+
+
+def test_readme_gives_the_two_commands_first():
+    """`make demo` and `make test`, alone in the README's first code block, each a Makefile target."""
+    commands = [line.split("#")[0].split() for line in code_blocks((ROOT / "README.md").read_text(encoding="utf-8"))[0].splitlines()]
+    assert commands == [["make", "demo"], ["make", "test"]]
+    targets = set(re.findall(r"^([\w-]+):", (ROOT / "Makefile").read_text(encoding="utf-8"), re.MULTILINE))
+    assert {"demo", "test"} <= targets
+
+
+def test_readme_shows_a_small_picture_from_docs_images():
+    pictures = re.findall(r"!\[[^\]]*\]\((docs/images/[^)\s]+)\)", (ROOT / "README.md").read_text(encoding="utf-8"))
+    assert len(pictures) == 1
+    assert (ROOT / pictures[0]).stat().st_size <= 300_000
+
+
+def test_readme_headline_figures_are_figures_md_figures():
+    """Each README figure links an entry of docs/measurements.md that a row of docs/figures.md links
+    too, and every number of the figure is in those rows, so a figure replaced in figures.md cannot
+    stay behind in the README."""
+    figures = table_rows(section_text(DOCS / "figures.md", "Figures"))
+    headline = table_rows(section_text(ROOT / "README.md", "Headline figures"))
+    assert 1 <= len(headline) <= HEADLINE_FIGURES
+    assert {len(cells) for cells in headline} == {3}, "each headline row: claim | figure | measured"
+    stale = []
+    for claim, figure, measured in headline:
+        entries = MEASUREMENT_LINK.findall(measured)
+        sources = [" | ".join(row) for row in figures if set(entries) & set(MEASUREMENT_LINK.findall(row[-1]))]
+        known = {number for source in sources for number in NUMBER.findall(source)}
+        if not entries or not sources or not set(NUMBER.findall(figure)) <= known:
+            stale.append(claim[:60])
+    assert stale == []
