@@ -6,15 +6,10 @@ reports beside the store.
     compare_rounds({"generic": r0, "fine-tuned": r1}, out)     # table + bar plot
 """
 
-from harvest_tasks.products.evaluation.evaluate import (
-    Comparison,
-    EvaluationResult,
-    GroundTruthMetrics,
-    compare_rounds,
-    evaluate_round,
-    groundtruth_metrics,
-    load_evaluation,
-)
+from harvest_tasks.products.evaluation.comparison import Comparison, compare_rounds
+from harvest_tasks.products.evaluation.evaluate import evaluate_round
+from harvest_tasks.products.evaluation.evaluation_result import EvaluationResult, GroundTruthMetrics, load_evaluation
+from harvest_tasks.products.evaluation.groundtruth_scoring import groundtruth_metrics
 from harvest_tasks.products.evaluation.metrics import (
     STANDARD_LIMBS,
     joint_errors,
