@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from harvest_tasks.products.report import (
     write_pictures,
 )
 from harvest_tasks.products.report.html import DATA_ELEMENT_ID
-from harvest_tasks.products.report.pictures import PEAK_RGB, _scale
+from harvest_tasks.products.report.pictures import PEAK_RGB, TIMELINE_NAME, _scale, identity_timeline_png
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.products.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
@@ -152,6 +153,21 @@ def test_pictures_are_pngs_of_the_right_size(harvested, data, tmp_path):
     uri = write_bytes(pictures["uncertainty.png"], "memory://harvest-report-test/uncertainty.png")
     with fsspec.open(uri, "rb") as f:
         assert f.read() == pictures["uncertainty.png"]
+
+
+def test_pictures_have_the_identity_timeline_of_the_round(harvested, data):
+    """One subject: one row, present throughout; several people: a row per person, of its
+    presence (tests/test_identity_timeline.py reads the picture's pixels)."""
+    session, _, _ = harvested
+    assert data.present.all()
+    alone = render_pictures(data, session.rig, frame=2)
+    assert alone[TIMELINE_NAME] == identity_timeline_png(np.ones((NUM_FRAMES, 1), bool), [data.person_id],
+                                                         data.frame_start)
+    late = np.arange(NUM_FRAMES) >= 3
+    together = render_pictures([data, replace(data, person_id=4, present=late)], session.rig, frame=5)
+    assert together[TIMELINE_NAME] == identity_timeline_png(np.stack([data.present, late], axis=1),
+                                                            [data.person_id, 4], data.frame_start)
+    assert together[TIMELINE_NAME] != alone[TIMELINE_NAME]
 
 
 class _Collector(HTMLParser):

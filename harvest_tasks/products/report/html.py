@@ -1,7 +1,9 @@
 """A self-contained HTML report of a round: summary tables (per person when there are several),
 the pictures as base64 PNG and an interactive 3D viewer (plain JavaScript on a <canvas>, data
 embedded as JSON; several people each in the colour of their id). Nothing is fetched from the
-network: no external scripts, styles, fonts or images."""
+network: no external scripts, styles, fonts or images. The summary, the persons, the identity
+timeline, the pictures of a frame and the 3D view come first; the plots over time follow, then the
+per-joint and per-limb tables, folded (<details>)."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import numpy as np
 
 from harvest_tasks.products.report._io import write_bytes
 from harvest_tasks.products.report.figures import JointFigures, RoundData, RoundFigures
-from harvest_tasks.products.report.pictures import joint_side, person_hex
+from harvest_tasks.products.report.pictures import TIMELINE_NAME, joint_side, person_hex
 from harvest_tasks.products.rounds import as_persons
 
 DATA_ELEMENT_ID = "harvest-data"
@@ -28,8 +30,9 @@ table{border-collapse:collapse;margin:8px 0}td,th{padding:2px 10px;border-bottom
 th:first-child,td:first-child{text-align:left}
 #viewer{background:#1b1d23;border-radius:4px;cursor:grab;touch-action:none;display:block}
 .controls{margin:6px 0}.controls input[type=range]{width:420px;vertical-align:middle}
-.pics img{max-width:100%;margin:4px 0;border:1px solid #ddd}.grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}
-.note{color:#666}
+.pics img{max-width:100%;margin:4px 0;border:1px solid #ddd}figure{margin:4px 0}
+.grid{display:grid;grid-template-columns:repeat(auto-fill,minmax(280px,1fr));gap:8px}
+.note{color:#666}details{margin:4px 0}summary{cursor:pointer;color:#345}
 """
 
 # The viewer: orbit (drag), zoom (wheel), frame slider with play/pause. World Z is up.
@@ -226,8 +229,19 @@ def _limbs_table(lengths: Mapping[str, float], stability: Mapping[str, float]) -
     return _table(["limb", "length (world units)", "std / median (%)"], rows)
 
 
-def _person_sections(figures: RoundFigures, groundtruth: bool) -> list[str]:
-    """The persons table, then per person its joints and limbs."""
+def _folded(summary: str, table: str) -> str:
+    """A table shown only when its summary line is opened: the first screen keeps the round's figures."""
+    return f"<details><summary>{html.escape(summary)}</summary>{table}</details>"
+
+
+def _joints_and_limbs(joints: Sequence[JointFigures], lengths: Mapping[str, float], stability: Mapping[str, float],
+                      groundtruth: bool) -> list[str]:
+    return [_folded(f"Joints ({len(joints)}): selection, reprojection and uncertainty per joint",
+                    _joints_table(joints, groundtruth)),
+            _folded(f"Limbs ({len(lengths)}): length and its variation over time", _limbs_table(lengths, stability))]
+
+
+def _persons_table(figures: RoundFigures, groundtruth: bool) -> list[str]:
     header = ["person", "colour", "first frame", "last frame", "frames present", "selected %",
               "reprojection px (all / selected)", "limb-length variation %", "mean log det cov"]
     header += ["MPJPE all / selected"] if groundtruth else []
@@ -235,14 +249,45 @@ def _person_sections(figures: RoundFigures, groundtruth: bool) -> list[str]:
              f"{100 * p.selected_fraction:.1f}", f"{_number(p.reprojection_px)} / {_number(p.reprojection_px_selected)}",
              _number(p.limb_stability_pct_median), _number(p.log_det_cov, 4)]
             + ([f"{_number(p.mpjpe_all)} / {_number(p.mpjpe_selected)}"] if groundtruth else []) for p in figures.persons]
-    parts = ["<h2>Persons</h2>", _table(header, rows)]
+    return ['<section id="persons"><h2>Persons</h2>', _table(header, rows), "</section>"]
+
+
+def _person_details(figures: RoundFigures, groundtruth: bool) -> list[str]:
+    """Per person its frames, then its joints and limbs folded."""
+    parts = []
     for p in figures.persons:
         parts += [f'<h2 id="person-{p.person_id}">Person {p.person_id}</h2>',
                   f'<p class="note">frames {p.first_frame}–{p.last_frame} ({p.frames_present} present), '
-                  f"{p.empty_frames} without a pose</p>",
-                  "<h3>Joints</h3>", _joints_table(p.joints, groundtruth),
-                  "<h3>Limbs</h3>", _limbs_table(p.limb_lengths, p.limb_stability_pct)]
+                  f"{p.empty_frames} without a pose</p>"]
+        parts += _joints_and_limbs(p.joints, p.limb_lengths, p.limb_stability_pct, groundtruth)
     return parts
+
+
+def _figure(name: str, png: bytes, element_id: str = "") -> str:
+    b64 = base64.b64encode(png).decode("ascii")
+    attribute = f' id="{element_id}"' if element_id else ""
+    return (f'<figure{attribute}><img alt="{html.escape(name)}" src="data:image/png;base64,{b64}">'
+            f"<figcaption>{html.escape(name)}</figcaption></figure>")
+
+
+def _pictures(pictures: Mapping[str, bytes], notes: Sequence[str]) -> tuple[list[str], list[str]]:
+    """The pictures in two sections: first the identity timeline across the page and the frame's
+    overlays and 3D plot side by side; then the tall plots over time (uncertainty, selection),
+    which the page shows after the 3D view so that they do not push it down."""
+    of_the_frame = {k: v for k, v in pictures.items() if k.startswith(("overlay-", "skeleton3d-"))}
+    over_time = {k: v for k, v in pictures.items() if k not in of_the_frame and k != TIMELINE_NAME}
+    first = ['<section id="pictures"><h2>Pictures</h2><div class="pics">']
+    if TIMELINE_NAME in pictures:
+        first.append(_figure(TIMELINE_NAME, pictures[TIMELINE_NAME], "identity-timeline"))
+    first += [f'<p class="note">{html.escape(note)}</p>' for note in notes]
+    if of_the_frame:
+        first += ['<div class="grid">', *(_figure(name, png) for name, png in of_the_frame.items()), "</div>"]
+    first.append("</div></section>")
+    second = []
+    if over_time:
+        second = ['<section id="over-time"><h2>Over time</h2><div class="pics">',
+                  *(_figure(name, png) for name, png in over_time.items()), "</div></section>"]
+    return first, second
 
 
 def report_html(data: RoundData | Sequence[RoundData], figures: RoundFigures, pictures: Mapping[str, bytes] | None = None,
@@ -277,35 +322,31 @@ def report_html(data: RoundData | Sequence[RoundData], figures: RoundFigures, pi
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title><style>{_STYLE}</style></head><body>",
         f"<h1>{html.escape(title)}</h1>",
-        "<h2>Summary</h2>", _table(["figure", "value"], summary),
-        "<h2>3D viewer</h2>",
+        '<section id="summary"><h2>Summary</h2>', _table(["figure", "value"], summary), "</section>",
+    ]
+    # How the harvest went comes first: the figures, who is there when, the pictures of a frame and
+    # the 3D view; the plots over time and the long per-joint and per-limb tables (folded) follow.
+    if several:
+        parts += _persons_table(f, gt)
+    pictures_first, pictures_over_time = _pictures(pictures, notes) if pictures else ([], [])
+    parts += pictures_first
+    parts += [
+        '<section id="viewer-section"><h2>3D viewer</h2>',
         f'<p class="note">{html.escape(viewer_note)}</p>',
         '<canvas id="viewer" width="900" height="560"></canvas>',
         '<div class="controls"><button id="play" type="button">Play</button> '
         '<input id="frame" type="range" min="0" max="0" value="0" step="1"> <span id="frame-label"></span> '
-        '<label><input id="cameras" type="checkbox"> cameras</label></div>',
+        '<label><input id="cameras" type="checkbox"> cameras</label></div></section>',
+        *pictures_over_time,
+        '<section id="details">',
     ]
     if several:
-        parts += _person_sections(f, gt)
+        parts += _person_details(f, gt)
     else:
-        parts += ["<h2>Joints</h2>", _joints_table(f.joints, gt),
-                  "<h2>Limbs</h2>", _limbs_table(f.limb_lengths, f.limb_stability_pct)]
+        parts += ["<h2>Joints and limbs</h2>", *_joints_and_limbs(f.joints, f.limb_lengths, f.limb_stability_pct, gt)]
     if f.stage_seconds:
         parts += ["<h2>Stages</h2>", _table(["stage", "seconds"], [[k, _number(v)] for k, v in f.stage_seconds.items()])]
-    if pictures:
-        parts.append('<h2>Pictures</h2><div class="pics">')
-        parts += [f'<p class="note">{html.escape(note)}</p>' for note in notes]
-        overlays = {k: v for k, v in pictures.items() if k.startswith("overlay-")}
-        others = {k: v for k, v in pictures.items() if k not in overlays}
-        for group, cls in ((overlays, "grid"), (others, "")):
-            if group:
-                parts.append(f'<div class="{cls}">')
-                for name, png in group.items():
-                    b64 = base64.b64encode(png).decode("ascii")
-                    parts.append(f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{b64}">'
-                                 f"<figcaption>{html.escape(name)}</figcaption></figure>")
-                parts.append("</div>")
-        parts.append("</div>")
+    parts.append("</section>")
     data_json = _embed_json(viewer_data(persons, rig, fps, max_frames, frame))
     parts += [f'<script type="application/json" id="{DATA_ELEMENT_ID}">{data_json}</script>',
               f"<script>{_VIEWER_JS}</script>", "</body></html>"]

@@ -3,7 +3,8 @@ per-joint selection/uncertainty plot over time (one per person). Each is rendere
 (`*_png`) and written beside the store by `write_pictures` (local directory or fsspec URI).
 
 One person is drawn with its joints coloured by side; several people each in the colour of their
-id (`person_color`) and labelled with it."""
+id (`person_color`) and labelled with it. The identity timeline (`identity_timeline_png`) shows
+which person is present in which frame, a row per person."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import io
 import os
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import cv2
@@ -28,6 +30,8 @@ if TYPE_CHECKING:
 LEFT_RGB, RIGHT_RGB, CENTRE_RGB = (255, 140, 0), (40, 140, 255), (60, 220, 90)
 PEAK_RGB = (255, 0, 255)
 CANVAS_GREY = 64
+ABSENT_GREY = 0.9  # the identity timeline's track, where a person is absent (matplotlib grey level)
+TIMELINE_NAME = "identity-timeline.png"
 # Matplotlib's tab10, indexed by person id (repeating after ten): a person keeps its colour in
 # every picture and in the viewer.
 PERSON_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -301,15 +305,71 @@ def uncertainty_png(data: RoundData, width_px: int = 900, title: str = "") -> by
     return _figure_png(fig)
 
 
+@dataclass(frozen=True)
+class TimelineLink:
+    """Two spans of the identity timeline that may be one identity: the span of column
+    `from_person` of the presence array that ends at store frame `from_frame` (its last frame),
+    and the span of column `to_person` that starts at store frame `to_frame`."""
+
+    from_person: int
+    from_frame: int
+    to_person: int
+    to_frame: int
+
+
+def presence_spans(present: np.ndarray) -> list[tuple[int, int]]:
+    """(first, stop) store frames of each run of present frames in a (F,) bool column."""
+    padded = np.concatenate([[False], np.asarray(present, bool), [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+def identity_timeline_png(present: np.ndarray, person_ids: Sequence[int] | None = None, frame_start: int = 0,
+                          links: Sequence[TimelineLink] = (), width_px: int = 900) -> bytes:
+    """PNG of who is present when: a row per column of `present` ((F, P) bool, the round's
+    presence), labelled with its id from `person_ids` (default: the column), over the session
+    frames (`frame_start` + store frame). Each span the person is present in is a bar in the
+    person's colour; the frames between spans stay the row's grey track, so gaps show. `links`:
+    dashed lines from the end of one span to the start of another."""
+    present = np.asarray(present, bool)
+    if present.ndim != 2:
+        raise ValueError(f"presence must be (frames, persons), not of shape {present.shape}")
+    num_frames, num_persons = present.shape
+    ids = list(range(num_persons)) if person_ids is None else [int(i) for i in person_ids]
+    if len(ids) != num_persons:
+        raise ValueError(f"{len(ids)} person ids for a presence of {num_persons} persons")
+    fig = _new_figure(figsize=(width_px / 100, 1.1 + 0.3 * num_persons))
+    ax = fig.add_subplot()
+    left = frame_start - 0.5
+    bar = (-0.35, 0.7)  # a row's bar around its centre, leaving a margin between rows
+    for row, person_id in enumerate(ids):
+        height = (row + bar[0], bar[1])
+        # Not antialiased: a span's edge is then its colour or the track's, never a blend.
+        ax.broken_barh([(left, num_frames)], height, facecolors=str(ABSENT_GREY), linewidth=0, antialiased=False)
+        spans = [(frame_start + first - 0.5, stop - first) for first, stop in presence_spans(present[:, row])]
+        ax.broken_barh(spans, height, facecolors=np.array(person_color(person_id)) / 255, linewidth=0, antialiased=False)
+    for link in links:
+        ax.plot([frame_start + link.from_frame + 0.5, frame_start + link.to_frame - 0.5],
+                [link.from_person, link.to_person], color="black", linestyle="--", linewidth=1.2)
+    ax.set_xlim(left, left + num_frames)
+    ax.set_ylim(num_persons - 0.5, -0.5)  # the first person on top, as in the persons table
+    ax.set_yticks(range(num_persons), [f"id {i}" for i in ids])
+    ax.set_xlabel("frame")
+    ax.set_title("identity timeline: in the person's colour where present, grey where absent")
+    fig.tight_layout()
+    return _figure_png(fig)
+
+
 def render_pictures(data: RoundData | Sequence[RoundData], rig, frame: int | None = None,
                     groundtruth: np.ndarray | Sequence[np.ndarray | None] | None = None,
                     backgrounds: Mapping[str, np.ndarray] | Future | None = None,
                     show_cameras: bool = False) -> dict[str, bytes]:
     """{file name: PNG bytes}: one overlay per view and the 3D skeletons of `frame` (default:
-    default_frame; cameras drawn if `show_cameras`, which makes the bodies small), and the
-    uncertainty plot (`uncertainty.png` of one person, `uncertainty-person-<id>.png` of each of
-    several). `backgrounds`: RGB images per camera name (see `video_backgrounds`), or a Future of
-    them, awaited only once the plots without them are drawn; `groundtruth`: as skeleton3d_png."""
+    default_frame; cameras drawn if `show_cameras`, which makes the bodies small), the identity
+    timeline (TIMELINE_NAME) and the uncertainty plot (`uncertainty.png` of one person,
+    `uncertainty-person-<id>.png` of each of several). `backgrounds`: RGB images per camera name
+    (see `video_backgrounds`), or a Future of them, awaited only once the plots without them are
+    drawn; `groundtruth`: as skeleton3d_png."""
     persons = as_persons(data)
     first = persons[0]
     frame = default_frame(persons) if frame is None else int(frame)
@@ -317,6 +377,8 @@ def render_pictures(data: RoundData | Sequence[RoundData], rig, frame: int | Non
         raise ValueError(f"frame {frame} is outside the round's {first.num_frames} frames")
     tag = f"f{first.frame_start + frame:06d}"
     plots = {f"skeleton3d-{tag}.png": skeleton3d_png(persons, frame, rig if show_cameras else None, groundtruth)}
+    present = np.stack([p.present for p in persons], axis=1)
+    plots[TIMELINE_NAME] = identity_timeline_png(present, [p.person_id for p in persons], first.frame_start)
     if len(persons) == 1:
         plots["uncertainty.png"] = uncertainty_png(first)
     else:
