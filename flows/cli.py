@@ -133,11 +133,17 @@ def cmd_export(args: argparse.Namespace) -> int:
     from harvest_tasks.products.exports import export_round
     from harvest_tasks.session.loading import load_session
 
-    # coco and training-set need the rig (and videos), trc the fps: the loaded session; npz the id.
+    bvh_options = {"up": getattr(args, "bvh_up", None), "units": getattr(args, "bvh_units", None)}
+    for name, value in bvh_options.items():
+        if value is not None and args.format != "bvh":
+            raise HarvestError(f"--bvh-{name} is for --format bvh, not {args.format}")
+    # coco and training-set need the rig (and videos), trc and bvh the fps: the loaded session; npz the id.
     session = args.session
     if Path(args.session).is_dir():
         session = load_session_id(args.session) if args.format == "npz" else load_session(args.session)
     options = {"images": "crops"} if args.format == "coco" and getattr(args, "crops", False) else {}
+    if args.format == "bvh":
+        options = {name: value for name, value in bvh_options.items() if value is not None}
     out = export_round(args.format, args.store, session, args.out, args.round, **options)
     for path in out if isinstance(out, list) else [out]:
         print(f"wrote {path}")
@@ -382,8 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("session")
     export.add_argument("--store", default=DEFAULT_STORE)
     export.add_argument("--round", type=int, default=0)
-    export.add_argument("--format", choices=["npz", "coco", "trc", "training-set"], required=True)
+    export.add_argument("--format", choices=["npz", "coco", "trc", "training-set", "bvh"], required=True)
     export.add_argument("--crops", action="store_true", help="coco: write person crops beside the JSON (sessions with videos)")
+    export.add_argument("--bvh-up", choices=["y", "z"], help="bvh: the file's up axis (default y, the BVH convention)")
+    export.add_argument("--bvh-units", choices=["m", "cm"], help="bvh: metres (default) or centimetres")
     export.add_argument("--out", type=Path, required=True)
     export.set_defaults(func=cmd_export)
 

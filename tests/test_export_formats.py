@@ -257,10 +257,10 @@ def test_export_round_dispatch_and_npz(finished, tmp_path):
     with pytest.raises(ExportError, match="needs the session directory"):
         export_round("coco", finished["store"], "walk", tmp_path / "coco")
     with pytest.raises(ExportError, match="unknown export format"):
-        export_round("bvh", finished["store"], "walk", tmp_path / "x")
+        export_round("fbx", finished["store"], "walk", tmp_path / "x")
 
 
-@pytest.mark.parametrize("fmt", ["npz", "coco", "trc", "training-set"])
+@pytest.mark.parametrize("fmt", ["npz", "coco", "trc", "training-set", "bvh"])
 def test_unfinished_round_is_refused_with_nothing_written(finished, tmp_path, fmt):
     out = tmp_path / "out"
     with pytest.raises(StoreError, match="stage ps has not finished") as err:

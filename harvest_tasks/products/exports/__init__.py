@@ -6,6 +6,8 @@ before writing anything, and writes its file or folder beside the target, then r
     trc            export_trc_persons(store_uri, session_id, out, fps=...)   OpenSim / Pose2Sim markers, Y up,
                                                                        a file per person (export_trc: one subject)
     training-set   export_training_set(store_uri, session, out)        crops + heatmap targets (zarr)
+    bvh            export_bvh_persons(store_uri, session_id, out_dir, fps=...)   animation skeleton and joint
+                                                                       rotations, a file per person
 
 The layouts are in docs/formats.md, Exports.
 
@@ -19,24 +21,26 @@ import os
 from pathlib import Path
 
 from harvest_tasks.products.exports._common import ExportError
+from harvest_tasks.products.exports.bvh import export_bvh_persons
 from harvest_tasks.products.exports.coco import coco_dataset, export_coco
 from harvest_tasks.products.exports.npz import export_npz
 from harvest_tasks.products.exports.training_set import export_training_set, open_training_set
 from harvest_tasks.products.exports.trc import export_trc, export_trc_persons, read_trc, trc_to_world, world_to_trc
 
 __all__ = [
-    "EXPORT_FORMATS", "ExportError", "coco_dataset", "export_coco", "export_npz", "export_round", "export_training_set",
-    "export_trc", "export_trc_persons", "open_training_set", "read_trc", "trc_to_world", "world_to_trc",
+    "EXPORT_FORMATS", "ExportError", "coco_dataset", "export_bvh_persons", "export_coco", "export_npz", "export_round",
+    "export_training_set", "export_trc", "export_trc_persons", "open_training_set", "read_trc", "trc_to_world",
+    "world_to_trc",
 ]
 
-EXPORT_FORMATS = ("npz", "coco", "trc", "training-set")
+EXPORT_FORMATS = ("npz", "coco", "trc", "training-set", "bvh")
 
 
 def export_round(fmt: str, store_uri: str | os.PathLike, session, out: str | os.PathLike, round_index: int = 0,
                  **options) -> Path | list[Path]:
     """Export a finished round as `fmt`. `session`: a loaded Session (needed by coco and
     training-set, for the rig and the videos) or a session id (npz, trc with fps=...). Returns the
-    path written (the folder for coco), or for trc of several people the list of their files."""
+    path written (the folder for coco), or for trc of several people and for bvh the list of their files."""
     from harvest_tasks.session.loading import Session
     from harvest_tasks.store.layout import open_session
     from harvest_tasks.products.rounds import finished_round_group
@@ -52,6 +56,9 @@ def export_round(fmt: str, store_uri: str | os.PathLike, session, out: str | os.
         paths = export_trc_persons(store_uri, session_id, out, round_index,
                                    session=session if isinstance(session, Session) else None, **options)
         return paths[0] if len(paths) == 1 else paths
+    if fmt == "bvh":
+        return export_bvh_persons(store_uri, session_id, out, round_index,
+                                  session=session if isinstance(session, Session) else None, **options)
     if not isinstance(session, Session):
         raise ExportError(f"{fmt} export needs the session directory (its calibration{' and videos' if fmt == 'training-set' else ''}), "
                           f"not just the session id {session_id!r}")
