@@ -281,7 +281,7 @@ def test_the_command_s_fast_exit_keeps_its_code_its_traceback_and_the_exit_handl
 
 
 def test_models_pull_takes_a_model_spec(capfd, monkeypatch):
-    from flows.cli import build_parser
+    from flows.cli_parser import build_parser
     from harvest_tasks.heatmaps import models
 
     assert build_parser().parse_args(["models", "pull"]).model is None  # the default model
@@ -306,7 +306,7 @@ def test_models_pull_takes_a_model_spec(capfd, monkeypatch):
 
 
 def test_personalize_prints_each_rounds_heldout_medians_and_each_joints_change():
-    from flows.cli import heldout_lines
+    from flows.commands.learning import heldout_lines
 
     def figures(round_index, loco, missing_agreement=False):
         out = {"round": round_index, "reprojection_median_px": 10.0 + round_index, "loco_median_px": loco,

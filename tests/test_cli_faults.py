@@ -212,12 +212,12 @@ def test_builtin_errors_are_bugs(bug):
 
 
 def test_a_bug_keeps_its_traceback(session_dir, tmp_path, monkeypatch):
-    import flows.cli
+    import flows.cli_parser
 
     def broken(args):
         raise KeyError("joint_names")
 
-    monkeypatch.setattr(flows.cli, "cmd_run", broken)
+    monkeypatch.setattr(flows.cli_parser, "cmd_run", broken)  # where build_parser finds the handler
     with pytest.raises(KeyError):  # main re-raises it: exit 1 with its traceback
         main(["run", str(session_dir), "--store", str(tmp_path / "store")])
 

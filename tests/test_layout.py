@@ -155,8 +155,8 @@ def test_no_source_cites_a_file_the_repository_does_not_have():
     assert offenders == []
 
 
-# The bench command's own functions in flows/cli.py: its handler and the lazy list of its choices.
-BENCH_COMMAND_FUNCTIONS = {("flows/cli.py", "cmd_bench"), ("flows/cli.py", "_benchmark_names")}
+# The bench command's own functions: its handler and the parser's lazy list of its choices.
+BENCH_COMMAND_FUNCTIONS = {("flows/commands/operations.py", "cmd_bench"), ("flows/cli_parser.py", "_benchmark_names")}
 
 
 def bench_imports(path: Path) -> list[tuple[str | None, int]]:
@@ -192,7 +192,8 @@ def test_bench_imports_see_module_level_and_function_level(tmp_path):
 def test_flows_import_bench_only_inside_the_bench_command():
     imports = {(str(path.relative_to(ROOT)), function, line)
                for path in sorted((ROOT / "flows").rglob("*.py")) for function, line in bench_imports(path)}
-    assert ("flows/cli.py", "cmd_bench") in {(path, function) for path, function, _ in imports}  # it sees real imports
+    seen = {(path, function) for path, function, _ in imports}
+    assert ("flows/commands/operations.py", "cmd_bench") in seen  # it sees real imports
     assert sorted((path, line) for path, function, line in imports if function is None) == []
     assert sorted((path, function, line) for path, function, line in imports
                   if function is not None and (path, function) not in BENCH_COMMAND_FUNCTIONS) == []

@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from flows.cli import build_parser
+from flows.cli_parser import build_parser
 from flows.display import ProgressLines, TerminalBars, prefect_console, stage_progress
 
 CONTROL = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\r|\n|[^\x1b\r\n]+")
