@@ -26,6 +26,7 @@ from harvest_tasks.products.exports import (
     trc_to_world,
     world_to_trc,
 )
+from harvest_tasks.products.exports._common import atomic_dir, check_replaceable
 from harvest_tasks.products.exports.trc import pose2sim_marker_name, trc_text
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.store.errors import StoreError
@@ -160,11 +161,69 @@ def test_coco_refuses_to_replace_a_folder_that_is_not_an_export(finished, tmp_pa
     with pytest.raises(ExportError, match="not a Harvest COCO export"):
         export_coco(finished["store"], finished["session"], tmp_path / "mine")
     assert (tmp_path / "mine" / "keep.txt").read_text() == "precious"
-    # an earlier export is replaced whole
-    export_coco(finished["store"], finished["session"], tmp_path / "again")
-    (tmp_path / "again" / "stale.json").write_text("{}")
-    export_coco(finished["store"], finished["session"], tmp_path / "again")
-    assert not (tmp_path / "again" / "stale.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]  # no temporary left beside it
+
+
+def test_coco_replaces_an_earlier_export_whole_with_the_files_it_wrote(finished, tmp_path):
+    out = tmp_path / "again"
+    export_coco(finished["store"], finished["session"], out)
+    marker = json.loads((out / "harvest_export.json").read_text())
+    assert marker["files"] == ["cam01.json", "cam02.json", "cam03.json", "cam04.json"]
+    # as if the earlier export had a fifth camera: its file is the export's own, replaced with the rest
+    marker["files"].append("cam05.json")
+    (out / "harvest_export.json").write_text(json.dumps(marker))
+    (out / "cam05.json").write_text("{}")
+    export_coco(finished["store"], finished["session"], out)
+    assert sorted(p.name for p in out.iterdir()) == [*marker["files"][:4], "harvest_export.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again"]
+
+
+@pytest.mark.parametrize("added", ["notes.txt", "stale.json", "images/cam01/000000.jpg"])
+def test_coco_never_deletes_a_file_it_did_not_write_in_an_earlier_export(finished, tmp_path, added):
+    out = tmp_path / "again"
+    export_coco(finished["store"], finished["session"], out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    (out / added).parent.mkdir(parents=True, exist_ok=True)
+    (out / added).write_text("the user's")  # images/ too: this export wrote none
+    with pytest.raises(ExportError, match="not a Harvest COCO export") as err:
+        export_coco(finished["store"], finished["session"], out)
+    assert "\n" not in str(err.value)
+    assert (out / added).read_text() == "the user's"
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file() and p.name in before} == before
+
+
+def test_coco_refuses_a_link_and_an_export_without_its_file_list(finished, tmp_path):
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "harvest_export.json").write_text(json.dumps({"format": "coco"}))  # no "files"
+    (tmp_path / "home" / "cam01.json").write_text("the user's")
+    with pytest.raises(ExportError, match="not a Harvest COCO export"):
+        export_coco(finished["store"], finished["session"], tmp_path / "home")
+    assert (tmp_path / "home" / "cam01.json").read_text() == "the user's"
+    export_coco(finished["store"], finished["session"], tmp_path / "real")
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    with pytest.raises(ExportError, match="is a symbolic link"):
+        export_coco(finished["store"], finished["session"], tmp_path / "link")
+    assert (tmp_path / "link").is_symlink() and (tmp_path / "real" / "harvest_export.json").exists()
+
+
+def test_a_file_added_to_the_target_during_the_export_is_not_deleted(tmp_path):
+    out = tmp_path / "out"
+
+    def only_our_files(folder):
+        check_replaceable(folder, "test", lambda path: sorted(p.name for p in path.iterdir()) == ["ours"])
+
+    out.mkdir()
+    (out / "ours").write_text("old")
+    with pytest.raises(ExportError, match="not a Harvest test export"):
+        with atomic_dir(out, only_our_files) as root:
+            (root / "ours").write_text("new")
+            (out / "theirs").write_text("written meanwhile")
+    assert sorted(p.name for p in out.iterdir()) == ["ours", "theirs"]
+    assert (out / "ours").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    with atomic_dir(out, lambda folder: None) as root:  # the check passes: replaced whole
+        (root / "ours").write_text("new")
+    assert [p.read_text() for p in out.iterdir()] == ["new"]
 
 
 
@@ -285,3 +344,17 @@ def test_cli_exports_coco_and_trc(finished, tmp_path, capfd):
     assert [line for line in err.splitlines() if line.startswith("harvest: error:")] == [err.strip()]
     assert "stage ps has not finished" in err
     assert not (tmp_path / "nothing").exists()
+
+
+def test_cli_coco_export_into_a_folder_of_the_user_s_is_one_line_and_deletes_nothing(finished, tmp_path, capfd):
+    home = tmp_path / "home"
+    (home / "documents").mkdir(parents=True)
+    (home / ".bashrc").write_text("alias ll='ls -l'")
+    (home / "documents" / "thesis.tex").write_text("chapter 1")
+    code, out, err = run_cli(capfd, "export", finished["path"], "--store", finished["store"], "--format", "coco",
+                             "--out", home)
+    assert code == 2
+    assert err.strip() == f"harvest: error: {home} exists and is not a Harvest COCO export (or holds files it did " \
+                          "not write): choose a new folder"
+    assert sorted(str(p.relative_to(home)) for p in home.rglob("*")) == [".bashrc", "documents", "documents/thesis.tex"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["home"]

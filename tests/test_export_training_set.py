@@ -147,3 +147,20 @@ def test_training_set_refuses_to_replace_foreign_data(video_session, tmp_path):
     assert (tmp_path / "data" / "x.txt").exists()
     with pytest.raises(ExportError, match="no training set at"):
         open_training_set(tmp_path / "data")
+
+
+@pytest.mark.parametrize("added", ["notes.txt", "crops/notes.txt", "frames/c/0.bak"])
+def test_training_set_replaces_an_earlier_one_but_never_a_file_it_did_not_write(video_session, tmp_path, added):
+    out = tmp_path / "walk-train.zarr"
+    export_training_set(video_session["store"], video_session["session"], out)
+    written = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    assert {p.name for p in out.iterdir()} == {"zarr.json", "crops", "targets", "mask", "rois", "crop_affine",
+                                                "frames", "person_ids"}
+    export_training_set(video_session["store"], video_session["session"], out)  # its own: replaced whole
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == written
+    (out / added).write_text("the user's")
+    with pytest.raises(ExportError, match="not a Harvest training set") as err:
+        export_training_set(video_session["store"], video_session["session"], out)
+    assert "\n" not in str(err.value)
+    assert (out / added).read_text() == "the user's"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["walk-train.zarr"]  # no temporary left

@@ -1,5 +1,6 @@
-"""What every export shares: reading a finished round, writing files and folders atomically, and
-projecting the harvested means into the views."""
+"""What every export shares: reading a finished round, writing files and folders atomically (and
+refusing to replace a folder that is not the export's own), and projecting the harvested means
+into the views."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import os
 import shutil
 import tempfile
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -31,14 +32,37 @@ def local_target(out: str | os.PathLike, what: str) -> Path:
     return path
 
 
+def plain_file(path: Path) -> bool:
+    return path.is_file() and not path.is_symlink()
+
+
+def plain_dir(path: Path) -> bool:
+    return path.is_dir() and not path.is_symlink()
+
+
+def check_replaceable(out: Path, what: str, previous_export: Callable[[Path], bool]) -> None:
+    """Refuse an `out` folder that an export may not replace: replacing deletes everything in it, so
+    only a new path, an empty folder, or a previous export holding nothing but its own files
+    (`previous_export`) will do; never a folder of the user's (`--out ~`), nor a link to one."""
+    if out.is_symlink():
+        raise ExportError(f"{out} is a symbolic link: give a new folder or a previous {what} export itself")
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    if not out.is_dir() or not previous_export(out):
+        raise ExportError(f"{out} exists and is not a Harvest {what} export (or holds files it did not write): "
+                          "choose a new folder")
+
+
 @contextlib.contextmanager
-def atomic_dir(out: Path) -> Iterator[Path]:
+def atomic_dir(out: Path, check: Callable[[Path], None]) -> Iterator[Path]:
     """A temporary folder beside `out`, swapped in for `out` when the block ends without an error
-    (an existing `out` is replaced whole; readers never see a half-written folder)."""
+    (an existing `out` is replaced whole; readers never see a half-written folder). `check(out)`
+    runs again just before the swap: what was added to `out` during the export is not deleted."""
     out.parent.mkdir(parents=True, exist_ok=True)
     temporary = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     try:
         yield temporary
+        check(out)
         os.chmod(temporary, 0o755)
         if out.exists() or out.is_symlink():
             old = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.old")

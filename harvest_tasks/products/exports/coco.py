@@ -28,7 +28,9 @@ cut out of the frame; keypoints and bbox are then in crop pixels and the image e
 `crop_offset` [x0, y0], the crop's top-left pixel in the frame; a view nobody is in has no image
 entry then; with several people each annotation has its own crop, image `id` = annotation id,
 `file_name` `<camera>/<frame:06d>_P<track_id>.jpg`). Images need a session recorded as videos or
-image folders. The folder is written beside its target and swapped in whole.
+image folders. The folder is written beside its target and swapped in whole; an existing target
+must be empty or a previous COCO export holding only its own files (its `harvest_export.json`
+lists its JSON files), anything else is refused: replacing deletes what the folder held.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from __future__ import annotations
 import datetime
 import json
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -47,15 +50,19 @@ from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.exports._common import (
     ExportError,
     atomic_dir,
+    check_replaceable,
     check_session,
     has_video,
     local_target,
+    plain_dir,
+    plain_file,
     project_means,
 )
 from harvest_tasks.session.loading import Session
 from harvest_tasks.products.rounds import RoundData, as_persons, read_finished_persons
 
 MARKER = "harvest_export.json"
+IMAGE_NAME = re.compile(r"\d{6}(_P\d+)?\.jpg")  # <frame:06d>.jpg, a person's crop <frame:06d>_P<track_id>.jpg
 IMAGE_MODES = (None, "full", "crops")
 
 
@@ -151,9 +158,30 @@ def coco_dataset(persons: RoundData | Sequence[RoundData], rig, camera: str, mar
     }
 
 
+def _previous_export(out: Path) -> bool:
+    """Whether `out` holds a COCO export's files and nothing else: its marker, the JSON files the
+    marker lists, and under images/ a folder per camera of those JPEG names only."""
+    try:
+        marker = json.loads((out / MARKER).read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(marker, dict) or marker.get("format") != "coco" or not isinstance(marker.get("files"), list):
+        return False  # an export from before the marker listed its files: its layout is not known exactly
+    jsons = {name for name in marker["files"] if isinstance(name, str) and name.endswith(".json")}
+    cameras = {name.removesuffix(".json") for name in jsons}
+    for entry in out.iterdir():
+        if entry.name == "images" and marker.get("images") is not None and plain_dir(entry):
+            for folder in entry.iterdir():
+                if not (folder.name in cameras and plain_dir(folder)
+                        and all(plain_file(f) and IMAGE_NAME.fullmatch(f.name) for f in folder.iterdir())):
+                    return False
+        elif not (entry.name in jsons | {MARKER} and plain_file(entry)):
+            return False
+    return True
+
+
 def _check_target(out: Path) -> None:
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MARKER).exists())):
-        raise ExportError(f"{out} exists and is not a Harvest COCO export: choose a new folder")
+    check_replaceable(out, "COCO", _previous_export)
 
 
 def _write_images(session: Session, datasets: dict[str, dict], root: Path, crops: bool, quality: int,
@@ -200,11 +228,13 @@ def export_coco(store_uri: str | os.PathLike, session: Session, out: str | os.Pa
     datasets = {camera: coco_dataset(persons, session.rig, camera, margin, crops=images == "crops")
                 for camera in persons[0].camera_names}
     files = {camera: safe_file_name("camera", camera, ".json") for camera in datasets}  # before anything is written
-    with atomic_dir(out) as root:
+    with atomic_dir(out, _check_target) as root:
         for camera, dataset in datasets.items():
             (root / files[camera]).write_text(json.dumps(dataset))
         if images is not None:
             _write_images(session, datasets, root, images == "crops", jpeg_quality)
+        # The files it lists are what a later export may replace (_previous_export).
         (root / MARKER).write_text(json.dumps({"format": "coco", "session_id": session.session_id,
-                                               "round": round_index, "images": images}))
+                                               "round": round_index, "images": images,
+                                               "files": sorted(files.values())}))
     return {camera: out / files[camera] for camera in datasets}

@@ -5,7 +5,9 @@ the person's selected joints projected into its heatmap, and a mask of the joint
     export_training_set(store_uri, session, "walk-train.zarr")
     ts = open_training_set("walk-train.zarr"); ts["crops"][f, c, p]  # (S, S, 3) uint8 RGB
 
-Layout (zarr v3 group, local folder; written beside its target and swapped in whole)::
+Layout (zarr v3 group, local folder; written beside its target and swapped in whole, and an
+existing target only replaced when it is empty or a training set holding nothing but its own
+arrays)::
 
     crops        (frame, camera, person, S, S, 3)  uint8    RGB model input crop (S = input_size, 256)
     targets      (frame, camera, person, joint, 2) float32  u, v heatmap pixels (H = heatmap_size, 64)
@@ -46,9 +48,12 @@ from harvest_tasks.heatmaps.models.blazepose import BLAZEPOSE_VARIANTS
 from harvest_tasks.products.exports._common import (
     ExportError,
     atomic_dir,
+    check_replaceable,
     check_session,
     has_video,
     local_target,
+    plain_dir,
+    plain_file,
 )
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.targets import every_person_rois, person_rows, project_to_heatmaps
@@ -57,6 +62,7 @@ from harvest_tasks.store.reads import read_array
 from harvest_tasks.products.rounds import read_finished_round
 
 FORMAT_VERSION = 2
+ARRAYS = ("crops", "targets", "mask", "rois", "crop_affine", "frames", "person_ids")  # format 1: all but person_ids
 DEFAULT_OFFSET = 0.5
 
 
@@ -79,15 +85,35 @@ def model_heatmap_offset(model_id: str | None) -> float:
     raise ExportError(f"heatmap model {model_id!r}: unknown heatmap offset, pass heatmap_offset explicitly")
 
 
-def _check_target(out: Path) -> None:
-    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
-        return
+def _chunk_keys_only(path: Path) -> bool:
+    """Whether `path` is a zarr v3 chunk key (`c/0/1/...`) or a tree of them: digit names only."""
+    if plain_file(path):
+        return True
+    return plain_dir(path) and all(entry.name.isdigit() and _chunk_keys_only(entry) for entry in path.iterdir())
+
+
+def _previous_export(out: Path) -> bool:
+    """Whether `out` is a training set (its attribute) holding nothing but its own group: its
+    zarr.json and the arrays this export writes, each its zarr.json and its chunks."""
     try:
         attrs = zarr.open_group(str(out), mode="r").attrs
     except Exception:  # noqa: BLE001 - anything else is not ours to replace
-        attrs = {}
+        return False
     if "harvest_training_set" not in attrs:
-        raise ExportError(f"{out} exists and is not a Harvest training set: choose a new path")
+        return False
+    for entry in out.iterdir():
+        if entry.name == "zarr.json" and plain_file(entry):
+            continue
+        if not (entry.name in ARRAYS and plain_dir(entry)):
+            return False
+        for part in entry.iterdir():
+            if not ((part.name == "zarr.json" and plain_file(part)) or (part.name == "c" and _chunk_keys_only(part))):
+                return False
+    return True
+
+
+def _check_target(out: Path) -> None:
+    check_replaceable(out, "training set", _previous_export)
 
 
 def person_targets(session: Session, group, rois: np.ndarray, heatmap_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +165,7 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
 
     from harvest_tasks.heatmaps.video.opening import open_frames
 
-    with atomic_dir(out) as root:
+    with atomic_dir(out, _check_target) as root:
         written = zarr.open_group(str(root), mode="w")
         written.attrs.update({
             "harvest_training_set": FORMAT_VERSION, "session_id": session.session_id, "round": round_index,
