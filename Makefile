@@ -4,7 +4,7 @@ PIP := $(VENV)/bin/pip
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export DO_NOT_TRACK := 1
 
-.PHONY: install demo test bench clean constraints
+.PHONY: install demo test test-fast bench clean constraints
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -21,6 +21,10 @@ demo: install
 
 test: install
 	$(PY) -m pytest -q
+
+# The minute after an edit: unit tests only, no model, no server, no browser (pyproject's markers).
+test-fast: install
+	$(PY) -m pytest -q -m "not slow and not model and not server and not browser"
 
 bench: install
 	$(VENV)/bin/harvest bench ps --json

@@ -46,7 +46,7 @@ def log(message: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
 
 
-# --- pure parts (tests/test_bench_models.py) -------------------------------------------------------
+# --- pure parts (tests/bench/test_bench_models.py) -------------------------------------------------------
 
 def config_toml(model: str) -> str:
     """A pipeline config that names the heatmap model and leaves every other field at its default."""

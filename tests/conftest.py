@@ -11,6 +11,26 @@ from prefect.logging.configuration import setup_logging
 setup_logging()
 
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TEST_DATA = Path(__file__).resolve().parent / "data"
+
+# The lanes (pyproject's markers): a test that takes one of these fixtures needs what they start
+# or fetch, whether or not it says so itself.
+FIXTURE_MARKERS = {
+    "prefect_harness": ("server", "slow"),
+    "multiperson_demo_round": ("model", "slow"),
+    "shelf_dir": ("slow",),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        for fixture, markers in FIXTURE_MARKERS.items():
+            if fixture in getattr(item, "fixturenames", ()):
+                for marker in markers:
+                    item.add_marker(marker)
+
+
 def under_ci() -> bool:
     """Whether the tests run in CI (`CI` set, as CI services set it, to anything but 0 or false)."""
     return os.environ.get("CI", "").strip().lower() not in ("", "0", "false")
