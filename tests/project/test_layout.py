@@ -242,3 +242,15 @@ def test_no_stage_module_imports_another_stage_module():
     assert stage_modules <= set(graph)
     crossing = {module: sorted(graph[module] & (stage_modules - {module})) for module in stage_modules}
     assert {module: targets for module, targets in crossing.items() if targets} == {}
+
+
+def test_the_test_tree_mirrors_the_package_tree():
+    """tests/<package path>/test_*.py for the code of that package; tests/project/ for the
+    repository's own checks (docs, layout, dependencies, deployment)."""
+    tests = REPO_ROOT / "tests"
+    folders = {path.parent.relative_to(tests) for path in tests.rglob("test_*.py")}
+    assert Path("harvest_tasks/ps") in folders  # it sees real folders
+    unmirrored = sorted(str(folder) for folder in folders
+                        if folder.parts[:1] != ("project",) and not (REPO_ROOT / folder / "__init__.py").exists())
+    assert unmirrored == []
+    assert not list(tests.glob("test_*.py")), "a test file at the top of tests/ belongs in its package's folder"
