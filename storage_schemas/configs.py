@@ -126,11 +126,44 @@ class AssociationConfig(StageConfig):
 
 
 class TrackingConfig(StageConfig):
-    """Identities over time (harvest_tasks/multiperson/tracking.py)."""
+    """Identities over the whole session (harvest_tasks/identity/): confident tracklets frame to
+    frame, then one exact linking of them over the session, `persons = N` its capacity. A person
+    out of view for any number of frames can come back as who they were."""
 
-    gate_distance: float = Field(0.5, gt=0, description="world units: mean joint distance beyond which a "
-                                                          "detection cannot continue a track")
+    gate_distance: float = Field(0.5, gt=0, description="world units: mean joint distance to its prediction beyond "
+                                                          "which a detection cannot continue a tracklet")
     max_gap: int = Field(10, ge=0, description="frames a track may miss and still continue")
+    ambiguity_margin: float = Field(0.3, gt=0, description="world units: a tracklet ends, rather than guess, where "
+                                                           "a second detection or tracklet is within this of its best match")
+    confirm_frames: int = Field(5, ge=1, description="frames an identity must cover (or every frame of a shorter "
+                                                     "session): a birth seen less is tentative and left out, a ghost")
+    birth_cost: float = Field(6.0, gt=0, description="the cost of a new identity: a link across a gap is made where it "
+                                                     "costs less (the link costs: motion, absence and signature below)")
+    max_speed: float = Field(3.0, gt=0, description="world units per second: no link across a gap moves a person "
+                                                    "faster (beyond twice motion_sigma of noise)")
+    motion_sigma: float = Field(0.1, gt=0, description="world units: the expected miss of a link's predicted position "
+                                                       "across a gap of one frame")
+    motion_sigma_per_s: float = Field(0.5, ge=0, description="world units per second of gap: how fast that miss grows")
+    gap_cost: float = Field(1.0, ge=0, description="the cost of a link for each doubling of 1 + its gap in seconds: "
+                                                   "a person is less likely unseen for longer")
+    velocity_frames: int = Field(5, ge=1, description="frames a tracklet's end velocity is measured over")
+    velocity_horizon_s: float = Field(0.5, ge=0, description="seconds: a prediction carries the end velocity at most "
+                                                             "this long (people stop and turn)")
+    limb_noise: float = Field(0.03, gt=0, description="world units: a triangulated limb length's spread from frame to "
+                                                      "frame, where a tracklet has too few frames to measure it")
+    limb_floor: float = Field(0.01, gt=0, description="world units: the least uncertainty of a tracklet's median limb "
+                                                      "length (poses and views bias it)")
+    limb_spread: float = Field(0.03, gt=0, description="world units: how much one person's limb length differs from "
+                                                       "another's (standard deviation over people)")
+    limb_outlier: float = Field(0.1, gt=0, lt=1, description="share of a tracklet's median limb lengths that are "
+                                                              "wrong (a joint mistaken for another over most of it)")
+    limb_outlier_spread: float = Field(0.1, gt=0, description="world units: how far off such a wrong median is")
+    double_distance: float = Field(0.1, gt=0, description="world units: a joint this close to another person's same "
+                                                          "joint is the same point")
+    double_fraction: float = Field(0.6, gt=0, le=1, description="of the joints two people of a frame share: that many "
+                                                                "the same point, and they are one person seen twice")
+    double_min_joints: int = Field(4, ge=1, description="joints two people must share to be told a double")
+    assumed_fps: float = Field(30.0, gt=0, description="frames per second where the session gives none")
 
 
 class PersonPSConfig(StageConfig):
