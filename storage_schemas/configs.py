@@ -132,7 +132,6 @@ class TrackingConfig(StageConfig):
 
     gate_distance: float = Field(0.5, gt=0, description="world units: mean joint distance to its prediction beyond "
                                                           "which a detection cannot continue a tracklet")
-    max_gap: int = Field(10, ge=0, description="frames a track may miss and still continue")
     ambiguity_margin: float = Field(0.3, gt=0, description="world units: a tracklet ends, rather than guess, where "
                                                            "a second detection or tracklet is within this of its best match")
     confirm_frames: int = Field(5, ge=1, description="frames an identity must cover (or every frame of a shorter "

@@ -53,7 +53,8 @@ class SessionManifest(BaseModel):
     keypoint_layout: str | None = Field(
         None, description="body_25, body_25b, coco17 or halpe26 (None: told from the number of values)")
     persons: int | None = Field(
-        None, ge=1, description="keep at most this many people, the longest tracks (None: everyone found)")
+        None, ge=1, description="at most this many identities, the capacity of their linking over the session "
+                              "(None: everyone found)")
     groundtruth: str | None = None
     skeleton: str = "coco17"
     subject: str | None = None

@@ -1,7 +1,8 @@
 """What the kinds of evidence of several people share: each view's 2D people (`keypoints2d`) are
-associated across views frame by frame and tracked (harvest_tasks/multiperson); session.toml's
-`persons = N` keeps the N longest tracks. Each person's cube is centred on its triangulated
-joints, its limb lengths are medians over its track of the limbs the association triangulated."""
+associated across views frame by frame (harvest_tasks/multiperson) and given identities over the
+whole session (harvest_tasks/identity); session.toml's `persons = N` is the capacity of that
+linking. Each person's cube is centred on its triangulated joints, its limb lengths are medians
+over its frames of the limbs the association triangulated."""
 
 from __future__ import annotations
 
@@ -87,7 +88,7 @@ class SeveralPeople(Evidence):
     several_people = True
 
     def find_people(self, ctx: RoundContext) -> dict[str, np.ndarray]:
-        from harvest_tasks.multiperson.tracking import keep_longest, track_people
+        from harvest_tasks.identity import identify_people
         from harvest_tasks.store.reads import read_array
 
         cfg = ctx.config.persons
@@ -98,14 +99,16 @@ class SeveralPeople(Evidence):
             if f % 25 == 24 or f == ctx.plan.num_frames - 1:
                 ctx.progress("persons (association)", f + 1, ctx.plan.num_frames)
         num_joints = keypoints2d.shape[3]
-        tracks = track_people([np.stack([p.joints for p in people]) if people else np.zeros((0, num_joints, 3))
-                               for people in found], cfg.tracking)
-        if ctx.session.manifest.persons is not None:
-            tracks = keep_longest(tracks, ctx.session.manifest.persons)
-        if not tracks.persons:
+        manifest = ctx.session.manifest
+        identities = identify_people(
+            [np.stack([p.joints for p in people]) if people else np.zeros((0, num_joints, 3)) for people in found],
+            ctx.session.skeleton.edge_indices, manifest.fps, manifest.persons,
+            [np.array([p.view_counts.sum() for p in people]) for people in found], cfg.tracking)
+        if not identities.persons:
             raise SessionError(f"session {ctx.session.session_id}: no person found in any frame of its "
-                               f"{self.kind} evidence (two views must agree on one: {self.no_person_hint})")
-        return _person_arrays(found, tracks, keypoints2d.shape[1], num_joints, ctx.plan.start)
+                               f"{self.kind} evidence (two views must agree on one, in at least "
+                               f"{cfg.tracking.confirm_frames} frames: {self.no_person_hint})")
+        return _person_arrays(found, identities, keypoints2d.shape[1], num_joints, ctx.plan.start)
 
     def place_cubes(self, ctx: RoundContext) -> dict[str, np.ndarray]:
         from harvest_tasks.multiperson.person_ps import person_cube
@@ -168,23 +171,35 @@ def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
     return heatmaps, rois
 
 
-def _person_arrays(found: list, tracks, num_cameras: int, num_joints: int, first_frame: int) -> dict[str, np.ndarray]:
-    """The persons stage's arrays from each frame's 3D people (`associate_frame`) and their tracks."""
-    column = {person.id: index for index, person in enumerate(tracks.persons)}
-    frames, people = len(found), len(column)
+def _person_arrays(found: list, identities, num_cameras: int, num_joints: int,
+                   first_frame: int) -> dict[str, np.ndarray]:
+    """The persons stage's arrays from each frame's 3D people (`associate_frame`) and their
+    identities (`identify_people`, whose ids are the person axis). A double merged into a person
+    lends it its 2D people in the views it lacks, and the joints it lacks: the same body, seen by
+    views the association gave to another 3D person."""
+    frames, people = len(found), len(identities.persons)
     present = np.zeros((frames, people), bool)
     members = np.full((frames, people, num_cameras), -1, np.int16)
     joints = np.full((frames, people, num_joints, 3), np.nan, np.float32)
     views = np.zeros((frames, people, num_joints), np.int8)
-    for f, (frame_people, ids) in enumerate(zip(found, tracks.ids)):
-        for person, person_id in zip(frame_people, ids):
-            if person_id not in column:
+    for f, (frame_people, ids, merged_into) in enumerate(zip(found, identities.ids, identities.merged_into)):
+        for person, p in zip(frame_people, ids):
+            if p < 0:
                 continue
-            p = column[person_id]
             present[f, p] = True
             joints[f, p], views[f, p] = person.joints, person.view_counts
             for view, index in person.members.items():
                 members[f, p, view] = index
-    table = np.array([[t.id, first_frame + t.first, first_frame + t.last, t.frames] for t in tracks.persons])
+        for double, kept in enumerate(merged_into):
+            p = ids[kept] if kept >= 0 else -1
+            if p < 0:
+                continue
+            lacking = ~np.isfinite(joints[f, p]).all(-1)
+            joints[f, p][lacking] = frame_people[double].joints[lacking]
+            views[f, p][lacking] = frame_people[double].view_counts[lacking]
+            for view, index in frame_people[double].members.items():
+                if members[f, p, view] < 0:
+                    members[f, p, view] = index
+    table = np.array([[t.id, first_frame + t.first, first_frame + t.last, t.frames] for t in identities.persons])
     return {"persons": table, "present": present, "members": members, "person_joints": joints,
             "person_views": views}

@@ -28,7 +28,7 @@ from harvest_tasks.store.uris import session_uri
 from harvest_tasks.store.schema import PERSON_STAGES, ArraySpec, person_stage_arrays
 from storage_schemas.configs import PipelineConfig
 
-STAGE_VERSIONS = {"evidence": 2, "persons": 1, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
+STAGE_VERSIONS = {"evidence": 2, "persons": 2, "cubes": 2, "limbs": 2, "ps": 2, "selection": 2}
 STAGES = tuple(STAGE_VERSIONS)
 CHUNKED_STAGES = ("evidence", "ps")
 Progress = Callable[[str, int, int], None]
@@ -265,9 +265,10 @@ class HarvestContext:
                                     spec.chunk_length or self.plan.chunk_frames, spec.fill_value, replace=replace)
                 for name, spec in self.output_specs(stage, persons).items()}
 
-    def begin(self, stage: str, num_chunks: int) -> tuple[str, list[int]]:
+    def begin(self, stage: str, num_chunks: int, chunks: list[int] | None = None) -> tuple[str, list[int]]:
+        """The stage's key and its chunks not done, in order: of all of them, or of `chunks`."""
         reset_stage(self.round, stage, self.record(stage), num_chunks)
-        return self.keys[stage], pending_chunks(self.round, stage, num_chunks)
+        return self.keys[stage], pending_chunks(self.round, stage, num_chunks, chunks)
 
     def result(self, stage: str, key: str, total: int, computed: int, started: float, **figures: float) -> StageResult:
         return StageResult(stage=stage, uri=self.uri, key=key, chunks_total=total, chunks_computed=computed,

@@ -473,12 +473,14 @@ def bottom_up_harvest(tmp_path_factory):
     changes a copy of it."""
     from harvest_tasks.session.loading import load_session
     from harvest_tasks.stages import HarvestContext, run_all_stages
-    from storage_schemas.configs import FusionConfig, PipelineConfig
+    from storage_schemas.configs import FusionConfig, PersonsConfig, PipelineConfig, TrackingConfig
 
     session = make_multiperson_session(tmp_path_factory.mktemp("sessions") / "bottom-up", num_frames=8,
                                        num_people=3, form="heatmaps", pass_frame=4)
+    # The third person is seen in 4 frames of the 8, fewer than an identity needs by default (5).
+    tracking = TrackingConfig(confirm_frames=3)
     ctx = HarvestContext(load_session(session.path), str(tmp_path_factory.mktemp("store")),
-                         PipelineConfig(fusion=FusionConfig(grid_size=32)))
+                         PipelineConfig(fusion=FusionConfig(grid_size=32), persons=PersonsConfig(tracking=tracking)))
     run_all_stages(ctx)
     return session, ctx
 
