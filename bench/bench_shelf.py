@@ -37,7 +37,7 @@ from bench.bench_throughput import harvest_run
 from bench.paf_grouping import group_people
 from bench.shelf_data import BODY25_PAF_PAIRS, ShelfData, read_shelf
 from bench.shelf_heatmaps import write_shelf_heatmaps
-from bench.shelf_scoring import coco17_to_shelf, score_shelf_protocols
+from bench.shelf_scoring import NUM_SHELF_JOINTS, coco17_to_shelf, score_shelf_protocols
 from harvest_tasks.session.calibration import save_calibration_toml
 from harvest_tasks.session.keypoints import write_pose_folders
 from harvest_tasks.products.rounds import read_finished_persons
@@ -47,6 +47,7 @@ SESSION_ID = "shelf"
 PS_COMPARISON_GRID = 64  # the issue's bound: a person-frame at 64^3 no slower than a `harvest bench ps` frame
 PS_COMPARISON_FRAMES = 32
 EVIDENCE = ("keypoints", "heatmaps")
+LONG_TRACK_FRAMES = 10  # a track this long is someone, not a moment's ghost
 
 
 def _keypoint_input(shelf: ShelfData, root: Path, num_frames: int) -> str:
@@ -90,6 +91,29 @@ def shelf_scores(poses: np.ndarray, groundtruth: list) -> dict:
             for protocol, score in score_shelf_protocols(predictions, groundtruth).items()}
 
 
+def shelf_identity(poses: np.ndarray, groundtruth: list, long_frames: int = LONG_TRACK_FRAMES) -> dict:
+    """Who is who against the ground truth's actors, for per-person poses (F, P, 17, 3) in coco17
+    (NaN where a person is absent; the person axis is the identity): tracks, tracks of at least
+    `long_frames` frames, tracks matching no actor in any frame (and their person-frames), and
+    motmetrics' IDF1, ID switches, fragmentations, MOTA over the frames with an annotated actor.
+    Shelf annotates some of the people present in some frames only: a track of an unannotated
+    person counts as false positives there, which lowers MOTA and IDF1 but not the switches."""
+    from harvest_tasks.products.evaluation.identity_metrics import identity_score
+
+    present = np.isfinite(poses).all(-1).any(-1)  # (F, P)
+    annotated = [f for f, people in enumerate(groundtruth) if people]
+    truth_ids = [np.array(sorted(groundtruth[f]), dtype=np.int64) for f in annotated]
+    truth_poses = [np.array([groundtruth[f][a][:NUM_SHELF_JOINTS] for a in ids]) for f, ids in zip(annotated, truth_ids)]
+    ids = [np.flatnonzero(present[f]) for f in annotated]
+    ours = [coco17_to_shelf(poses[f, who]) for f, who in zip(annotated, ids)]
+    score = identity_score(truth_ids, truth_poses, ids, ours)
+    frames = present.sum(0)
+    unmatched = [p for p in range(poses.shape[1]) if p in score.unmatched_identities or not present[annotated, p].any()]
+    return {"tracks": int(poses.shape[1]), f"tracks_of_{long_frames}_frames": int((frames >= long_frames).sum()),
+            "tracks_matching_no_actor": len(unmatched),
+            "person_frames_matching_no_actor": int(frames[unmatched].sum()), **score.as_dict()}
+
+
 def bench_shelf(data: str | Path | None = None, work: str | Path | None = None, evidence: str = "keypoints") -> dict:
     if data is None:
         raise ValueError("the shelf benchmark needs --data DIR: the Shelf directory (calibration.json, detection/, gt.txt)")
@@ -116,6 +140,7 @@ def bench_shelf(data: str | Path | None = None, work: str | Path | None = None, 
         "ps_grid": GRID_SIZE,
         "pcp": shelf_scores(poses, groundtruth),
         "persons_tracked": len(persons),
+        "identity": shelf_identity(poses, groundtruth),
         "people_per_frame": round(float(np.isfinite(poses).all(-1).any(-1).sum(1).mean()), 2),
         "harvest_run_wall_s": run["wall_s"],
         "seconds_per_frame": round(run["wall_s"] / num_frames, 4),
