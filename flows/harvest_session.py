@@ -5,7 +5,9 @@ never arrays. The flow body itself reads and writes nothing in the store."""
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from pathlib import Path
 from uuid import UUID
 
@@ -24,7 +26,7 @@ from flows.progress import report_within_chunk
 from flows.runners import tasks_at_once
 from harvest_tasks import stages
 from harvest_tasks.chunk_plan import ChunkPlan
-from harvest_tasks.session.loading import SessionError, infer_manifest, load_session
+from harvest_tasks.session.loading import Session, SessionError, infer_manifest, load_session
 from harvest_tasks.store.lock import SessionLock
 from harvest_tasks.threads import threads_for_tasks
 from storage_schemas.configs import PipelineConfig
@@ -80,7 +82,7 @@ class HarvestRequest(BaseModel):
     def context(self, whole_stage: bool = False) -> stages.HarvestContext:
         """The round's context in a task; one that runs a whole chunked stage reports its chunks
         itself (to the run's printer and its progress artifact), as the flow does for chunk tasks."""
-        session = load_session(self.session_path, self.frames)
+        session = request_session(self)
         progress = report_within_chunk
         if whole_stage:
             artifact = RunProgress(self.progress_artifact, "")
@@ -118,6 +120,41 @@ class HarvestRequest(BaseModel):
         return max(1, min(self.parallel_tasks, self.num_chunks))
 
 
+# The sessions this process's tasks have loaded, the latest last. A task per chunk that loaded its
+# session afresh parsed every frame's keypoint JSON of the session again, so a keypoint session's
+# evidence and ps stages cost its frames times its chunks (docs/measurements.md, Cost as a session
+# grows). A few are kept: a long-lived process (`harvest serve`, a Dask worker) harvests many.
+_LOADED_SESSIONS: OrderedDict[tuple, Session] = OrderedDict()
+_LOADED_SESSIONS_KEPT = 2
+_LOADED_SESSIONS_LOCK = threading.Lock()
+
+
+def _loaded_session_key(session_path: str, frames: FrameRange | None, evidence_key: str) -> tuple:
+    # The evidence key hashes the session's manifest (its frames included) and the content of every
+    # input file, so a session whose files changed since it was loaded is a new key.
+    return session_path, None if frames is None else (frames.start, frames.stop), evidence_key
+
+
+def remember_session(key: tuple, session: Session) -> None:
+    with _LOADED_SESSIONS_LOCK:
+        _LOADED_SESSIONS[key] = session
+        _LOADED_SESSIONS.move_to_end(key)
+        while len(_LOADED_SESSIONS) > _LOADED_SESSIONS_KEPT:
+            _LOADED_SESSIONS.popitem(last=False)
+
+
+def request_session(request: HarvestRequest) -> Session:
+    """The request's session, loaded once per process: the plan task's load is reused by the tasks
+    that run beside it, and a task in another process loads it once for every task after it."""
+    key = _loaded_session_key(request.session_path, request.frames, request.stage_keys["evidence"])
+    with _LOADED_SESSIONS_LOCK:  # held while loading: a task beside it waits for this load, not its own
+        session = _LOADED_SESSIONS.get(key)
+        if session is None:
+            session = load_session(request.session_path, request.frames)
+    remember_session(key, session)
+    return session
+
+
 def session_id_of(session_path: str) -> str:
     """The session's id from its session.toml or its folder name (no calibration or video read)."""
     return infer_manifest(Path(session_path)).session_id
@@ -147,6 +184,7 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
                  round_index: int = 0, parallel_tasks: int | None = None) -> HarvestRequest:
     ctx = stages.HarvestContext(load_session(session_path, frames), store_uri, config, round_index)
     ctx.begin_all()
+    remember_session(_loaded_session_key(session_path, frames, ctx.keys["evidence"]), ctx.session)
     return HarvestRequest(session_path=session_path, store_uri=store_uri, config=config, frames=frames,
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,

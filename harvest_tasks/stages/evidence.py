@@ -13,7 +13,6 @@ from harvest_tasks.stages.context import HarvestContext, StageResult
 def evidence_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResult:
     """The round's evidence arrays of the pending chunks (all, or those of `chunks`)."""
     started = time.perf_counter()
-    key, pending = ctx.begin("evidence", ctx.plan.num_chunks)
-    todo = sorted(c for c in pending if chunks is None or c in chunks)
+    key, todo = ctx.begin("evidence", ctx.plan.num_chunks, chunks)
     ctx.evidence.write_evidence(ctx, todo)
     return ctx.result("evidence", key, ctx.plan.num_chunks, len(todo), started)

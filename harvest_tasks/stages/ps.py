@@ -26,8 +26,7 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
     frame without any joint) and joints found.
     """
     started = time.perf_counter()
-    key, pending = ctx.begin("ps", ctx.plan.num_chunks)
-    todo = [c for c in pending if chunks is None or c in chunks]
+    key, todo = ctx.begin("ps", ctx.plan.num_chunks, chunks)
     arrays = ctx.outputs("ps")
     limb_lengths = read_array(ctx.round["limb_lengths"])
     device = default_device()

@@ -5,6 +5,7 @@ afresh (`reset_stage`)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -39,9 +40,22 @@ def done_flags(group: zarr.Group, stage: str, num_chunks: int | None = None) -> 
         return np.array([i not in bad and bool(markers[i]) for i in range(markers.shape[0])], dtype=bool)
 
 
-def pending_chunks(group: zarr.Group, stage: str, num_chunks: int) -> list[int]:
-    done_markers(group, stage, num_chunks)
-    return [int(i) for i in np.flatnonzero(~done_flags(group, stage))]
+def pending_chunks(group: zarr.Group, stage: str, num_chunks: int, among: Iterable[int] | None = None) -> list[int]:
+    """The chunks of `stage` not done, in order: of all its chunks, or of those of `among` only.
+    A task of a few chunks reads its own markers: one that read every marker of the stage made a
+    stage of a task per chunk read chunks times chunks markers."""
+    markers = done_markers(group, stage, num_chunks)
+    if among is None:
+        return [int(i) for i in np.flatnonzero(~done_flags(group, stage))]
+    wanted = sorted({int(c) for c in among if 0 <= int(c) < markers.shape[0]})
+    if not wanted:
+        return []
+    try:
+        flags = np.asarray(markers.get_coordinate_selection(np.array(wanted)), dtype=bool)
+    except DECODE_ERRORS:  # as done_flags: a marker that cannot be read back is not done
+        bad = set(unreadable_blocks(markers, wanted))
+        flags = np.array([c not in bad and bool(markers[c]) for c in wanted], dtype=bool)
+    return [c for c, done in zip(wanted, flags) if not done]
 
 
 def mark_done(group: zarr.Group, stage: str, num_chunks: int, chunk: int, done: bool = True) -> None:

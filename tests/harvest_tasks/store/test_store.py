@@ -1,3 +1,4 @@
+import os
 import uuid
 from pathlib import Path
 
@@ -45,6 +46,22 @@ def test_changed_key_clears_done_markers(store_uri):
     assert pending_chunks(group, "ps", 2) == [1]
     assert reset_stage(group, "ps", {"key": "k2"}, 2) is True
     assert pending_chunks(group, "ps", 2) == [0, 1]
+
+
+def test_pending_chunks_among_some_answers_as_all_of_them_do(tmp_path):
+    group = round_group(open_session(str(tmp_path / "s"), "sess"), 0)
+    reset_stage(group, "ps", {"key": "k1"}, 5)
+    for chunk in (0, 2, 3):
+        mark_done(group, "ps", 5, chunk)
+    assert pending_chunks(group, "ps", 5) == [1, 4]
+    assert pending_chunks(group, "ps", 5, [4, 3, 1, 1, 7]) == [1, 4]  # in order, once, none past the end
+    assert pending_chunks(group, "ps", 5, [2]) == []
+    assert pending_chunks(group, "ps", 5, []) == []
+    marker = tmp_path / "s" / "sess.zarr" / "round-0" / "done" / "ps" / "c" / "2"
+    marker.write_bytes(os.urandom(len(marker.read_bytes())))
+    # As when every marker is read: one that cannot be read back is not done.
+    assert pending_chunks(group, "ps", 5, [2, 3]) == [2]
+    assert pending_chunks(group, "ps", 5) == [1, 2, 4]
 
 
 def test_other_version_is_refused(store_uri):
