@@ -77,7 +77,9 @@ class Evidence(ABC):
     @abstractmethod
     def find_people(self, ctx: RoundContext) -> dict[str, np.ndarray]:
         """The persons stage's arrays (store/schema.py): the persons table, presence, each person's
-        member 2D person per view, its triangulated joints and their view counts."""
+        member 2D person per view, its triangulated joints and their view counts; of identities
+        made by the identity model, also their lineage's JSON (store/lineage.py, LINEAGE_ATTRIBUTE),
+        which the stage keeps as the table's attribute."""
 
     @abstractmethod
     def place_cubes(self, ctx: RoundContext) -> dict[str, np.ndarray]:

@@ -16,6 +16,7 @@ import zarr
 
 from harvest_tasks.evidence.base import Evidence, RoundContext
 from harvest_tasks.session.loading import SessionError
+from harvest_tasks.store.lineage import LINEAGE_ATTRIBUTE, lineage_attribute
 from harvest_tasks.store.schema import ArraySpec
 from storage_schemas.configs import PersonsConfig
 
@@ -174,7 +175,8 @@ def member_crops(crop_heatmaps: np.ndarray, crop_rois: np.ndarray,
 def _person_arrays(found: list, identities, num_cameras: int, num_joints: int,
                    first_frame: int) -> dict[str, np.ndarray]:
     """The persons stage's arrays from each frame's 3D people (`associate_frame`) and their
-    identities (`identify_people`, whose ids are the person axis). A double merged into a person
+    identities (`identify_people`, whose ids are the person axis), with the identities' lineage
+    (the persons table's attribute, store/lineage.py). A double merged into a person
     lends it its 2D people in the views it lacks, and the joints it lacks: the same body, seen by
     views the association gave to another 3D person."""
     frames, people = len(found), len(identities.persons)
@@ -202,4 +204,4 @@ def _person_arrays(found: list, identities, num_cameras: int, num_joints: int,
                     members[f, p, view] = index
     table = np.array([[t.id, first_frame + t.first, first_frame + t.last, t.frames] for t in identities.persons])
     return {"persons": table, "present": present, "members": members, "person_joints": joints,
-            "person_views": views}
+            "person_views": views, LINEAGE_ATTRIBUTE: lineage_attribute(identities.lineage, first_frame)}

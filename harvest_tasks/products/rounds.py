@@ -1,8 +1,8 @@
 """The one reader of a round for the products: one person's small arrays (means, covariances,
 selection, peaks, ROIs, limb lengths) read once into a RoundData, with a handle on the group and
 the round's evidence adapter for the person's own views frame by frame, every person's
-(read_finished_persons), and the check that a round has finished before anything is exported or
-reported from it."""
+(read_finished_persons), how its identities were made (round_lineage), and the check that a round
+has finished, its persons table and lineage whole, before anything is exported or reported from it."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from harvest_tasks.selection.rules import covariance_uncertainty
 from harvest_tasks.store.done import done_flags
 from harvest_tasks.store.errors import StoreError
 from harvest_tasks.store.layout import open_session, round_group
+from harvest_tasks.store.lineage import LINEAGE_ATTRIBUTE, StoredLineage, check_persons_table, parse_lineage
 from harvest_tasks.store.reads import check_readable, read_array
 from storage_schemas.configs import PersonsConfig
 from storage_schemas.skeleton import Skeleton
@@ -163,10 +164,48 @@ def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_in
         if not done.size or not done.all():
             raise StoreError(f"session {session_id} round {round_index}: stage {stage} has not finished; "
                              "run `harvest run` first")
-    for name, array in group.arrays():
+    try:
+        arrays = list(group.arrays())
+    except (ValueError, TypeError, KeyError):
+        member = _member_that_does_not_open(group)
+        if member is None:
+            raise
+        raise StoreError(f"{group.path}/{member} in the store does not parse (its zarr.json is damaged): "
+                         "run `harvest run` on a new --store") from None
+    for name, array in arrays:
         if name not in PER_PIXEL_ARRAYS:
             check_readable(array)
+    round_lineage(group)
     return group
+
+
+def _member_that_does_not_open(group: zarr.Group) -> str | None:
+    """The first member of `group` whose metadata cannot be read, or None: which one to name when
+    listing the group's arrays failed."""
+    from zarr.core.sync import sync
+
+    async def names() -> list[str]:
+        return [name async for name in group.store.list_dir(group.path)]
+
+    for name in sorted(member for member in sync(names()) if member != "zarr.json"):
+        try:
+            zarr.open(store=group.store, path=f"{group.path}/{name}", mode="r")
+        except Exception:  # whatever a damaged zarr.json raises: this member is the one to name
+            return name
+    return None
+
+
+def round_lineage(group: zarr.Group) -> StoredLineage | None:
+    """How a round's identities were made (the persons table's lineage attribute), or None for a
+    round without one (one subject, or a round written by hand); the table and the lineage checked
+    first (store/lineage.py): a damaged one is a one-line StoreError naming it."""
+    if "persons" not in group:
+        return None
+    name = f"{group.path}/persons"
+    num_persons = int(group["mean"].shape[1]) if "mean" in group else int(group["persons"].shape[0])
+    check_persons_table(np.asarray(read_array(group["persons"])), num_persons, f"the persons table {name}")
+    value = group["persons"].attrs.get(LINEAGE_ATTRIBUTE)
+    return None if value is None else parse_lineage(value, num_persons, f"the identity lineage of {name}")
 
 
 def read_finished_round(store_uri: str | os.PathLike, session_id: str, round_index: int = 0,

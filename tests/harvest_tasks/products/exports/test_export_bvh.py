@@ -246,7 +246,7 @@ def test_bad_options_are_one_line_export_errors(twisting_person):
 # --- a finished multi-person round ---------------------------------------------------------------
 
 ROOM_FRAMES = 12
-PERSON_IDS = [4, 7, 9]
+PERSON_IDS = [2, 0, 1]  # ids are 0..P-1, each once: these in another order than the person axis
 
 
 @pytest.fixture(scope="module")
@@ -285,8 +285,8 @@ def test_cli_writes_a_file_per_person_in_the_units_asked_for(room, tmp_path, cap
     code = main(["export", str(room["path"]), "--store", room["store"], "--format", "bvh", "--out", str(out),
                  "--bvh-up", "z", "--bvh-units", "cm"])
     assert code == 0, capfd.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == [f"room_P{i}.bvh" for i in PERSON_IDS]
-    fk, _ = read_back(out / "room_P4.bvh", "z", "cm")
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"room_P{i}.bvh" for i in PERSON_IDS)
+    fk, _ = read_back(out / f"room_P{PERSON_IDS[0]}.bvh", "z", "cm")
     data = room["persons"][0]
     assert_agrees(fk, data.mean, data.present, data.limb_lengths)
 

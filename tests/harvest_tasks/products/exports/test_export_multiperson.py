@@ -30,7 +30,7 @@ from storage_schemas.configs import FusionConfig, PipelineConfig
 
 NUM_FRAMES = 12
 NUM_PEOPLE = 3
-PERSON_IDS = [4, 7, 9]
+PERSON_IDS = [2, 0, 1]  # ids are 0..P-1, each once: these in another order than the person axis
 
 
 @pytest.fixture(scope="module")
