@@ -44,7 +44,7 @@ from harvest_tasks.products.report.pictures import (
     video_backgrounds,
     write_pictures,
 )
-from harvest_tasks.products.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons, round_lineage
 
 __all__ = [
     "JointFigures", "PERSON_PALETTE", "PersonFigures", "Report", "RoundData", "RoundFigures", "align_groundtruth",
@@ -101,6 +101,7 @@ def build_report(
     (match_groundtruth)."""
     persons = read_finished_persons(store_uri, session.session_id, round_index)
     first = persons[0]
+    lineage = round_lineage(first.group)
     gt_path = session.root / session.manifest.groundtruth if session.manifest.groundtruth else None
     truths = [None] * len(persons)
     if gt_path is not None and gt_path.exists():
@@ -111,8 +112,8 @@ def build_report(
     # the plots are made.
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="harvest-report-video") as pool:
         backgrounds = pool.submit(video_backgrounds, session, frame)
-        figures = round_figures(persons, session.rig, truths, stage_results)
-        pngs = render_pictures(persons, session.rig, frame, truths, backgrounds)
+        figures = round_figures(persons, session.rig, truths, stage_results, lineage=lineage)
+        pngs = render_pictures(persons, session.rig, frame, truths, backgrounds, lineage=lineage)
     notes = [] if backgrounds.result() or first.rois is not None else [BLANK_OVERLAYS_NOTE]
     out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)
     pictures = write_pictures(pngs, out_dir)

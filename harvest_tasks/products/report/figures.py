@@ -20,6 +20,11 @@ from pydantic import BaseModel
 
 from storage_schemas.errors import HarvestError
 from harvest_tasks.products.rounds import RoundData, as_persons
+from harvest_tasks.store.lineage import StoredLineage
+
+# An identity present in fewer frames is a short track (a fragment or a ghost, as bench shelf counts
+# them: tracks of 10 frames or more).
+SHORT_TRACK_FRAMES = 10
 
 
 def load_groundtruth_persons(path: str | os.PathLike, joint_names: Iterable[str]) -> np.ndarray:
@@ -130,6 +135,37 @@ class PersonFigures(BaseModel):
     joints: list[JointFigures]
 
 
+class IdentityHealth(BaseModel):
+    """How well the identities hold together, without ground truth: from the presence and the
+    lineage the persons stage kept (store/lineage.py)."""
+
+    tracks: int  # identities
+    short_tracks: int  # identities present in fewer than SHORT_TRACK_FRAMES frames
+    gaps: int  # runs of absent frames between an identity's first and last frame, over every identity
+    links: int | None = None  # links made between tracklets (None: a round without a lineage)
+    bridged_gaps: int | None = None  # of those, links across missed frames
+    doubles_merged: int | None = None
+    speed_vetoes: int | None = None
+
+
+def identity_health(present: np.ndarray, lineage: StoredLineage | None = None) -> IdentityHealth:
+    """The identity health of a round's presence (F, P) bool and its lineage (None: none kept)."""
+    present = np.asarray(present, bool)
+    frames = present.sum(axis=0)
+    gaps = 0
+    for column in present.T:
+        seen = np.flatnonzero(column)
+        if seen.size:
+            span = column[seen[0]:seen[-1] + 1]
+            gaps += int(np.sum(span[1:] & ~span[:-1]))  # each return after an absence ends one gap
+    health = IdentityHealth(tracks=present.shape[1], short_tracks=int(np.sum(frames < SHORT_TRACK_FRAMES)), gaps=gaps)
+    if lineage is None:
+        return health
+    return health.model_copy(update={
+        "links": len(lineage.links), "bridged_gaps": sum(link.gap > 1 for link in lineage.links),
+        "doubles_merged": lineage.doubles_merged, "speed_vetoes": lineage.speed_vetoes})
+
+
 class RoundFigures(BaseModel):
     session_id: str
     round_index: int
@@ -156,6 +192,7 @@ class RoundFigures(BaseModel):
     mpjpe_selected: float | None = None
     joints: list[JointFigures]  # every present person's frames pooled per joint
     persons: list[PersonFigures] = []  # in the order of the round's persons table
+    identity: IdentityHealth | None = None  # several people, or identities with a lineage
 
 
 def _median(values: np.ndarray) -> float:
@@ -279,6 +316,7 @@ def round_figures(
     groundtruth: np.ndarray | Sequence[np.ndarray | None] | str | os.PathLike | None = None,
     stage_results: Iterable[Any] | Mapping[str, float] | None = None,
     min_score: float = 0.0,
+    lineage: StoredLineage | None = None,
 ) -> RoundFigures:
     """Summary figures of a round: of its one person (a RoundData) or of every person
     (read_finished_persons), each in `persons`, pooled in the round's figures.
@@ -286,6 +324,7 @@ def round_figures(
     rig: the session's CameraGroup (for reprojection). groundtruth: see person_truths (one person's
     (F, J, 3), several people's (F, T, J, 3), a groundtruth.npz path, or one array or None per
     person). stage_results: StageResults (anything with .stage and .seconds) or {stage: seconds}.
+    lineage: how the identities were made (round_lineage), for the identity health.
     """
     persons = as_persons(data)
     first = persons[0]
@@ -336,4 +375,6 @@ def round_figures(
         mpjpe_selected=pooled.mpjpe(True),
         joints=pooled.joints(names),
         persons=person_figures,
+        identity=identity_health(np.stack([p.present for p in persons], axis=1), lineage)
+        if len(persons) > 1 or lineage is not None else None,
     )

@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from harvest_tasks.products.report._io import write_bytes
-from harvest_tasks.products.report.figures import JointFigures, RoundData, RoundFigures
+from harvest_tasks.products.report.figures import SHORT_TRACK_FRAMES, IdentityHealth, JointFigures, RoundData, RoundFigures
 from harvest_tasks.products.report.pictures import TIMELINE_NAME, joint_side, person_hex
 from harvest_tasks.products.rounds import as_persons
 
@@ -290,6 +290,17 @@ def _pictures(pictures: Mapping[str, bytes], notes: Sequence[str]) -> tuple[list
     return first, second
 
 
+def identity_health_line(health: IdentityHealth) -> str:
+    """The summary's line of identity health: what the identities are made of, with or without
+    ground truth (`harvest evaluate` scores them against ground truth with person ids)."""
+    parts = [f"{health.tracks} tracks", f"{health.short_tracks} short (< {SHORT_TRACK_FRAMES} frames)",
+             f"{health.gaps} gaps"]
+    if health.links is not None:
+        parts += [f"{health.links} links made ({health.bridged_gaps} across gaps)",
+                  f"{health.doubles_merged} doubles merged", f"{health.speed_vetoes} speed vetoes"]
+    return ", ".join(parts)
+
+
 def report_html(data: RoundData | Sequence[RoundData], figures: RoundFigures, pictures: Mapping[str, bytes] | None = None,
                 rig=None, fps: float | None = None, max_frames: int = 3000, frame: int | None = None,
                 notes: Sequence[str] = ()) -> str:
@@ -313,6 +324,8 @@ def report_html(data: RoundData | Sequence[RoundData], figures: RoundFigures, pi
         summary.insert(1, ["persons (figures pool their present frames)", str(len(persons))])
     if gt:
         summary.append(["MPJPE all / selected (world units)", f"{_number(f.mpjpe_all)} / {_number(f.mpjpe_selected)}"])
+    if f.identity is not None:
+        summary.append(["identities", identity_health_line(f.identity)])
     if f.total_seconds is not None:
         summary.append(["total stage time", f"{_number(f.total_seconds)} s"])
     viewer_note = "Drag to orbit, wheel to zoom. Filled: selected (harvested) joints; hollow: not selected."

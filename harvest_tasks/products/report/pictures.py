@@ -22,6 +22,7 @@ from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.report._io import join, write_bytes
 from harvest_tasks.products.report.figures import RoundData
 from harvest_tasks.products.rounds import as_persons
+from harvest_tasks.store.lineage import StoredLineage
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -317,6 +318,21 @@ class TimelineLink:
     to_frame: int
 
 
+def lineage_links(lineage: StoredLineage, person_ids: Sequence[int], frame_start: int = 0) -> list[TimelineLink]:
+    """The timeline's links of a stored lineage: each link between two tracklets of one identity
+    across missed frames, from the end of the first's span to the start of the second's in that
+    identity's row (`person_ids`: the id of each row; session frames made store frames by
+    `frame_start`). Links of tracklets back to back join one span and draw nothing."""
+    row_of = {int(person_id): row for row, person_id in enumerate(person_ids)}
+    links = []
+    for link in lineage.links:
+        before, after = lineage.tracklets[link.before], lineage.tracklets[link.after]
+        row = row_of.get(before.identity)
+        if link.gap > 1 and row is not None:
+            links.append(TimelineLink(row, before.last_frame - frame_start, row, after.first_frame - frame_start))
+    return links
+
+
 def presence_spans(present: np.ndarray) -> list[tuple[int, int]]:
     """(first, stop) store frames of each run of present frames in a (F,) bool column."""
     padded = np.concatenate([[False], np.asarray(present, bool), [False]]).astype(np.int8)
@@ -363,11 +379,12 @@ def identity_timeline_png(present: np.ndarray, person_ids: Sequence[int] | None 
 def render_pictures(data: RoundData | Sequence[RoundData], rig, frame: int | None = None,
                     groundtruth: np.ndarray | Sequence[np.ndarray | None] | None = None,
                     backgrounds: Mapping[str, np.ndarray] | Future | None = None,
-                    show_cameras: bool = False) -> dict[str, bytes]:
+                    show_cameras: bool = False, lineage: StoredLineage | None = None) -> dict[str, bytes]:
     """{file name: PNG bytes}: one overlay per view and the 3D skeletons of `frame` (default:
     default_frame; cameras drawn if `show_cameras`, which makes the bodies small), the identity
-    timeline (TIMELINE_NAME) and the uncertainty plot (`uncertainty.png` of one person,
-    `uncertainty-person-<id>.png` of each of several). `backgrounds`: RGB images per camera name
+    timeline (TIMELINE_NAME, with the links of `lineage` across an identity's gaps: lineage_links)
+    and the uncertainty plot (`uncertainty.png` of one person, `uncertainty-person-<id>.png` of
+    each of several). `backgrounds`: RGB images per camera name
     (see `video_backgrounds`), or a Future of them, awaited only once the plots without them are
     drawn; `groundtruth`: as skeleton3d_png."""
     persons = as_persons(data)
@@ -378,7 +395,9 @@ def render_pictures(data: RoundData | Sequence[RoundData], rig, frame: int | Non
     tag = f"f{first.frame_start + frame:06d}"
     plots = {f"skeleton3d-{tag}.png": skeleton3d_png(persons, frame, rig if show_cameras else None, groundtruth)}
     present = np.stack([p.present for p in persons], axis=1)
-    plots[TIMELINE_NAME] = identity_timeline_png(present, [p.person_id for p in persons], first.frame_start)
+    ids = [p.person_id for p in persons]
+    links = lineage_links(lineage, ids, first.frame_start) if lineage is not None else ()
+    plots[TIMELINE_NAME] = identity_timeline_png(present, ids, first.frame_start, links)
     if len(persons) == 1:
         plots["uncertainty.png"] = uncertainty_png(first)
     else:

@@ -1,7 +1,10 @@
 """The report's identity timeline: a row per person over the frames, in the person's colour where
-it is present and the grey track where it is absent, read back from the PNG's pixels."""
+it is present and the grey track where it is absent, read back from the PNG's pixels, with the
+stored lineage's links across a gap; and the identity health the report's summary shows beside it."""
 
 from __future__ import annotations
+
+import json
 
 import cv2
 import numpy as np
@@ -116,3 +119,72 @@ def test_presence_of_the_wrong_shape_is_refused():
         identity_timeline_png(np.ones(NUM_FRAMES, bool))
     with pytest.raises(ValueError, match="2 person ids"):
         identity_timeline_png(np.ones((NUM_FRAMES, 3), bool), [0, 1])
+
+
+def gap_scene_identities(short_visit: bool = False, double: range = range(0)):
+    """Three people over NUM_FRAMES frames (multiperson_walks: the third there in frames 10-29
+    only), the first out of every view in frames 12-26: its two tracklets are linked across the gap.
+    short_visit: a fourth person, far from the others, seen in frames 32-38 only; double: frames the
+    second is seen twice in."""
+    from harvest_tasks.identity import identify_people
+    from harvest_tasks.synthetic.identity_scenes import scene_detections, straight_walk, with_double
+    from harvest_tasks.synthetic.multiperson import multiperson_walks
+    from storage_schemas.skeleton import load_skeleton
+
+    skeleton = load_skeleton("coco17")
+    truth = multiperson_walks(NUM_FRAMES, 3, 30.0, skeleton, seed=0)
+    truth[12:27, 0] = np.nan
+    if short_visit:
+        visitor = np.full_like(truth[:, 0], np.nan)
+        visitor[32:39] = straight_walk(7, (4.0, 4.0, 0.0), (0.8, 0.0, 0.0), 30.0, skeleton=skeleton)
+        truth = np.concatenate([truth, visitor[:, None]], axis=1)
+    frames, who = scene_detections(truth, seed=0)
+    frames, who = with_double(frames, who, person=1, during=double)
+    identities = identify_people(frames, skeleton.edge_indices, 30.0)
+    present = np.zeros((NUM_FRAMES, len(identities.persons)), bool)
+    for f, ids in enumerate(identities.ids):
+        present[f, ids[ids >= 0]] = True
+    return identities, present
+
+
+@pytest.mark.slow
+def test_the_links_of_a_stored_lineage_are_drawn_across_the_gap():
+    from harvest_tasks.products.report.pictures import lineage_links
+    from harvest_tasks.store.lineage import lineage_attribute, parse_lineage
+
+    identities, present = gap_scene_identities()
+    frame_start = 500
+    stored = parse_lineage(json.loads(json.dumps(lineage_attribute(identities.lineage, frame_start))),
+                           present.shape[1], "the lineage")
+    ids = list(range(present.shape[1]))
+    (gap_row,) = [row for row in ids if present[11, row] and not present[12:27, row].any() and present[27, row]]
+    links = lineage_links(stored, ids, frame_start)
+    assert links == [TimelineLink(gap_row, 11, gap_row, 27)]  # store frames: last before, first after
+    without = _rgb(identity_timeline_png(present, ids, frame_start))
+    linked = _rgb(identity_timeline_png(present, ids, frame_start, links))
+    whole = next(row for row in ids if present[:, row].all())
+    layout = _Layout(without, person_color(whole))
+    row = _row_of(without, person_color(gap_row))
+    gap = slice(layout.column(13), layout.column(25))
+    dark = lambda rgb: int(np.sum(rgb[row - 3:row + 4, gap].max(axis=-1) < 80))  # noqa: E731 - local to the test
+    assert dark(without) == 0 and dark(linked) > 0  # the dashes across the gap, in its own row
+
+
+@pytest.mark.slow
+def test_the_identity_health_of_a_scene_with_a_gap_a_double_and_a_short_visit():
+    from harvest_tasks.products.report.figures import identity_health
+    from harvest_tasks.products.report.html import identity_health_line
+    from harvest_tasks.store.lineage import lineage_attribute, parse_lineage
+
+    identities, present = gap_scene_identities(short_visit=True, double=range(30, 35))
+    assert present.sum(axis=0).tolist() == [25, 40, 20, 7]
+    stored = parse_lineage(lineage_attribute(identities.lineage, 0), present.shape[1], "the lineage")
+    health = identity_health(present, stored)
+    assert (health.tracks, health.short_tracks, health.gaps) == (4, 1, 1)  # the visit is short, one gap
+    assert (health.links, health.bridged_gaps, health.doubles_merged) == (1, 1, 5)
+    assert health.speed_vetoes == identities.lineage.speed_vetoes
+    line = identity_health_line(health)
+    assert line.startswith("4 tracks, 1 short (< 10 frames), 1 gaps, 1 links made (1 across gaps), 5 doubles merged")
+    no_lineage = identity_health(present)
+    assert (no_lineage.tracks, no_lineage.gaps, no_lineage.links) == (4, 1, None)
+    assert "links" not in identity_health_line(no_lineage)

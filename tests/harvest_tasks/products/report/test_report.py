@@ -85,6 +85,7 @@ def test_figures_on_the_synthetic_store(harvested, data):
     assert figures.total_seconds == pytest.approx(sum(r.seconds for r in results))
     dumped = figures.model_dump()
     assert dumped.pop("stage_keys") == {stage: r.key for stage, r in zip(stages.STAGES, results)}
+    assert dumped.pop("identity") is None  # one subject: no identities to judge
     numbers = [v for v in dumped.values() if not isinstance(v, (str, dict, list))]
     numbers += [v for d in dumped.values() if isinstance(d, dict) for v in d.values()]
     numbers += [v for j in dumped["joints"] for v in j.values() if not isinstance(v, str)]

@@ -28,11 +28,11 @@ from harvest_tasks.products.report import (
     reprojection_overlay,
     viewer_data,
 )
-from harvest_tasks.products.report.html import DATA_ELEMENT_ID
+from harvest_tasks.products.report.html import DATA_ELEMENT_ID, identity_health_line
 from harvest_tasks.products.report.pictures import CANVAS_GREY, _scale
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.products.rounds import read_finished_persons
+from harvest_tasks.products.rounds import read_finished_persons, round_lineage
 from harvest_tasks.synthetic.multiperson import make_multiperson_session
 from storage_schemas.configs import FusionConfig, PipelineConfig
 
@@ -105,6 +105,17 @@ def test_html_names_every_person_and_says_what_overlays_are_drawn_on(harvested):
     assert "uncertainty.png" not in report.pictures
     assert html.escape(BLANK_OVERLAYS_NOTE) in text
     assert "http://" not in text and "https://" not in text
+
+
+@pytest.mark.slow
+def test_the_summary_shows_the_identity_health_of_the_stored_lineage(harvested):
+    _, _, persons, report = harvested
+    lineage = round_lineage(persons[0].group)
+    health = report.figures.identity
+    assert health is not None and health.tracks == NUM_PEOPLE
+    assert (health.links, health.doubles_merged, health.speed_vetoes) == (
+        len(lineage.links), lineage.doubles_merged, lineage.speed_vetoes)
+    assert f"<td>identities</td><td>{html.escape(identity_health_line(health))}</td>" in Path(report.html).read_text()
 
 
 def test_viewer_has_one_skeleton_per_present_person_per_frame(harvested):
