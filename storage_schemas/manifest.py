@@ -52,9 +52,10 @@ class SessionManifest(BaseModel):
                           "<keypoints>/<camera>/ or <keypoints>/<camera>_json/, one file per frame")
     keypoint_layout: str | None = Field(
         None, description="body_25, body_25b, coco17 or halpe26 (None: told from the number of values)")
+    # strict: "2", 2.0 or true in session.toml is a mistake to name, not a count to guess
     persons: int | None = Field(
-        None, ge=1, description="at most this many identities, the capacity of their linking over the session "
-                              "(None: everyone found)")
+        None, ge=1, strict=True, description="at most this many identities, the capacity of their linking over "
+                                             "the session (None: everyone found)")
     groundtruth: str | None = None
     skeleton: str = "coco17"
     subject: str | None = None

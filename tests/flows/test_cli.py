@@ -197,6 +197,25 @@ def test_session_toml_names_that_are_paths_are_refused(session_dir, tmp_path, ca
     assert not (tmp_path / "store").exists()
 
 
+@pytest.mark.parametrize("persons, fragment", [
+    ("0", "greater than or equal to 1"),
+    ("-2", "greater than or equal to 1"),
+    ('"two"', "valid integer"),
+    ('"2"', "valid integer"),
+    ("2.0", "valid integer"),
+    ("true", "valid integer"),
+])
+def test_persons_that_is_no_count_of_people_is_refused_and_nothing_is_written(session_dir, tmp_path, capfd,
+                                                                              persons, fragment):
+    session = copy_session(session_dir, tmp_path)
+    toml = session / "session.toml"
+    toml.write_text(toml.read_text() + f"persons = {persons}\n")
+    before = files_under(tmp_path)
+    code, _, err = run_cli(capfd, "run", session, "--store", tmp_path / "store")
+    assert_one_line_error(code, err, "session.toml", "field persons", fragment)
+    assert files_under(tmp_path) == before
+
+
 # --------------------------------------------------------------------------- other bad input
 
 @pytest.mark.parametrize("roi, fragment", [
