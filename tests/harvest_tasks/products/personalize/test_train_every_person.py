@@ -30,7 +30,7 @@ from storage_schemas.skeleton import load_skeleton
 SKELETON = load_skeleton("coco17")
 J = SKELETON.num_joints
 F, P, C, K = 12, 2, 4, 2  # frames, people, cameras, crop slots per view
-IDS = (7, 9)
+IDS = (1, 0)  # ids are 0..P-1, each once: these in another order than the person axis
 ABSENT = (5, 1)  # (frame, person): person 1 has left in frame 5
 UNSEEN = (0, 1, 3)  # (frame, person, camera): frame 0, person 1 is not in camera 3
 RIG = random_rig(4, radius=4.5, height=1.6, size=(320, 240), focal=180.0, seed=1, target=(0.0, 0.0, 0.9))
