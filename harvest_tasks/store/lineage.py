@@ -73,8 +73,9 @@ def check_persons_table(table: np.ndarray, num_persons: int, name: str) -> None:
                          "the store is damaged; run `harvest run` on a new --store")
     ids = np.sort(table[:, 0])
     if not np.array_equal(ids, np.arange(num_persons)):
+        # The greedy tracker before the identity model kept the N longest tracks under their own ids.
         raise StoreError(f"{name} has ids {table[:, 0].tolist()}, not 0..{num_persons - 1} each once: "
-                         "the store is damaged; run `harvest run` on a new --store")
+                         "the store is damaged, or older than the identity model; run `harvest run` on a new --store")
 
 
 def parse_lineage(value: Any, num_persons: int, name: str) -> StoredLineage:
