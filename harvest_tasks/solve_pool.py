@@ -36,6 +36,7 @@ from harvest_tasks.threads import SHARE_ENV, thread_env
 # Each worker holds torch and a solve's buffers (about 0.3 GB); beyond a few, a machine's cores are
 # better left to other tasks than filled with copies of the same process.
 MAX_WORKERS = 7
+IN_FLIGHT_PER_WORKER = 2  # items handed to each worker ahead of its answers (shared_map)
 
 
 def workers_for(device, threads: int | None = None) -> int:
@@ -154,9 +155,11 @@ def shared_map(function: Callable[[Any], Any], items: Sequence[Any], workers: in
     must pickle (plain arrays rather than tensors); an exception `function` raises, anywhere, is
     raised here. While it works beside workers, this thread runs one torch thread.
 
-    The workers take items from the front, one each at a time, this thread from the back, so nobody
-    waits while work is left, and a first call does not wait for its workers to start (this thread
-    works meanwhile)."""
+    The workers take items from the front, this thread from the back, so nobody waits while work is
+    left, and a first call does not wait for its workers to start (this thread works meanwhile).
+    Each worker has two items in flight: with one, it idled while its answer went back through the
+    pool's queues and threads, and Shelf's small solves (about 35 ms) lost 15 % of their speed
+    against the hand-written helpers (docs/measurements.md, The solve pool)."""
     pending = deque(range(len(items)))
     executor = POOL.executor(workers) if workers > 0 and len(items) > 1 else None
     if executor is None:
@@ -168,7 +171,7 @@ def shared_map(function: Callable[[Any], Any], items: Sequence[Any], workers: in
 
     def submit() -> None:
         nonlocal executor
-        while executor is not None and pending and len(in_flight) < workers:
+        while executor is not None and pending and len(in_flight) < IN_FLIGHT_PER_WORKER * workers:
             index = pending.popleft()
             try:
                 in_flight[executor.submit(function, items[index])] = index

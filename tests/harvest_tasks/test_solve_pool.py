@@ -17,6 +17,7 @@ import torch
 
 from harvest_tasks import solve_pool
 from harvest_tasks.solve_pool import beside_workers, shared_map, workers_for
+from tests.conftest import REPO_ROOT
 
 
 def _square_sum(item):
@@ -203,7 +204,7 @@ def test_no_process_outlives_a_killed_harvest(tmp_path):
         time.sleep(60)
     """)
     parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
-                              cwd=os.path.dirname(os.path.dirname(__file__)))
+                              cwd=REPO_ROOT)
     try:
         line = parent.stdout.readline()
         worker_pids = [int(pid) for pid in line.split()]
