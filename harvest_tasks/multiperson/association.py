@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.identity.poses import pose_distances
 from harvest_tasks.multiperson.greedy_selection import greedy_clusters
 from harvest_tasks.multiperson.observations import view_observations
 from harvest_tasks.multiperson.pair_proposals import own_fits, pair_proposals, screened_pairs
@@ -47,16 +48,6 @@ class Person3D:
     joints: np.ndarray  # (J, 3) world coordinates, NaN where unknown
     view_counts: np.ndarray  # (J,) int: the views whose 2D joint the 3D joint was triangulated from
     members: dict[int, int]  # view index -> index of that view's 2D person
-
-
-def pose_distances(first: np.ndarray, second: np.ndarray) -> np.ndarray:
-    """Mean distance over shared joints between poses first (A, J, 3) and second (B, J, 3): (A, B),
-    inf where a pair shares no joint."""
-    distance = np.linalg.norm(first[:, None] - second[None], axis=-1)  # (A, B, J)
-    common = np.isfinite(distance)
-    count = common.sum(-1)
-    total = np.where(common, distance, 0.0).sum(-1)
-    return np.where(count > 0, total / np.maximum(count, 1), np.inf)
 
 
 def _is_body(joints: np.ndarray, config: AssociationConfig) -> bool:

@@ -6,7 +6,7 @@ import numpy as np
 
 from harvest_tasks.geometry.camera import random_rig
 from harvest_tasks.identity import identify_people
-from harvest_tasks.multiperson.association import associate_frame, pose_distances
+from harvest_tasks.multiperson.association import associate_frame
 from harvest_tasks.synthetic.scenes import body_frame_pose
 from storage_schemas.skeleton import load_skeleton
 
@@ -20,16 +20,6 @@ def walker(start, velocity, num_frames, phase=0.0) -> np.ndarray:
     rotation = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
     return np.stack([body_frame_pose(phase + 0.3 * f, SKELETON) @ rotation.T + np.asarray(start) + f * velocity
                      for f in range(num_frames)])
-
-
-def test_pose_distances_use_shared_joints_only():
-    first = np.zeros((1, 3, 3))
-    second = np.zeros((2, 3, 3))
-    second[0, 0] = [3.0, 4.0, 0.0]
-    second[1, :2] = np.nan
-    second[1, 2] = [1.0, 0.0, 0.0]
-    np.testing.assert_allclose(pose_distances(first, second), [[5.0 / 3, 1.0]])
-    assert pose_distances(first, np.full((1, 3, 3), np.nan))[0, 0] == np.inf
 
 
 def test_association_then_tracking_of_two_crossing_people_seen_by_a_ring():
