@@ -9,19 +9,15 @@ from __future__ import annotations
 import bvhio
 import numpy as np
 import pytest
-import torch
 
 from flows.cli import main
 from harvest_tasks.products.exports import ExportError, export_round
 from harvest_tasks.products.exports.bvh import bvh_hierarchy, export_bvh_persons, hold_last, person_bvh
-from harvest_tasks.products.rounds import read_finished_persons
-from harvest_tasks.session.loading import load_session
-from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.synthetic.multiperson import make_multiperson_session
 from harvest_tasks.synthetic.scenes import walking_sequence
-from storage_schemas.configs import FusionConfig, PipelineConfig
 from storage_schemas.skeleton import Skeleton, load_skeleton
 from tests.harvest_tasks.geometry.test_bone_rotation import elementary
+from tests.harvest_tasks.products.exports.conftest import ROOM_FRAMES
+from tests.harvest_tasks.products.exports.conftest import ROOM_PERSON_IDS as PERSON_IDS
 
 COCO = load_skeleton("coco17")
 FPS = 30.0
@@ -243,29 +239,7 @@ def test_bad_options_are_one_line_export_errors(twisting_person):
                        units=arguments["units"])
 
 
-# --- a finished multi-person round ---------------------------------------------------------------
-
-ROOM_FRAMES = 12
-PERSON_IDS = [2, 0, 1]  # ids are 0..P-1, each once: these in another order than the person axis
-
-
-@pytest.fixture(scope="module")
-def room(tmp_path_factory):
-    """3 people of a synthetic keypoint session harvested by every stage, one entering late and
-    leaving early; track ids apart from their positions along the person axis."""
-    import zarr
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("room")
-    synthetic = make_multiperson_session(root / "room", num_frames=ROOM_FRAMES, num_people=3)
-    session = load_session(synthetic.path)
-    store = str(root / "store")
-    run_all_stages(HarvestContext(session, store, PipelineConfig(fusion=FusionConfig(grid_size=32))))
-    table = zarr.open_array(str(root / "store" / f"{session.session_id}.zarr" / "round-0" / "persons"), mode="r+")
-    table[:, 0] = PERSON_IDS
-    persons = read_finished_persons(store, session.session_id)
-    assert not persons[-1].present.all()
-    return {"path": synthetic.path, "session": session, "store": store, "persons": persons}
+# --- a finished multi-person round (the room of conftest.py) --------------------------------------
 
 
 @pytest.mark.slow

@@ -6,8 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
-import zarr
 from pycocotools.coco import COCO
 
 from harvest_tasks.products.exports import (
@@ -23,32 +21,11 @@ from harvest_tasks.products.exports import (
 )
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
-from harvest_tasks.products.rounds import read_finished_persons
-from harvest_tasks.synthetic.multiperson import make_multiperson_session
 from harvest_tasks.synthetic.scenes import make_synthetic_session
-from storage_schemas.configs import FusionConfig, PipelineConfig
+from storage_schemas.configs import PipelineConfig
+from tests.harvest_tasks.products.exports.conftest import ROOM_FRAMES, ROOM_PEOPLE, ROOM_PERSON_IDS
 
-NUM_FRAMES = 12
-NUM_PEOPLE = 3
-PERSON_IDS = [2, 0, 1]  # ids are 0..P-1, each once: these in another order than the person axis
-
-
-@pytest.fixture(scope="module")
-def room(tmp_path_factory):
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("room")
-    synthetic = make_multiperson_session(root / "room", num_frames=NUM_FRAMES, num_people=NUM_PEOPLE)
-    session = load_session(synthetic.path)
-    store = str(root / "store")
-    run_all_stages(HarvestContext(session, store, PipelineConfig(fusion=FusionConfig(grid_size=32))))
-    # ids apart from the positions along the person axis (the tracker numbers them 0, 1, 2), so
-    # that an export naming people by position fails
-    table = zarr.open_array(str(root / "store" / f"{session.session_id}.zarr" / "round-0" / "persons"), mode="r+")
-    table[:, 0] = PERSON_IDS
-    persons = read_finished_persons(store, session.session_id)
-    assert len(persons) == NUM_PEOPLE
-    assert not persons[-1].present.all()  # the late person: absent frames to export
-    return {"session": session, "store": store, "persons": persons}
+NUM_FRAMES, NUM_PEOPLE, PERSON_IDS = ROOM_FRAMES, ROOM_PEOPLE, ROOM_PERSON_IDS  # the room (conftest.py)
 
 
 @pytest.fixture(scope="module")
