@@ -11,8 +11,10 @@ a person's frames with a joint the association could not triangulate, and the sh
 joints estimated at all (MPJPE is over those). The same scenes are also
 written as full-frame bottom-up heatmaps (one map holds every person's peaks), once clean and once
 with a real detector's faults (`DETECTOR_FAULTS`), and harvested through the people found in 3D
-(harvest_tasks/multiperson/bottom_up.py). Per person: its MPJPE and its identity switches (how
-often the track nearest it changes).
+(harvest_tasks/multiperson/bottom_up.py). Per person: its MPJPE. Of the identities (the persons
+stage's, from the identity model harvest_tasks.identity.identify_people) against the true people:
+motmetrics' IDF1, ID switches, fragmentations and MOTA, how many identities each true person was
+given and the identities matching no one (harvest_tasks/products/evaluation/groundtruth_identities.py).
 
     harvest bench multiperson [--json]
 """
@@ -25,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from harvest_tasks.products.evaluation.groundtruth_identities import tracks_identity_score
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.stages import HarvestContext, run_all_stages
 from harvest_tasks.products.rounds import read_finished_persons
@@ -37,20 +40,14 @@ NOISE = ViewNoise(drop=0.15, occlusion=0.15)
 DETECTOR_FAULTS = replace(NOISE, low_score=0.15, duplicate=0.1, spurious=1.0)
 
 
-def identity_switches(truth: np.ndarray, poses: np.ndarray, gate: float = 0.5) -> int:
-    """How often the track nearest a true person (mean joint distance, within `gate`) changes over
-    the frames it is present in: truth (F, J, 3), poses (F, P, J, 3)."""
-    nearest = []
-    for frame in np.flatnonzero(np.isfinite(truth).all(-1).all(-1)):
-        distance = np.nanmean(np.linalg.norm(poses[frame] - truth[frame], axis=-1), axis=-1)  # (P,)
-        if np.isfinite(distance).any() and np.nanmin(distance) < gate:
-            nearest.append(int(np.nanargmin(distance)))
-    return int(sum(a != b for a, b in zip(nearest, nearest[1:])))
-
-
-def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray) -> dict:
-    """truth (F, T, J, 3) and harvested poses and triangulated joints (F, P, J, 3), NaN where absent."""
-    errors, incomplete, per_person, switches = [], [], [], []
+def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray,
+                  tracked: np.ndarray | None = None) -> dict:
+    """truth (F, T, J, 3) and harvested poses and triangulated joints (F, P, J, 3), NaN where
+    absent; tracked (F, P) the identities' frames (default: where a pose has a joint). `identity`:
+    motmetrics' figures of the identities (the person axis) against the true people (0..T-1)."""
+    tracked = np.isfinite(poses).all(-1).any(-1) if tracked is None else tracked
+    identity = tracks_identity_score(truth, np.arange(truth.shape[1]), poses, tracked)
+    errors, incomplete, per_person = [], [], []
     for person in range(truth.shape[1]):
         present = np.isfinite(truth[:, person]).all(-1).all(-1)
         distance = [np.nanmean(np.linalg.norm(poses[present, p] - truth[present, person], axis=-1))
@@ -59,7 +56,6 @@ def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray
         errors.append(np.linalg.norm(poses[present, track] - truth[present, person], axis=-1).ravel())
         incomplete.append(np.isnan(triangulated[present, track]).any(-1).any(-1).mean())
         per_person.append(round(float(np.nanmean(errors[-1])) * 1000, 1))
-        switches.append(identity_switches(truth[:, person], poses))
     error = np.concatenate(errors)
     # MPJPE is over the joints estimated only: read it beside joints_estimated (a harvest that
     # leaves its hardest joints empty scores a lower MPJPE); PCK counts an empty joint as missed.
@@ -68,7 +64,7 @@ def score_persons(truth: np.ndarray, poses: np.ndarray, triangulated: np.ndarray
             "p95_mm": round(float(np.nanpercentile(error, 95)) * 1000, 1),
             "pck_10cm": round(float(np.mean(np.nan_to_num(error, nan=1.0) < 0.1)), 4),
             "frames_with_untriangulated_joint": round(float(np.mean(incomplete)), 4),
-            "person_mpjpe_mm": per_person, "identity_switches": switches}
+            "person_mpjpe_mm": per_person, "identity": identity.as_dict()}
 
 
 def bench_multiperson(num_frames: int = 40, num_people: int = 4, seeds: tuple[int, ...] = (0, 1)) -> dict:
@@ -91,8 +87,9 @@ def bench_multiperson(num_frames: int = 40, num_people: int = 4, seeds: tuple[in
                 run_all_stages(ctx)
                 persons = read_finished_persons(ctx.store_uri, ctx.session.session_id)
                 poses = np.stack([person.mean for person in persons], axis=1)
+                present = np.stack([person.present for person in persons], axis=1)
                 figures[f"seed {seed}, {name}, complete_from_one_view={complete}"] = score_persons(
-                    scene.truth, poses, ctx.round["person_joints"][:].astype(np.float64))
+                    scene.truth, poses, ctx.round["person_joints"][:].astype(np.float64), present)
     return {"benchmark": "multiperson", "frames": num_frames, "people": num_people, "ps_grid": 32,
             "noise": {"drop": NOISE.drop, "occlusion": NOISE.occlusion, "pixel_noise": NOISE.pixel_noise},
             "detector_faults": {"low_score": DETECTOR_FAULTS.low_score, "duplicate": DETECTOR_FAULTS.duplicate,
