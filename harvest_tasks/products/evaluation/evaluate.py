@@ -9,7 +9,9 @@ Files: `<store>/<session_id>.report/round-<k>/evaluation.json`, `evaluation.md`,
 Every number is a plain float (None where it cannot be computed); 3D errors are in world units
 (metres for Pose2Sim/Qualisys calibrations), 2D errors in image pixels. Ground-truth metrics
 (harvest_tasks.products.evaluation.groundtruth_scoring) are there when the session has a
-groundtruth.npz; the same metrics against a reference harvest (`reference_store`: e.g. the same recording harvested from more
+groundtruth.npz, and its identity figures (IDF1, ID switches, fragmentations, MOTA, identities per
+true person; groundtruth_identities.py) when that ground truth has person ids (several people);
+the same metrics against a reference harvest (`reference_store`: e.g. the same recording harvested from more
 cameras, for a round harvested from a `cameras` subset) when one is given; the
 leave-one-camera-out check (harvest_tasks.products.evaluation.no_groundtruth) and the round's own
 consistency figures always are. Nothing is published as a Prefect artifact here: `markdown()`
@@ -26,8 +28,15 @@ import numpy as np
 
 from storage_schemas.errors import HarvestError
 from harvest_tasks.products.evaluation.evaluation_plot import evaluation_png
-from harvest_tasks.products.evaluation.evaluation_result import EvaluationResult, PersonEvaluation, finite_or_none
+from harvest_tasks.products.evaluation.evaluation_result import (
+    EvaluationResult,
+    IdentityMetrics,
+    PersonEvaluation,
+    finite_or_none,
+)
+from harvest_tasks.products.evaluation.groundtruth_identities import groundtruth_person_ids, round_identity_score
 from harvest_tasks.products.evaluation.groundtruth_scoring import groundtruth_metrics, pooled_groundtruth_metrics
+from harvest_tasks.products.evaluation.identity_metrics import IdentityScore
 from harvest_tasks.products.evaluation.no_groundtruth import DEFAULT_MAX_FRAMES, leave_one_camera_out
 from harvest_tasks.products.report import default_report_dir
 from harvest_tasks.products.report._io import join, write_bytes
@@ -71,6 +80,12 @@ def reference_poses(reference_store: str | os.PathLike, reference_session, refer
     return np.asarray(ref.mean, np.float64)[first:last][:, index]
 
 
+def identity_metrics(score: IdentityScore) -> IdentityMetrics:
+    """motmetrics' identity figures as evaluation.json holds them (None where not finite)."""
+    figures = score.as_dict()
+    return IdentityMetrics(**{**figures, "idf1": finite_or_none(figures["idf1"]), "mota": finite_or_none(figures["mota"])})
+
+
 def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, out: str | os.PathLike | None = None,
                    config: PipelineConfig | None = None, loco: bool = True,
                    max_loco_frames: int | None = DEFAULT_MAX_FRAMES, min_score: float = 0.0, write: bool = True,
@@ -94,6 +109,8 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
     true_people = None if truth_path is None else align_groundtruth(
         load_groundtruth_persons(truth_path, data.joint_names), data.frame_start, data.num_frames)
     truths = [None] * len(persons) if true_people is None else person_truths(persons, true_people)
+    true_ids = None if truth_path is None else groundtruth_person_ids(truth_path)
+    identity = None if true_ids is None else identity_metrics(round_identity_score(persons, true_people, true_ids))
     reference = None if reference_store is None else reference_poses(
         reference_store, session if reference_session is None else reference_session, reference_round, data)
     figures = round_figures(persons, session.rig, truths, min_score=min_score)
@@ -127,6 +144,7 @@ def evaluate_round(store_uri: str | os.PathLike, session, round_index: int = 0, 
         persons=person_results,
         groundtruth_people=None if true_people is None else int(np.isfinite(true_people).all(-1).any(axis=(0, 2)).sum()),
         matched_people=None if true_people is None else sum(truth is not None for truth in truths),
+        identity=identity,
     )
     if write:
         out_dir = str(out) if out is not None else default_report_dir(store_uri, session.session_id, round_index)

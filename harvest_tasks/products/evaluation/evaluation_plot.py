@@ -1,6 +1,6 @@
 """The evaluation's picture (evaluation.png): per camera the held-out (leave-one-camera-out) and
 in-sample reprojection errors; per joint MPJPE where there is ground truth, else each limb's
-length variation.
+length variation; the title carries the identity figures where the ground truth has person ids.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import io
 
 import numpy as np
 
-from harvest_tasks.products.evaluation.evaluation_result import EvaluationResult
+from harvest_tasks.products.evaluation.evaluation_result import EvaluationResult, format_figure
 
 
 def evaluation_png(result: EvaluationResult) -> bytes:
@@ -52,7 +52,12 @@ def evaluation_png(result: EvaluationResult) -> bytes:
         right.set_xticks(xl, limbs, rotation=60, ha="right", fontsize=7)
         right.set_ylabel("limb length std / median (%)")
         right.set_title("limb-length stability")
-    fig.suptitle(f"{result.session_id}, round {result.round_index}")
+    title = f"{result.session_id}, round {result.round_index}"
+    i = result.identity
+    if i is not None:
+        title += (f"; identities: IDF1 {format_figure(i.idf1, 3)}, {i.id_switches} ID switches, "
+                  f"{i.fragmentations} fragmentations, MOTA {format_figure(i.mota, 3)}")
+    fig.suptitle(title)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=90)
     return buffer.getvalue()

@@ -1,6 +1,7 @@
 """What the evaluation of a round holds (`EvaluationResult`, pydantic, written as evaluation.json):
 the round's own figures, its leave-one-camera-out check, its ground-truth metrics
-(`GroundTruthMetrics`) and each person's (`PersonEvaluation`), with the text of it for a
+(`GroundTruthMetrics`) and each person's (`PersonEvaluation`), the identity figures against a
+ground truth with person ids (`IdentityMetrics`), with the text of it for a
 terminal and as markdown. Every number is a plain float, None where it cannot be computed
 (`finite_or_none`).
 """
@@ -42,6 +43,22 @@ class GroundTruthMetrics(BaseModel):
     mpjpe_selected_per_joint: dict[str, float | None]
 
 
+class IdentityMetrics(BaseModel):
+    """Who is who against a ground truth with person ids (motmetrics' figures,
+    groundtruth_identities.py): the round's identities as tracks of the true people."""
+
+    idf1: float | None
+    id_switches: int
+    fragmentations: int
+    mota: float | None
+    identities_per_person: dict[str, int]  # true person id -> how many of our identities it was matched to
+    unmatched_identities: list[int]  # our identities matched to no true person in any frame
+
+    def per_person_text(self) -> str:
+        """"id: identities" for each true person, e.g. "0: 1, 1: 2"."""
+        return ", ".join(f"{person}: {count}" for person, count in self.identities_per_person.items()) or "–"
+
+
 class PersonEvaluation(BaseModel):
     """One person's figures, over the frames it is present in."""
 
@@ -78,6 +95,7 @@ class EvaluationResult(BaseModel):
     persons: list[PersonEvaluation] = []
     groundtruth_people: int | None = None  # true people in the ground truth
     matched_people: int | None = None  # of those, matched to a harvested person
+    identity: IdentityMetrics | None = None  # where the ground truth has person ids (several people)
     units: str = "3D: world units (metres for Pose2Sim/Qualisys calibrations); 2D: image pixels"
     files: dict[str, str] = {}
 
@@ -101,6 +119,13 @@ class EvaluationResult(BaseModel):
                          f"3D PCP {format_figure(g.pcp, 3, 100)}%")
         if self.matched_people is not None and len(self.persons) > 1:
             lines.append(f"  {self.matched_people} of {self.groundtruth_people} true people matched")
+        i = self.identity
+        if i is not None:
+            lines.append(f"  identities against the ground truth's people: IDF1 {format_figure(i.idf1, 3)}, "
+                         f"{i.id_switches} ID switches, {i.fragmentations} fragmentations, MOTA "
+                         f"{format_figure(i.mota, 3)}; identities per true person {i.per_person_text()}"
+                         + (f"; matching no one: {', '.join(map(str, i.unmatched_identities))}"
+                            if i.unmatched_identities else ""))
         for person in self.persons if len(self.persons) > 1 else []:
             truth = person.groundtruth
             lines.append(f"  person {person.person} ({person.frames_present} frames): reprojection "
@@ -133,6 +158,12 @@ class EvaluationResult(BaseModel):
                      ("PA-MPJPE all / selected", f"{format_figure(g.pa_mpjpe_all)} / {format_figure(g.pa_mpjpe_selected)}"),
                      (f"3D PCP (α = {g.pcp_alpha:g}) all / selected",
                       f"{format_figure(g.pcp, 3, 100)} / {format_figure(g.pcp_selected, 3, 100)} %")]
+        i = self.identity
+        if i is not None:
+            rows += [("identities: IDF1 / MOTA", f"{format_figure(i.idf1, 3)} / {format_figure(i.mota, 3)}"),
+                     ("identities: ID switches / fragmentations", f"{i.id_switches} / {i.fragmentations}"),
+                     ("identities per true person", i.per_person_text()),
+                     ("identities matching no true person", ", ".join(map(str, i.unmatched_identities)) or "none")]
         r = self.reference
         if r is not None:
             rows += [(f"against the reference ({self.reference_source}): MPJPE all / selected",
