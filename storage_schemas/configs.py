@@ -93,6 +93,14 @@ class PSConfig(StageConfig):
         description="frames of one person solved together, every voxel and whole-grid messages (exact dense "
         "inference; needs method = \"fft\" and fusion.prune_threshold = 0): the GPU path. 1: frame by frame",
     )
+    # Time as evidence (harvest_tasks/fusion/temporal_prior.py): each joint's unary is multiplied by
+    # epsilon + (1 - epsilon) N(prediction, sigma), the prediction taken from the person's own
+    # triangulated path in the frames around (harvest_tasks/identity/path_prediction.py).
+    temporal_epsilon: float = Field(1.0, gt=0, le=1, description="floor of the temporal prior: far from its "
+                                    "prediction a joint's evidence keeps this share of its weight; 1: no prior")
+    temporal_sigma: float = Field(0.1, gt=0, le=2.0, description="world units: the spread of the temporal prior")
+    temporal_frames: int = Field(2, ge=1, le=30, description="frames on each side of a frame whose triangulated "
+                                 "joints predict its joints")
 
 
 def exact_dense(fusion: FusionConfig, ps: PSConfig, batch_frames: int | None = None) -> tuple[FusionConfig, PSConfig]:

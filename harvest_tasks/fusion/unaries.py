@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from harvest_tasks.fusion.grid import voxel_centres
+from harvest_tasks.fusion.temporal_prior import TemporalPrior
 from harvest_tasks.geometry.camera import CameraGroup, CameraTensors
 from harvest_tasks.geometry.distortion import distort_normalized, normalized_to_pixels
 from harvest_tasks.geometry.projection import world_to_camera
@@ -114,12 +115,14 @@ def _views_with_evidence(heatmaps: torch.Tensor) -> list[int]:
 
 def log_unaries(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor, grid_size: int,
-    log_floor: float,
+    log_floor: float, prior: TemporalPrior | None = None,
 ) -> torch.Tensor:
-    """Data log-likelihood of every joint at every voxel: sum over views of floored log heatmaps.
+    """Data log-likelihood of every joint at every voxel: sum over views of floored log heatmaps,
+    plus the log temporal prior where one is given.
 
     heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,) centre + side. Returns (J, G, G, G). A batch
-    of frames in one call: (B, C, J, H, W), (B, C, 2, 3), (B, 4) -> (B, J, G, G, G).
+    of frames in one call: (B, C, J, H, W), (B, C, 2, 3), (B, 4) (and a prior of (B, J, 3)
+    predictions) -> (B, J, G, G, G).
     """
     _check(heatmaps)
     points = voxel_centres(cube, grid_size).flatten(-4, -2)  # (N, 3) or (B, N, 3)
@@ -128,6 +131,8 @@ def log_unaries(
                        (len(cameras) - len(seen)) * log_floor, dtype=heatmaps.dtype, device=heatmaps.device)
     for view in seen:
         total += view_log_likelihood(heatmaps.select(-4, view), rois.select(-3, view), cameras[view], points, log_floor)
+    if prior is not None:
+        total += prior.per_joint(points)
     return total.unflatten(-1, (grid_size, grid_size, grid_size))
 
 
@@ -139,7 +144,7 @@ def _grid_points(cube: torch.Tensor, grid_size: int, indices: torch.Tensor) -> t
 
 def coarse_log_unaries(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor, grid_size: int,
-    log_floor: float, stride: int,
+    log_floor: float, stride: int, prior: TemporalPrior | None = None,
 ) -> torch.Tensor:
     """Log unaries at one voxel per cell of stride^3 voxels (the cell's voxel nearest its centre).
 
@@ -159,12 +164,14 @@ def coarse_log_unaries(
         uv, visible = heatmap_coordinates(points, rois[v], cameras[v])
         # A point behind the camera projects to NaN: masked by where, not by a product (NaN * 0 is NaN).
         values += torch.where(visible[None], _sample(log_maps[v], uv, "bilinear"), 0)
+    if prior is not None:
+        values += prior.per_joint(points)
     return values.reshape(num_joints, cells, cells, cells)
 
 
 def unaries_in_cells(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor, grid_size: int,
-    log_floor: float, cells: torch.Tensor,
+    log_floor: float, cells: torch.Tensor, prior: TemporalPrior | None = None,
 ) -> torch.Tensor:
     """`unaries_from_log(log_unaries(...))` evaluated only in the cells marked in `cells`
     (J, G/s, G/s, G/s) bool, one cell being s^3 voxels. Returns (J, G, G, G), 0 elsewhere; each
@@ -182,6 +189,8 @@ def unaries_in_cells(
     values = torch.full((len(points),), (len(cameras) - len(seen)) * log_floor, dtype=heatmaps.dtype, device=device)
     for v in seen:
         values += owned_view_log_likelihood(heatmaps[v], rois[v], cameras[v], points, owner, log_floor)
+    if prior is not None:
+        values += prior.owned(points, owner)
     peak = torch.full((num_joints,), -torch.inf, dtype=values.dtype, device=device).scatter_reduce(
         0, owner, values, reduce="amax")
     unaries = torch.zeros((num_joints, grid_size, grid_size, grid_size), dtype=heatmaps.dtype, device=device)

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from harvest_tasks.fusion.grid import grid_origin, voxel_size
+from harvest_tasks.fusion.temporal_prior import TemporalPrior
 from harvest_tasks.fusion.unaries import FusionCamera, log_unaries, unaries_from_log
 from harvest_tasks.ps.convolution import fft_shell_correlate
 from harvest_tasks.ps.frame import FrameMarginals, harvest_frame, joint_evidence
@@ -48,9 +49,11 @@ def dense_windows(marginals: torch.Tensor, centre_index: np.ndarray, window: int
 def harvest_frames_dense(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cubes: torch.Tensor,
     parents: Sequence[int], limb_lengths: np.ndarray, fusion: FusionConfig, ps: PSConfig,
+    prior: TemporalPrior | None = None,
 ) -> list[FrameMarginals]:
     """heatmaps (B, C, J, H, W), rois (B, C, 2, 3), cubes (B, 4) of one person's frames, all of one
-    voxel size; limb_lengths (J,) world units -> one FrameMarginals per frame, as
+    voxel size; limb_lengths (J,) world units; prior: the frames' temporal prior ((B, J, 3)
+    predictions) or none -> one FrameMarginals per frame, as
     `harvest_frame` with `prune_threshold = 0` and `method = "fft"` gives them.
 
     A joint without evidence in any view is empty in its frame, as frame by frame. A batch in
@@ -63,12 +66,13 @@ def harvest_frames_dense(
     evidence = joint_evidence(heatmaps)  # (B, J)
     size = float(sizes[0])
     lengths_voxels = [float(v) for v in np.nan_to_num(limb_lengths, nan=0.0) / size]
-    unaries = unaries_from_log(log_unaries(heatmaps, rois, cameras, cubes, grid_size, fusion.log_floor))
+    unaries = unaries_from_log(log_unaries(heatmaps, rois, cameras, cubes, grid_size, fusion.log_floor, prior))
     try:
         marginals = dense_belief_propagation(unaries, parents, lengths_voxels, ps.eps_voxels, fft_shell_correlate)
     except ZeroPosteriorError:
         dense_fusion, dense_ps = exact_dense(fusion, ps)
-        return [harvest_frame(heatmaps[b], rois[b], cameras, cubes[b], parents, limb_lengths, dense_fusion, dense_ps)
+        return [harvest_frame(heatmaps[b], rois[b], cameras, cubes[b], parents, limb_lengths, dense_fusion, dense_ps,
+                              None if prior is None else TemporalPrior(prior.predictions[b], prior.sigma, prior.epsilon))
                 for b in range(count)]
     num_joints = marginals.shape[1]
     index_mean, index_covariance = index_moments(marginals.flatten(0, 1))

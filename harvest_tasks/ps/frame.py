@@ -18,6 +18,7 @@ from harvest_tasks.fusion.unaries import (
     unaries_from_log,
     unaries_in_cells,
 )
+from harvest_tasks.fusion.temporal_prior import TemporalPrior
 from harvest_tasks.ps import Window, ZeroPosteriorError, tree_marginal_windows, tree_marginals, window_moments
 from storage_schemas.configs import FusionConfig, PSConfig
 
@@ -90,8 +91,9 @@ def dilate_cells(cells: torch.Tensor) -> torch.Tensor:
 
 def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
                   parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor, fusion: FusionConfig,
-                  ps: PSConfig) -> torch.Tensor:
-    """(J, G, G, G) unaries, each scaled to maximum 1; zero where they cannot matter.
+                  ps: PSConfig, prior: TemporalPrior | None = None) -> torch.Tensor:
+    """(J, G, G, G) unaries, each scaled to maximum 1; zero where they cannot matter. With a
+    temporal prior, each joint's unary includes it, in the coarse pass as in the fine one.
 
     With pruning on, the PS model is first solved on a grid `stride` times coarser; the fine
     unaries are evaluated only in the cells (and their neighbours) where a joint's coarse
@@ -101,8 +103,9 @@ def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[Fusi
     """
     grid_size, stride = fusion.grid_size, fusion.coarse_stride
     if fusion.prune_threshold <= 0 or grid_size % stride:
-        return unaries_from_log(log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor))
-    coarse = unaries_from_log(coarse_log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, stride))
+        return unaries_from_log(log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, prior))
+    coarse = unaries_from_log(coarse_log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, stride,
+                                                 prior))
     # A coarse cell centre is up to half a cell diagonal from the fine voxels it stands for, so the
     # coarse shell is widened by that much: its prior admits every fine configuration.
     coarse_eps = ps.eps_voxels / stride + 0.5 * 3 ** 0.5
@@ -110,7 +113,7 @@ def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[Fusi
     coarse_marginals = tree_marginals(coarse, parents, limb_lengths_voxels / stride, coarse_eps, method="fft")
     peak = coarse_marginals.flatten(1).max(dim=1).values
     cells = dilate_cells(coarse_marginals >= fusion.prune_threshold * peak[:, None, None, None])
-    return unaries_in_cells(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, cells)
+    return unaries_in_cells(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, cells, prior)
 
 
 def frame_marginals(unaries: torch.Tensor, parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor,
@@ -126,8 +129,10 @@ def frame_marginals(unaries: torch.Tensor, parents: tuple[int, ...], limb_length
 def harvest_frame(
     heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
     parents: tuple[int, ...], limb_lengths: np.ndarray, fusion: FusionConfig, ps: PSConfig,
+    prior: TemporalPrior | None = None,
 ) -> FrameMarginals:
-    """heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,), limb_lengths (J,) world units (root ignored).
+    """heatmaps (C, J, H, W), rois (C, 2, 3), cube (4,), limb_lengths (J,) world units (root
+    ignored); prior: the frame's temporal prior (fusion/temporal_prior.py), or none.
 
     A joint without evidence in any view is returned empty (FrameMarginals.empty); it still
     carries the limb constraints between its neighbours. A frame whose evidence admits no pose
@@ -140,7 +145,7 @@ def harvest_frame(
     size = float(voxel_size(cube, grid_size))
     lengths_voxels = torch.as_tensor(np.nan_to_num(limb_lengths, nan=0.0) / size, dtype=torch.float64)
     try:
-        unaries = frame_unaries(heatmaps, rois, cameras, cube, parents, lengths_voxels, fusion, ps)
+        unaries = frame_unaries(heatmaps, rois, cameras, cube, parents, lengths_voxels, fusion, ps, prior)
         marginals = frame_marginals(unaries, parents, lengths_voxels, ps)
     except ZeroPosteriorError:
         return FrameMarginals.empty_frame(len(parents), min(ps.window, grid_size))

@@ -105,7 +105,9 @@ def loco_means(data: RoundData, rig, held_out: str, frames: Sequence[int], confi
     workers = workers_for(device)
     solve = partial(solve_person_frame, rig=rig.subset(others), parents=data.skeleton.parents, fusion=config.fusion,
                     ps=config.ps, device=str(device))
-    items = [(views.heatmaps[n][index], views.rois[n][index], views.cubes[n], data.limb_lengths)
+    # Without the temporal prior: its predictions are triangulated from every view, the held-out
+    # one too, which would leak that view's evidence into the harvest it is checked against.
+    items = [(views.heatmaps[n][index], views.rois[n][index], views.cubes[n], data.limb_lengths, None)
              for n in range(len(views.rows))]
     out = np.full((len(frames), data.num_joints, 3), np.nan)
     for done, (n, result) in enumerate(shared_map(solve, items, workers)):
