@@ -112,6 +112,7 @@ class SeveralPeople(Evidence):
         return _person_arrays(found, identities, keypoints2d.shape[1], num_joints, ctx.plan.start)
 
     def place_cubes(self, ctx: RoundContext) -> dict[str, np.ndarray]:
+        from harvest_tasks.fusion.cube import steady_centres
         from harvest_tasks.multiperson.person_ps import person_cube
         from harvest_tasks.store.reads import read_array
 
@@ -122,10 +123,17 @@ class SeveralPeople(Evidence):
         frames, cameras = np.meshgrid(np.arange(members.shape[0]), np.arange(members.shape[2]), indexing="ij")
         peaks = keypoints2d[frames[:, None], cameras[:, None], np.maximum(members, 0)]  # (F, P, C, J, 3)
         peaks[members < 0] = np.nan
-        side = ctx.config.cube.person_side
+        cube = ctx.config.cube
         cubes = np.full(present.shape + (4,), np.nan)
         for f, p in zip(*np.nonzero(present)):
-            cubes[f, p] = person_cube(joints[f, p], side)
+            cubes[f, p] = person_cube(joints[f, p], cube.person_side)
+        # Each identity's centres in the order of its frames: a double's stray joints or a bad
+        # triangulation that throws one frame's cube off is pulled back to its path, across the
+        # frames it is unseen in as between any two.
+        for p in range(present.shape[1]):
+            frames = np.flatnonzero(present[:, p])
+            if len(frames):
+                cubes[frames, p, :3] = steady_centres(cubes[frames, p, :3], cube.smoothing_frames, cube.max_jump)
         return {"peaks": peaks, "triangulated": joints, "triangulated_inliers": read_array(ctx.round["person_views"]),
                 "cubes": cubes}
 

@@ -54,6 +54,15 @@ def _running_median(values: np.ndarray, window: int) -> np.ndarray:
     return np.stack([np.median(values[max(0, i - half): i + half + 1], axis=0) for i in range(len(values))])
 
 
+def steady_centres(centres: np.ndarray, window: int, max_jump: float) -> np.ndarray:
+    """Cube centres (N, 3) of one person's frames in time order, the frames it is not seen in left
+    out (so the window runs along its path across them): a centre further than `max_jump` from
+    the running median of `window` centres around it is replaced by that median."""
+    smoothed = _running_median(centres, window)
+    jumped = np.linalg.norm(centres - smoothed, axis=-1) > max_jump
+    return np.where(jumped[:, None], smoothed, centres)
+
+
 def place_cubes(points: np.ndarray, inlier_count: np.ndarray, config: CubeConfig) -> np.ndarray:
     """Cubes (F, 4): centre xyz and side, from robustly triangulated joints (F, J, 3).
 
@@ -72,10 +81,7 @@ def place_cubes(points: np.ndarray, inlier_count: np.ndarray, config: CubeConfig
     extent = (boxes[valid, 1] - boxes[valid, 0]).max(axis=-1)
     side = max(float(np.percentile(extent, 90)) + 2 * config.margin, config.min_side)
     frames = np.flatnonzero(valid)
-    centres = (boxes[valid, 0] + boxes[valid, 1]) / 2
-    smoothed = _running_median(centres, config.smoothing_frames)
-    jumped = np.linalg.norm(centres - smoothed, axis=-1) > config.max_jump
-    centres[jumped] = smoothed[jumped]
+    centres = steady_centres((boxes[valid, 0] + boxes[valid, 1]) / 2, config.smoothing_frames, config.max_jump)
     all_frames = np.arange(len(points))
     filled = np.stack([np.interp(all_frames, frames, centres[:, axis]) for axis in range(3)], axis=-1)
     return np.concatenate([filled, np.full((len(points), 1), side)], axis=-1)

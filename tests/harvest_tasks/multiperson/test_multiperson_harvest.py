@@ -154,3 +154,29 @@ def test_a_store_of_the_previous_format_is_refused_in_one_line(tmp_path):
     group.update_attributes({"harvest_store_version": STORE_FORMAT_VERSION - 1})
     with pytest.raises(StoreError, match=f"store format {STORE_FORMAT_VERSION - 1}.*reprocess"):
         _harvest(path, tmp_path / "store")
+
+
+@pytest.mark.slow
+def test_a_thrown_off_frame_keeps_its_cube_on_the_persons_path(harvested, tmp_path):
+    """Stray joints (a double's, a bad triangulation) that would move one frame's cube half a metre
+    leave it on the identity's path; every other cube stays where the joints put it."""
+    import shutil
+
+    import zarr
+
+    synthetic, ctx, _ = harvested
+    store = tmp_path / "store"
+    shutil.copytree(ctx.store_uri, store)
+    copy = HarvestContext(load_session(synthetic.path), str(store), CONFIG)
+    before = copy.evidence.place_cubes(copy)["cubes"]
+    present = np.asarray(copy.round["present"][:])
+    frame = int(np.flatnonzero(present[:, 0])[5])
+    joints = zarr.open_array(str(store / f"{ctx.session.session_id}.zarr" / "round-0" / "person_joints"), mode="r+")
+    thrown = np.asarray(joints[frame])
+    thrown[0, :5] += np.array([0.0, 1.2, 0.0], np.float32)
+    joints[frame] = thrown
+    after = copy.evidence.place_cubes(copy)["cubes"]
+    assert np.linalg.norm(after[frame, 0, :3] - before[frame, 0, :3]) < 0.05
+    untouched = np.ones(present.shape, bool)
+    untouched[frame, 0] = False
+    np.testing.assert_array_equal(after[untouched & present], before[untouched & present])
