@@ -78,7 +78,7 @@ def identify_people(frames: Sequence[np.ndarray], edges: Sequence[tuple[int, int
     num_joints = next((np.shape(f)[1] for f in frames if np.size(f)), 0)
     poses = [_as_poses(f, num_joints) for f in frames]
     merged = [merge_doubles(p, None if support is None else support[f], config) for f, p in enumerate(poses)]
-    tracklets, ambiguity_ends = build_tracklets(poses, [m < 0 for m in merged], config)
+    tracklets, ambiguity_ends = build_tracklets(poses, [m < 0 for m in merged], config, fps)
     costs = link_costs(tracklets, edges, fps or config.assumed_fps, config)
     paths, links = link_tracklets(tracklets, costs, len(poses), capacity, config)
 

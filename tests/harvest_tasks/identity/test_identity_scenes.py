@@ -1,6 +1,7 @@
 """Who is who on synthetic scenes, scored by motmetrics against the true person of each detection:
-close crossings, a person out of every view and back, a double, one person leaving as another
-enters, ghosts, `persons = N`, and a 2e-4 change of every coordinate."""
+close crossings (also with one missed, then the other), a person out of every view and back, a
+double, one person leaving as another enters, ghosts, `persons = N`, and a 2e-4 change of every
+coordinate."""
 
 import numpy as np
 import pytest
@@ -37,6 +38,14 @@ def crossing(separation, seed=0):
     return truth, *scene_detections(truth, seed)
 
 
+def crossing_missed_in_turn(separation, seed=0):
+    # At the pass one is missed, then the other the frame after: the tracklet of the one missed
+    # second must not go on with the first, whom only their own missed tracklet claims.
+    truth = multiperson_walks(60, 2, FPS, SKELETON, seed=seed, min_separation=separation)
+    truth[30, 0] = truth[31, 1] = np.nan
+    return truth, *scene_detections(truth, seed)
+
+
 def overtaking(seed=0):
     # The faster one passes the slower 0.25 m to its side at about frame 50.
     truth = np.stack([straight_walk(90, (-1.5, 0.0, 0.0), (1.2, 0.0, 0.0), FPS, 1.0),
@@ -70,6 +79,13 @@ def test_two_people_crossing_close_keep_their_ids(separation):
     identities = identify_people(frames, EDGES, FPS)
     assert_one_identity_per_person(truth, frames, identities)
     assert identities.lineage.doubles_merged == 0
+
+
+@pytest.mark.parametrize("separation", [0.2, 0.3, 0.4])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_people_crossing_close_and_missed_in_turn_keep_their_ids(separation, seed):
+    truth, frames, _ = crossing_missed_in_turn(separation, seed)
+    assert_one_identity_per_person(truth, frames, identify_people(frames, EDGES, FPS))
 
 
 def test_one_overtaking_another_close_keeps_their_ids():
@@ -170,6 +186,7 @@ def test_ids_run_in_order_of_first_appearance_and_repeat():
 SCENES = {
     "crossing 0.2 m": lambda: crossing(0.2),
     "crossing 0.25 m": lambda: crossing(0.25, seed=1),
+    "crossing 0.3 m, missed in turn": lambda: crossing_missed_in_turn(0.3),
     "overtaking": overtaking,
     "out of view 30": lambda: out_of_view(30),
     "out of view 60": lambda: out_of_view(60, seed=1),

@@ -65,13 +65,38 @@ def test_a_tracklet_continues_where_it_is_sure_and_ends_on_ambiguity():
     frames[3] = np.stack([walk[3], other, rival])
     tracklets, ambiguity_ends = build_tracklets(frames, config=CONFIG)
     spans = sorted((t.start, t.last, tuple(t.detections)) for t in tracklets)
-    # The two tracklets the frame starts are each other's rival in frame 4: both end, and the
-    # walker's detection of frame 4 starts the tracklet that goes on.
-    assert ambiguity_ends == 2
-    assert spans == [(0, 2, (0, 0, 0)), (0, 5, (1,) * 6), (3, 3, (0,)), (3, 3, (2,)), (4, 5, (0, 0))]
+    # The two tracklets the frame starts are each other's rival in frame 4: one ends there on the
+    # ambiguity, the other, left without a detection, as a miss. A missed tracklet claims the
+    # detection nearest its prediction until a tracklet starts there: the walker's of frame 4 ends
+    # on that claim in frame 5, and the one frame 5 starts goes on.
+    assert ambiguity_ends == 3
+    assert spans == [(0, 2, (0, 0, 0)), (0, 5, (1,) * 6), (3, 3, (0,)), (3, 3, (2,)), (4, 4, (0,)), (5, 5, (0,))]
     far = [frames[0][:1], frames[0][:1] + np.array([0.6, 0.0, 0.0])]  # beyond the gate
     assert [t.length for t in build_tracklets(far, config=CONFIG)[0]] == [1, 1]
     assert [t.length for t in build_tracklets(far, [np.array([True]), np.array([False])], CONFIG)[0]] == [1]
+
+
+def test_a_missed_person_claims_the_detection_near_their_prediction():
+    # Two walk side by side 0.4 m apart: A is missed in frame 3, B in frame 4, where A is back.
+    # B's tracklet, 0.4 m from A (inside the gate), must not go on with A: A's missed tracklet
+    # claims A's detection, so B's ends there and A's detection starts a tracklet of its own.
+    a = straight_walk(8, (0.0, 0.0, 0.0), (0.6, 0.0, 0.0))
+    b = straight_walk(8, (0.0, 0.4, 0.0), (0.6, 0.0, 0.0))
+    frames = [np.stack([a[f], b[f]]) for f in range(8)]
+    frames[3], frames[4] = b[3:4], a[4:5]
+    tracklets, ambiguity_ends = build_tracklets(frames, config=CONFIG)
+    spans = sorted((t.start, t.last, tuple(t.detections)) for t in tracklets)
+    assert spans == [(0, 2, (0, 0, 0)), (0, 3, (1, 1, 1, 0)), (4, 7, (0,) * 4), (5, 7, (1,) * 3)]
+    assert ambiguity_ends == 1
+    # A claim lasts velocity_horizon_s: A missed in frames 1..5 is no one's rival in frame 6 any
+    # more with a horizon of 4 frames, and B's tracklet goes on with A as it did without claims.
+    late = [np.stack([a[f], b[f]]) for f in range(8)]
+    late[1:7] = [b[f:f + 1] for f in range(1, 6)] + [a[6:7]]
+    spans = {horizon: [(t.start, t.last, tuple(t.detections)) for t in
+                       build_tracklets(late, config=TrackingConfig(velocity_horizon_s=horizon / 30), fps=30.0)[0]]
+             for horizon in (4, 6)}
+    assert (0, 7, (1,) + (0,) * 7) in spans[4]
+    assert (0, 5, (1,) + (0,) * 5) in spans[6] and (6, 7, (0, 0)) in spans[6]
 
 
 def test_end_velocity_is_the_mean_move_per_frame():
