@@ -1,7 +1,9 @@
 """Fusion + PS at 64^3, 17 joints, 4 cameras (`harvest bench ps`): frames/s on synthetic frames
 with detector-like failures, against exact dense inference (every voxel evaluated, dense FFT
-messages, float64) and a direct shell-sum implementation, all measured in the same run.
-Prints one JSON object."""
+messages, float64) and a direct shell-sum implementation, all measured in the same run; and, at
+each coarse stride of `STRIDES`, frames/s and the deviation of the means and of the per-joint
+uncertainty from exact dense inference (the bound of `fusion.coarse_stride`, docs/method.md, Fast
+exact inference). Prints one JSON object."""
 
 from __future__ import annotations
 
@@ -16,8 +18,12 @@ from harvest_tasks.device import default_device
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.ps.batched import harvest_frames_dense
 from harvest_tasks.ps.frame import frame_marginals, frame_unaries, harvest_frame
+from harvest_tasks.selection.rules import covariance_uncertainty
 from storage_schemas.configs import FusionConfig, PSConfig, exact_dense
 from storage_schemas.skeleton import load_skeleton
+
+# The coarse strides compared in every run: 2, the default, and 4, which issue 30 weighed.
+STRIDES = (2, 4)
 
 
 def synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
@@ -43,6 +49,25 @@ def synthetic_frames(num_frames: int, num_cameras: int, seed: int = 0):
     return rig, skeleton, frames, limb_lengths
 
 
+def uncertainty_mm(covariance: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) covariances in m^2 -> (...) det^(1/6) in mm: the selection's per-joint uncertainty
+    (the determinant, harvest_tasks/selection/rules.py) as a length, the geometric mean of the
+    three standard deviations; it ranks joints as the determinant does."""
+    return 1000 * covariance_uncertainty(covariance) ** (1 / 6)
+
+
+def deviations(means: np.ndarray, covariances: np.ndarray, exact_means: np.ndarray,
+               exact_covariances: np.ndarray) -> dict:
+    """means (F, J, 3) m and covariances (F, J, 3, 3) m^2 against exact dense inference's -> the
+    largest and the median, over the F x J joint-frames, of the distance between the means and of
+    the difference of the uncertainties (`uncertainty_mm`), in mm."""
+    means_mm = 1000 * np.linalg.norm(means - exact_means, axis=-1)
+    uncertainty = np.abs(uncertainty_mm(covariances) - uncertainty_mm(exact_covariances))
+    return {"means_max_mm": round(float(means_mm.max()), 4), "means_median_mm": round(float(np.median(means_mm)), 4),
+            "uncertainty_max_mm": round(float(uncertainty.max()), 4),
+            "uncertainty_median_mm": round(float(np.median(uncertainty)), 4)}
+
+
 def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64, batch: int = 0,
              device: str | None = None) -> dict:
     """batch > 0 adds the batched arm: the same frames solved `batch` at a time by exact dense
@@ -58,27 +83,44 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64, ba
         return (torch.as_tensor(heatmaps, device=device, dtype=dtype), torch.as_tensor(rois, device=device, dtype=dtype),
                 torch.as_tensor(cube, device=device, dtype=dtype))
 
-    harvest_frame(*tensors(frames[0])[:2], cameras, tensors(frames[0])[2], skeleton.parents, limb_lengths, fusion, ps)
-    fast_means, seconds = [], []
-    for frame in frames:
+    # Every stride solves every frame, the strides taking turns frame by frame so that a change in
+    # the machine's speed during the run falls on all of them alike.
+    strides = sorted({*STRIDES, fusion.coarse_stride})
+    by_stride = {stride: fusion.model_copy(update={"coarse_stride": stride}) for stride in strides}
+    for stride_fusion in by_stride.values():
+        harvest_frame(*tensors(frames[0])[:2], cameras, tensors(frames[0])[2], skeleton.parents, limb_lengths,
+                      stride_fusion, ps)
+    solved = {stride: [] for stride in strides}
+    seconds = {stride: [] for stride in strides}
+    for index, frame in enumerate(frames):
         heatmaps, rois, cube = tensors(frame)
-        started = time.perf_counter()
-        result = harvest_frame(heatmaps, rois, cameras, cube, skeleton.parents, limb_lengths, fusion, ps)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        seconds.append(time.perf_counter() - started)
-        fast_means.append(result.mean)
+        for stride in strides[::-1] if index % 2 else strides:
+            started = time.perf_counter()
+            result = harvest_frame(heatmaps, rois, cameras, cube, skeleton.parents, limb_lengths, by_stride[stride], ps)
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            seconds[stride].append(time.perf_counter() - started)
+            solved[stride].append(result)
+    fast_means = [result.mean for result in solved[fusion.coarse_stride]]
 
     exact_fusion, exact_ps = exact_dense(fusion, ps)
     cameras64 = fusion_cameras(rig, device, torch.float64)
-    errors, dense_seconds, exact_means = [], [], []
+    errors, dense_seconds, exact_solved = [], [], []
     for frame, fast_mean in zip(frames, fast_means):
         heatmaps, rois, cube = tensors(frame, torch.float64)
         started = time.perf_counter()
         exact = harvest_frame(heatmaps, rois, cameras64, cube, skeleton.parents, limb_lengths, exact_fusion, exact_ps)
         dense_seconds.append(time.perf_counter() - started)
         errors.append(np.linalg.norm(exact.mean - fast_mean, axis=-1).max())
-        exact_means.append(exact.mean)
+        exact_solved.append(exact)
+    exact_means = [exact.mean for exact in exact_solved]
+    exact_covariances = np.stack([exact.covariance for exact in exact_solved])
+    strides_figures = [
+        {"coarse_stride": stride, "frames_per_s": round(1.0 / float(np.median(seconds[stride])), 2),
+         "ms_per_frame_median": round(1000 * float(np.median(seconds[stride])), 1),
+         **deviations(np.stack([r.mean for r in solved[stride]]), np.stack([r.covariance for r in solved[stride]]),
+                      np.stack(exact_means), exact_covariances)}
+        for stride in strides]
 
     # The direct shell-sum reference: dense unaries, PS messages as explicit sums over the shell.
     heatmaps, rois, cube = tensors(frames[0])
@@ -90,12 +132,13 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64, ba
     direct_seconds = time.perf_counter() - started
 
     batched = batched_arm(frames, cameras, skeleton, limb_lengths, fusion, batch, exact_means) if batch > 0 else {}
-    per_frame = float(np.median(seconds))
+    per_frame = float(np.median(seconds[fusion.coarse_stride]))
     return {**batched,
         "grid": grid_size, "joints": skeleton.num_joints, "cameras": num_cameras, "frames": num_frames,
         "device": str(device), "threads": torch.get_num_threads(),
         "frames_per_s": round(1.0 / per_frame, 2), "ms_per_frame_median": round(1000 * per_frame, 1),
-        "ms_per_frame_p90": round(1000 * float(np.percentile(seconds, 90)), 1),
+        "coarse_stride": fusion.coarse_stride,
+        "ms_per_frame_p90": round(1000 * float(np.percentile(seconds[fusion.coarse_stride], 90)), 1),
         "exact_dense_ms_per_frame": round(1000 * float(np.median(dense_seconds)), 1),
         "direct_ms_per_frame": round(1000 * direct_seconds, 1),
         "direct_speedup": round(direct_seconds / per_frame, 1),
@@ -103,6 +146,10 @@ def bench_ps(num_frames: int = 20, num_cameras: int = 4, grid_size: int = 64, ba
         "median_marginal_error": round(1000 * float(np.median(errors)), 4),
         "max_marginal_error_unit": "mm (marginal means, fast path vs exact dense inference)",
         "voxel_mm": round(1000 * 2.2 / grid_size, 1),
+        "strides": strides_figures,
+        "strides_unit": "mm against exact dense inference, largest and median over the joint-frames: the distance "
+                        "between the means, the difference of the uncertainties det(cov)^(1/6) (the selection's)",
+        "exact_uncertainty_median_mm": round(float(np.median(uncertainty_mm(exact_covariances))), 2),
         "load_average": round(os.getloadavg()[0], 2),
     }
 

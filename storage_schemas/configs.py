@@ -68,7 +68,12 @@ class FusionConfig(StageConfig):
         1e-6, ge=0, lt=1,
         description="fine voxels are evaluated only near cells where the coarse PS marginal reaches this share of its peak; 0 evaluates all",
     )
-    coarse_stride: int = Field(2, ge=2, le=8, description="voxels per cell side of the coarse pass")
+    # 4 meets the same bound (docs/method.md, Fast exact inference) but evaluates about three times
+    # the fine voxels, which costs more than its cheaper coarse pass saves: 2 stays the default.
+    coarse_stride: int = Field(
+        2, ge=2, le=8,
+        description="voxels per cell side of the coarse pass; a grid_size it does not divide evaluates every voxel",
+    )
 
 
 class LimbConfig(StageConfig):
