@@ -104,7 +104,7 @@ class PSConfig(StageConfig):
     temporal_epsilon: float = Field(1.0, gt=0, le=1, description="floor of the temporal prior: far from its "
                                     "prediction a joint's evidence keeps this share of its weight; 1: no prior")
     temporal_sigma: float = Field(0.1, gt=0, le=2.0, description="world units: the spread of the temporal prior")
-    temporal_frames: int = Field(2, ge=1, le=30, description="frames on each side of a frame whose triangulated "
+    temporal_frames: int = Field(3, ge=1, le=30, description="frames on each side of a frame whose triangulated "
                                  "joints predict its joints")
 
 
