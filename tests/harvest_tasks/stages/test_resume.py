@@ -42,9 +42,10 @@ def reference(tmp_path_factory):
     return synthetic.path, ctx.round
 
 
-def done_chunks(store, stage):
+def done_chunks_of(store, session_id, stage):
     try:
-        return int(np.asarray(zarr.open_group(str(store / "walk.zarr" / "round-0"), mode="r")[f"done/{stage}"][:]).sum())
+        group = zarr.open_group(str(store / f"{session_id}.zarr" / "round-0"), mode="r")
+        return int(np.asarray(group[f"done/{stage}"][:]).sum())
     except (FileNotFoundError, KeyError):
         return 0
 
@@ -57,7 +58,7 @@ def test_sigkill_then_resume(reference, tmp_path, stage, kill_after):
     process = subprocess.Popen([sys.executable, "-c", RUNNER, str(session_path), str(store)])
     try:
         deadline = time.monotonic() + 240
-        while done_chunks(store, stage) < kill_after:
+        while done_chunks_of(store, "walk", stage) < kill_after:
             assert process.poll() is None, "the run finished before it could be killed"
             assert time.monotonic() < deadline
             time.sleep(0.05)
@@ -65,9 +66,59 @@ def test_sigkill_then_resume(reference, tmp_path, stage, kill_after):
         process.wait()
     finally:
         process.kill()
-    finished = done_chunks(store, stage)
+    finished = done_chunks_of(store, "walk", stage)
     assert finished >= kill_after
     ctx, results = run_all(session_path, store)
     assert results[stage].chunks_computed == 5 - finished  # finished chunks are not redone
     for name in ("heatmaps", "rois", "cubes", "limb_lengths", "mean", "cov", "marginals", "selected"):
         assert np.array_equal(ctx.round[name][:], expected[name][:], equal_nan=True), name
+
+
+SEVERAL_RUNNER = """
+import sys, torch
+torch.set_num_threads(1)
+from harvest_tasks import stages
+from harvest_tasks.session.loading import load_session
+from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig
+config = PipelineConfig(chunk_frames=4, fusion=FusionConfig(grid_size=16), ps=PSConfig(temporal_epsilon=0.2))
+ctx = stages.HarvestContext(load_session(sys.argv[1]), sys.argv[2], config)
+for name in stages.STAGES:
+    getattr(stages, f"{name}_stage")(ctx)
+"""
+
+
+@pytest.mark.slow
+def test_identities_and_the_temporal_prior_survive_a_sigkill(tmp_path):
+    """Three people, one entering late and leaving early, killed in the middle of the PS and
+    resumed: the same identities (table, presence, members, lineage) and the same PS means, the
+    temporal prior reading frames of chunks solved before the kill, as an uninterrupted run."""
+    from harvest_tasks.store.lineage import LINEAGE_ATTRIBUTE
+    from harvest_tasks.synthetic.multiperson import make_multiperson_session
+    from storage_schemas.configs import FusionConfig, PSConfig
+
+    torch.set_num_threads(1)
+    config = PipelineConfig(chunk_frames=4, fusion=FusionConfig(grid_size=16), ps=PSConfig(temporal_epsilon=0.2))
+    session_path = make_multiperson_session(tmp_path / "three", num_frames=24, num_people=3).path
+    whole = stages.HarvestContext(load_session(session_path), str(tmp_path / "whole"), config)
+    for name in stages.STAGES:
+        getattr(stages, f"{name}_stage")(whole)
+    store = tmp_path / "store"
+    process = subprocess.Popen([sys.executable, "-c", SEVERAL_RUNNER, str(session_path), str(store)])
+    try:
+        deadline = time.monotonic() + 240
+        while done_chunks_of(store, "three", "ps") < 2:
+            assert process.poll() is None, "the run finished before it could be killed"
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        process.kill()
+        process.wait()
+    finally:
+        process.kill()
+    assert done_chunks_of(store, "three", "ps") < 6
+    resumed = stages.HarvestContext(load_session(session_path), str(store), config)
+    for name in stages.STAGES:
+        getattr(stages, f"{name}_stage")(resumed)
+    assert len(whole.round["persons"][:]) == 3
+    for name in ("persons", "present", "members", "person_joints", "cubes", "mean", "cov", "selected"):
+        assert np.array_equal(resumed.round[name][:], whole.round[name][:], equal_nan=True), name
+    assert resumed.round["persons"].attrs[LINEAGE_ATTRIBUTE] == whole.round["persons"].attrs[LINEAGE_ATTRIBUTE]
