@@ -15,7 +15,6 @@ from harvest_tasks.fusion.grid import voxel_centres
 from harvest_tasks.fusion.temporal_prior import TemporalPrior
 from harvest_tasks.geometry.camera import CameraGroup, CameraTensors
 from harvest_tasks.geometry.distortion import distort_normalized, normalized_to_pixels
-from harvest_tasks.geometry.projection import world_to_camera
 
 
 @dataclass(frozen=True)
@@ -45,12 +44,16 @@ def heatmap_coordinates(points: torch.Tensor, roi: torch.Tensor, camera: FusionC
     describes the lens (it folds back and would put the point inside the image).
     """
     params = camera.params
-    in_camera = world_to_camera(points, params.rotation_matrix, params.translation)
-    depth = in_camera[..., 2]
-    ideal = in_camera[..., :2] / depth.clamp(min=1e-9)[..., None]
-    pixels = normalized_to_pixels(distort_normalized(ideal, params.distortions), params.matrix)
-    visible = (depth > 0) & (ideal.norm(dim=-1) < camera.max_normalized_radius)
-    return pixels @ roi[..., :2].transpose(-1, -2) + roi[..., None, :, 2], visible
+    # Coordinate-major, (..., 3, N): R x + t is one matrix product rather than N products of 3x3
+    # by 3x1, and the lens model's elementwise maths runs on contiguous rows of x and y (a fine
+    # pass projects some 60 000 voxels a view: 13.6 ms a view point-major, measured).
+    in_camera = params.rotation_matrix @ points.transpose(-1, -2) + params.translation[:, None]
+    depth = in_camera[..., 2, :]
+    ideal = in_camera[..., :2, :] / depth.clamp(min=1e-9).unsqueeze(-2)
+    pixels = normalized_to_pixels(distort_normalized(ideal, params.distortions, dim=-2), params.matrix, dim=-2)
+    x, y = ideal.unbind(-2)
+    visible = (depth > 0) & (x * x + y * y < camera.max_normalized_radius ** 2)
+    return (roi[..., :2] @ pixels + roi[..., 2:3]).transpose(-1, -2), visible
 
 
 def _sample(maps: torch.Tensor, uv: torch.Tensor, mode: str) -> torch.Tensor:

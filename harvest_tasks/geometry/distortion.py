@@ -25,30 +25,32 @@ def pad_distortions(distortions: torch.Tensor) -> torch.Tensor:
     raise ValueError(f"distortions must be k1 k2 p1 p2 [k3] (4 or 5 values), got {count}")
 
 
-def distort_normalized(normalized: torch.Tensor, distortions: torch.Tensor) -> torch.Tensor:
+def distort_normalized(normalized: torch.Tensor, distortions: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Apply the distortion to ideal normalized coordinates.
 
-    normalized (..., 2), distortions (..., 4 or 5) -> distorted normalized (..., 2).
+    normalized (..., 2), distortions (..., 4 or 5) -> distorted normalized (..., 2); with `dim`,
+    the coordinates along that axis instead, e.g. (2, N) with dim=-2: coordinate-major points,
+    whose x and y are each contiguous (several times faster on a CPU for many points).
     """
     k1, k2, p1, p2, k3 = pad_distortions(distortions).unbind(-1)
-    x, y = normalized.unbind(-1)
+    x, y = normalized.unbind(dim)
     xy = x * y
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     x_distorted = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x * x)
     y_distorted = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * xy
-    return torch.stack([x_distorted, y_distorted], -1)
+    return torch.stack([x_distorted, y_distorted], dim)
 
 
-def normalized_to_pixels(normalized: torch.Tensor, matrix: torch.Tensor) -> torch.Tensor:
+def normalized_to_pixels(normalized: torch.Tensor, matrix: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Distorted normalized coordinates -> pixels through K (skew included).
 
-    normalized (..., 2), matrix (..., 3, 3) -> pixels (..., 2).
+    normalized (..., 2), matrix (..., 3, 3) -> pixels (..., 2); `dim` as for distort_normalized.
     """
-    x, y = normalized.unbind(-1)
+    x, y = normalized.unbind(dim)
     u = matrix[..., 0, 0] * x + matrix[..., 0, 1] * y + matrix[..., 0, 2]
     v = matrix[..., 1, 1] * y + matrix[..., 1, 2]
-    return torch.stack([u, v], -1)
+    return torch.stack([u, v], dim)
 
 
 def pixels_to_normalized(pixels: torch.Tensor, matrix: torch.Tensor) -> torch.Tensor:
