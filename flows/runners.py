@@ -25,9 +25,36 @@ def task_runner(kind: str = "threads", workers: int = 1, address: str | None = N
         if address:
             check_dask_address(address)
             return DaskTaskRunner(address=address)
-        return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
-                                              "dashboard_address": None})
+        return DaskTaskRunner(cluster_class=local_dask_cluster, cluster_kwargs=local_cluster_kwargs(workers))
     raise ValueError(f"unknown task runner {kind!r} (threads, dask)")
+
+
+def local_cluster_kwargs(workers: int) -> dict:
+    """A local cluster of `workers` single-threaded worker processes, no dashboard, each exiting at
+    once when closed (flows/dask_workers.py)."""
+    return {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None,
+            "preload": ["flows.dask_workers"]}
+
+
+# Dask's nannies start each worker with MALLOC_TRIM_THRESHOLD_=65536 (distributed.nanny.pre-spawn-environ),
+# so that a long-lived worker holding data hands freed memory back. Any value set there also turns off
+# glibc's sliding mmap threshold: every buffer over 128 KiB a task frees goes back to the kernel and the
+# next one is faulted in afresh. A PS solve allocates such buffers all the time: one chunk at one thread
+# took twice as long with it, in 30x the page faults (docs/measurements.md, The Dask runner).
+DASK_WORKER_ENV_UNSET = ("MALLOC_TRIM_THRESHOLD_",)
+
+
+def local_dask_cluster(**cluster_kwargs):
+    """A distributed.LocalCluster whose workers allocate memory as a `harvest run` process does:
+    without the variables of DASK_WORKER_ENV_UNSET (a worker here lives for one run and keeps
+    nothing between its tasks, which write their outputs to the store)."""
+    import dask
+    from distributed import LocalCluster
+
+    # The nannies read the setting as they are made, which LocalCluster does before it returns.
+    unset = {f"distributed.nanny.pre-spawn-environ.{name}": None for name in DASK_WORKER_ENV_UNSET}
+    with dask.config.set(unset):
+        return LocalCluster(**cluster_kwargs)
 
 
 def tasks_at_once(runner: TaskRunner | None) -> int | None:

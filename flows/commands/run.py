@@ -43,8 +43,10 @@ def _run_session(args: argparse.Namespace, server) -> int:
         from flows.runners import task_runner
         from flows.warm_up import warm_up
 
-        if args.runner == "threads":  # the tasks run in this process: their models can load now
-            warm_up(session, config)
+        # The tasks that run in this process can load their models now: all of them with threads;
+        # with Dask the whole-stage tasks (a video's evidence, persons to selection), which Prefect
+        # runs in the flow's process, and the report.
+        warm_up(session, config)
         # Before prefect_api: an existing Dask cluster is checked against the API configured by
         # the user, not against the temporary server that its remote workers could not reach.
         runner = task_runner(args.runner, args.workers, args.dask_address)
