@@ -158,6 +158,9 @@ class TrackingConfig(StageConfig):
     motion_sigma_per_s: float = Field(0.5, ge=0, description="world units per second of gap: how fast that miss grows")
     gap_cost: float = Field(1.0, ge=0, description="the cost of a link for each doubling of 1 + its gap in seconds: "
                                                    "a person is less likely unseen for longer")
+    overlap_frames: int = Field(1, ge=0, le=5, description="frames a tracklet may share with the one before it "
+                                "in an identity: one body seen as two 3D people, each starting a tracklet, "
+                                "the identity keeps the earlier one's detection there")
     velocity_frames: int = Field(5, ge=1, description="frames a tracklet's end velocity is measured over")
     velocity_horizon_s: float = Field(0.5, ge=0, description="seconds: a prediction carries the end velocity at most "
                                                              "this long (people stop and turn)")

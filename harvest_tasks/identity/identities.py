@@ -94,13 +94,20 @@ def identify_people(frames: Sequence[np.ndarray], edges: Sequence[tuple[int, int
     persons = []
     for identity, path in enumerate(paths):
         identity_of[path] = identity
+        held: dict[int, int] = {}  # frame -> the identity's detection there
+        joints_seen = 0
         for index in path:
             tracklet = tracklets[index]
             for offset, detection in enumerate(tracklet.detections):
-                ids[tracklet.start + offset][detection] = identity
+                frame = tracklet.start + offset
+                if frame in held:  # a frame it shares with the tracklet before: the same body again
+                    merged[frame][detection] = held[frame]
+                    continue
+                held[frame] = int(detection)
+                ids[frame][detection] = identity
+                joints_seen += int(known_joints(tracklet.poses[offset]).sum())
         members = [tracklets[i] for i in path]
-        persons.append(IdentitySummary(identity, members[0].start, members[-1].last, sum(t.length for t in members),
-                                       int(sum(known_joints(t.poses).sum() for t in members))))
+        persons.append(IdentitySummary(identity, members[0].start, members[-1].last, len(held), joints_seen))
     lineage = Lineage(
         tracklets=tuple(TrackletRecord(t.start, t.last, int(identity_of[i])) for i, t in enumerate(tracklets)),
         identities=tuple(tuple(path) for path in paths),

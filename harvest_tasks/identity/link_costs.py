@@ -18,8 +18,12 @@ tracklet's frames are worth (linking.py); a link is made where it costs less tha
   beyond both spreads speaks for neither, so one wrong limb cannot veto a link alone. Unlike limbs
   are evidence of someone else; alike limbs are not evidence of the same person (many people's
   limbs are alike within a centimetre or two), so a sum below 0 costs 0.
-* Time: no link between tracklets that overlap in time (one person is not two detections of a
-  frame): only pairs whose gap is at least one frame are priced.
+* Time: a tracklet may follow one that ends at most `overlap_frames` after it starts (a gap of
+  0 or less): one body seen as two 3D people for a while (their mean positions nearly the same,
+  their joints not, so no double test merges them), each of which starts a tracklet. Its motion
+  is then measured in the first frame they share, and the identity keeps the earlier tracklet's
+  detection in the frames both hold (identities.py). A pair that overlaps more, or where the
+  later one does not outlast the earlier, is not priced: one person is not two people for long.
 """
 
 from __future__ import annotations
@@ -89,7 +93,7 @@ class LinkCosts:
 
     before: np.ndarray  # (K,) int, tracklet index
     after: np.ndarray  # (K,) int
-    gaps: np.ndarray  # (K,) frames from the one's last frame to the other's first (>= 1)
+    gaps: np.ndarray  # (K,) frames from the one's last frame to the other's first (<= 0: frames shared)
     motion: np.ndarray  # (K,)
     absence: np.ndarray  # (K,)
     signature: np.ndarray  # (K,)
@@ -103,15 +107,21 @@ class LinkCosts:
 def link_costs(tracklets: Sequence[Tracklet], edges: Sequence[tuple[int, int]], fps: float,
                config: TrackingConfig = TrackingConfig()) -> LinkCosts:
     """The cost of every pair of tracklets (in order of their start) one of which ends before the
-    other starts, but for those the speed veto refuses; fps: frames per second of the session."""
+    other starts, or at most `overlap_frames` after, but for those the speed veto refuses; fps:
+    frames per second of the session."""
     starts = np.array([t.start for t in tracklets], dtype=np.int64)
     lasts = np.array([t.last for t in tracklets], dtype=np.int64)
-    before, after = np.nonzero(lasts[:, None] < starts[None, :])
+    before, after = np.nonzero((lasts[:, None] < starts[None, :] + config.overlap_frames)
+                               & (starts[:, None] < starts[None, :]) & (lasts[:, None] < lasts[None, :]))
     gaps = starts[after] - lasts[before]
     first_poses = np.stack([t.poses[0] for t in tracklets]) if tracklets else np.zeros((0, 0, 3))
-    last_poses = np.stack([t.poses[-1] for t in tracklets]) if tracklets else np.zeros((0, 0, 3))
-    moves = mean_shift(last_poses[before], first_poses[after])  # (K, 3)
-    seconds = gaps / fps
+    # The earlier tracklet's pose where the later begins: its last across a gap, the first frame
+    # they share where they overlap.
+    at = np.minimum(starts[after], lasts[before]) - starts[before]
+    leaving = np.stack([tracklets[b].poses[a] for b, a in zip(before, at)]) if len(before) else \
+        np.zeros((0, first_poses.shape[1] if tracklets else 0, 3))
+    moves = mean_shift(leaving, first_poses[after])  # (K, 3)
+    seconds = np.maximum(gaps, 0) / fps
     distance = np.linalg.norm(moves, axis=-1)
     allowed = np.isfinite(distance) & (distance <= config.max_speed * seconds + 2 * config.motion_sigma)
     vetoed = int((~allowed).sum())
@@ -119,7 +129,7 @@ def link_costs(tracklets: Sequence[Tracklet], edges: Sequence[tuple[int, int]], 
     ends = np.array([end_velocity(t.poses, config.velocity_frames) for t in tracklets]).reshape(-1, 3)
     beginnings = np.array([start_velocity(t.poses, config.velocity_frames) for t in tracklets]).reshape(-1, 3)
     velocity = (ends[before] + beginnings[after]) / 2
-    carried = np.minimum(gaps, config.velocity_horizon_s * fps)
+    carried = np.minimum(np.maximum(gaps, 0), config.velocity_horizon_s * fps)
     miss = np.linalg.norm(moves - velocity * carried[:, None], axis=-1)
     sigma = config.motion_sigma + config.motion_sigma_per_s * seconds
     signatures = [signature(t.poses, edges, config) for t in tracklets]

@@ -33,7 +33,7 @@ class StoredLink(_Strict):
 
     before: int
     after: int
-    gap: int  # frames from before's last frame to after's first
+    gap: int  # frames from before's last frame to after's first (<= 0: frames shared)
     motion: float
     absence: float
     signature: float

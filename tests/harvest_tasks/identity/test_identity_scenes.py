@@ -213,3 +213,42 @@ def test_a_tiny_change_leaves_the_ids_of_a_double():
     after = identify_people([f + rng.uniform(-2e-4, 2e-4, f.shape) for f in frames], EDGES, FPS)
     assert all(np.array_equal(a, b) for a, b in zip(before.ids, after.ids))
     assert all(np.array_equal(a, b) for a, b in zip(before.merged_into, after.merged_into))
+
+
+def _split_estimate(pose: np.ndarray, spread: float = 0.4) -> np.ndarray:
+    """The same body estimated otherwise: every joint `spread` off along x, half one way and half
+    the other (the nose not), so its mean position is the body's but no joint is where it was."""
+    signs = np.zeros(len(pose))
+    signs[1::2], signs[2::2] = 1.0, -1.0
+    return pose + spread * signs[:, None] * np.array([1.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("capacity", [1, None])
+def test_one_body_seen_as_two_people_for_a_while_stays_one_identity(capacity):
+    """Frame 20 holds two 3D people of one body (the association split it: the same mean place,
+    joints 0.4 m apart, so no double test can merge them), each starting a tracklet; frames 21-27
+    only the split estimate, frames 28 on the body again: the identity takes the split tracklet,
+    which shares frame 20 with the one before it, rather than lose frames 21-27 (seen on
+    Demo_MultiPerson's frames 54-61)."""
+    walk = straight_walk(60, (0.0, 0.0, 0.0), (0.8, 0.0, 0.0))
+    frames = [pose[None] for pose in walk]
+    frames[20] = np.stack([walk[20], _split_estimate(walk[20])])
+    for f in range(21, 28):
+        frames[f] = _split_estimate(walk[f])[None]
+    identities = identify_people(frames, SKELETON.edge_indices, 30.0, capacity)
+    assert len(identities.persons) == 1
+    person = identities.persons[0]
+    assert (person.first, person.last, person.frames) == (0, 59, 60)
+    assert identities.ids[20].tolist() == [0, -1]  # the earlier tracklet's detection kept
+    assert identities.merged_into[20].tolist() == [-1, 0]  # the other merged into it, a double
+    assert any(link.gap <= 0 for link in identities.lineage.links)
+
+
+def test_a_person_leaving_as_another_arrives_a_step_away_is_not_linked_across_the_shared_frame():
+    """Overlap is for one body: someone starting 1 m from where another is, in a frame both are
+    seen in, is someone else, whatever the capacity."""
+    first = absent(straight_walk(40, (0.0, 0.0, 0.0), (0.8, 0.0, 0.0)), slice(21, None))
+    second = absent(straight_walk(40, (1.0, 1.0, 0.0), (0.8, 0.0, 0.0), phase=1.0), slice(0, 20))
+    frames, _ = scene_detections(np.stack([first, second], axis=1), seed=2)
+    identities = identify_people(frames, SKELETON.edge_indices, 30.0, None)
+    assert [(p.first, p.last) for p in identities.persons] == [(0, 20), (20, 39)]
