@@ -18,6 +18,7 @@ BENCHMARKS = {
     "shelf": ("bench.bench_shelf", "bench_shelf"),
     "multiperson": ("bench.bench_multiperson", "bench_multiperson"),
     "association": ("bench.bench_association", "bench_association"),
+    "scale": ("bench.bench_scale", "bench_scale"),
 }
 
 

@@ -33,6 +33,17 @@ def _benchmark_names() -> list[str]:
     return list(BENCHMARKS)
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    """A comma-separated list of positive integers: "100,550,1000"."""
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of integers: {text!r}") from None
+    if min(values) < 1:
+        raise argparse.ArgumentTypeError(f"not all positive: {text!r}")
+    return values
+
+
 def add_runner_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runner", choices=["threads", "dask"], default="threads",
                         help="threads in this process, or a Dask cluster (local unless --dask-address)")
@@ -118,6 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "at a time by exact dense inference, the GPU path")
     bench.add_argument("--concurrency", type=int, default=1,
                        help="runs sharing this machine's cores at once (threads = cores // N)")
+    bench.add_argument("--frames", type=_sizes, metavar="A,B,C",
+                       help="scale: the frames series' three session lengths (default 100,550,1000; the resume "
+                            "kills and resumes the longest)")
+    bench.add_argument("--people", type=_sizes, metavar="N,...", help="scale: the people series' counts (default 2,4,8)")
+    bench.add_argument("--people-frames", type=int, metavar="N", help="scale: the people series' frames (default 200)")
+    bench.add_argument("--repeats", type=int, metavar="N",
+                       help="scale: runs of each size, each figure the least of them (default 1)")
+    bench.add_argument("--chunk-frames", type=int, metavar="N", help="scale: the runs' chunk_frames (default the config's)")
     bench.set_defaults(func=cmd_bench)
 
     personalize = sub.add_parser("personalize", help="fine-tune the 2D model on its own harvest, then harvest again")

@@ -29,13 +29,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from bench import run_benchmark
     from harvest_tasks.threads import threads_for_tasks
 
-    threads_for_tasks(args.concurrency)
     if args.data is not None and args.what != "shelf":
         raise HarvestError(f"--data is for the shelf benchmark, not {args.what}")
     if args.evidence is not None and args.what != "shelf":
         raise HarvestError(f"--evidence is for the shelf benchmark, not {args.what}")
     if args.batch is not None and args.what not in ("ps", "pipeline"):
         raise HarvestError(f"--batch is for the ps and pipeline benchmarks, not {args.what}")
+    scale = {"frames": args.frames, "people": args.people, "people_frames": args.people_frames,
+             "repeats": args.repeats, "chunk_frames": args.chunk_frames}
+    given = [f"--{name.replace('_', '-')}" for name, value in scale.items() if value is not None]
+    if given and args.what != "scale":
+        raise HarvestError(f"{', '.join(given)}: for the scale benchmark, not {args.what}")
+    threads_for_tasks(args.concurrency)
     if args.device is not None:
         import os
 
@@ -48,7 +53,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         except (RuntimeError, ValueError, AssertionError) as err:  # a CPU-only torch asserts on "cuda"
             raise HarvestError(f"--device {args.device}: {str(err).splitlines()[0]}") from None
         os.environ[DEVICE_ENV] = args.device  # every stage's default device, in this process
-    options = {"data": args.data, "batch": args.batch, "evidence": args.evidence}
+    options = {"data": args.data, "batch": args.batch, "evidence": args.evidence, **scale}
     result = run_benchmark(args.what, **{k: v for k, v in options.items() if v is not None})
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
