@@ -13,6 +13,9 @@ graph's NHWC tensors transposed); tensors of other ranks keep their TFLite
 layout.  Graph inputs of rank 4 are therefore given as NCHW, and rank-4
 outputs come back as NCHW. Parameter names are those of the state dict
 (see :mod:`~harvest_tasks.heatmaps.models.tflite_spec`).
+
+:meth:`TFLiteModule.channels_last` changes the memory layout only (the
+shapes stay NCHW): 4-D weights and inputs channels-last, outputs contiguous.
 """
 
 from __future__ import annotations
@@ -111,6 +114,8 @@ class TFLiteModule(nn.Module):
 
     # Name of the converted model in the cache (fetch.pull_models), for from_pretrained.
     cached_name: str | None = None
+    # The memory layout rank-4 inputs are given to the graph in (see channels_last).
+    memory_format: torch.memory_format = torch.contiguous_format
 
     @classmethod
     def from_files(cls, spec_path: str | os.PathLike, state_dict_path: str | os.PathLike):
@@ -164,6 +169,14 @@ class TFLiteModule(nn.Module):
 
         Path(spec_path).write_text(json.dumps(self.spec, indent=1), encoding="utf-8")
         torch.save(self.state_dict(), state_dict_path)
+
+    def channels_last(self) -> "TFLiteModule":
+        """Hold the 4-D weights, and take rank-4 inputs, channels-last in memory (NHWC strides of
+        the same NCHW shapes); rank-4 outputs still come back contiguous. The outputs differ from
+        the contiguous layout's by float rounding only (other convolution kernels). Returns self."""
+        self.to(memory_format=torch.channels_last)
+        self.memory_format = torch.channels_last
+        return self
 
     # ----------------------------------------------------------------- planning
     def _resolve(self, outputs: Iterable[str | int] | None) -> tuple[int, ...]:
@@ -221,9 +234,12 @@ class TFLiteModule(nn.Module):
         want = self._resolve(outputs)
         plan, last_use = self._plan(want)
         env: dict[int, torch.Tensor] = {}
+        channels_last = self.memory_format == torch.channels_last
         for tid, x in zip(self.input_ids, inputs):
             if not x.is_floating_point():
                 x = x.float()
+            if channels_last and x.dim() == 4:
+                x = x.contiguous(memory_format=torch.channels_last)
             env[tid] = x
         for i, op in enumerate(plan):
             result = self._run(op, env)
@@ -231,6 +247,8 @@ class TFLiteModule(nn.Module):
             for t in op["inputs"]:
                 if last_use.get(t) == i and t in env and t not in want:
                     del env[t]
+        if channels_last:  # callers index and copy the outputs as NCHW arrays
+            return {self._tensors[t]["name"]: env[t].contiguous() for t in want}
         return {self._tensors[t]["name"]: env[t] for t in want}
 
     def _run(self, op: dict[str, Any], env: dict[int, torch.Tensor]) -> torch.Tensor:

@@ -196,3 +196,18 @@ def test_inference_models_are_loaded_once_per_spec_device_and_checkpoint(tmp_pat
     again = inference_model(f"hourglass@{checkpoint}", "cpu")
     assert again is not first
     assert again.weights_sha256 != first.weights_sha256
+
+
+@pytest.mark.model
+def test_shared_blazepose_networks_run_channels_last_on_a_cpu(blazepose):
+    """The shared BlazePose networks are channels-last on a CPU (faster there), a model of one's
+    own (to train) keeps the default layout, and the weights' hash is the same in both."""
+    from harvest_tasks.heatmaps.shared_models import inference_model, load_detector
+
+    shared = inference_model("blazepose-full", "cpu")
+    for module in (shared.module, load_detector("cpu")):
+        assert module.memory_format == torch.channels_last
+        assert next(iter(module.layers.values())).weight.is_contiguous(memory_format=torch.channels_last)
+    assert blazepose.module.memory_format == torch.contiguous_format
+    assert shared.weights_sha256 == blazepose.weights_sha256
+    assert all(p.is_contiguous() for p in inference_model("hourglass", "cpu").module.parameters())

@@ -51,12 +51,15 @@ def heavy_files():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("channels_last", [False, True], ids=["contiguous", "channels_last"])
 @pytest.mark.parametrize("variant", ["blazepose-heavy", "blazepose-lite"])
-def test_conversion_matches_the_original_tflite(variant, crops):  # noqa: F811 - the imported fixture
+def test_conversion_matches_the_original_tflite(variant, channels_last, crops):  # noqa: F811 - the imported fixture
     from harvest_tasks.heatmaps.models.blazepose import BlazePoseLandmark
 
     files = _real_files(BLAZEPOSE_VARIANTS[variant])
     model = BlazePoseLandmark.from_files(files.spec, files.state_dict).eval()
+    if channels_last:  # as the shared inference models run on a CPU
+        model.channels_last()
     with torch.inference_mode():
         ours = {k: v.numpy() for k, v in model(to_input_tensor(crops)).items()}
     reference = opencv_outputs(files.tflite, crops)

@@ -25,6 +25,7 @@ from harvest_tasks.heatmaps.models.blazepose import (
     heatmap_argmax,
     to_input_tensor,
 )
+from harvest_tasks.heatmaps.checkpoints import state_dict_sha256
 from harvest_tasks.heatmaps.models.cache import FetchError
 from harvest_tasks.heatmaps.models.fetch import load_spec, pull_demo_video, pull_models
 
@@ -96,10 +97,15 @@ def reference(model_files, crops):
     return opencv_outputs(model_files.tflite, crops)
 
 
-@pytest.fixture(scope="module")
-def ours(model, crops):
+@pytest.fixture(scope="module", params=["contiguous", "channels_last"])
+def ours(request, model_files, crops):
+    """Our outputs for the crops, with the weights in either memory layout (the shared inference
+    models run channels-last on a CPU, harvest_tasks/heatmaps/shared_models.py)."""
+    net = BlazePoseLandmark.from_files(model_files.spec, model_files.state_dict).eval()
+    if request.param == "channels_last":
+        net.channels_last()
     with torch.inference_mode():
-        return {k: v.numpy() for k, v in model(to_input_tensor(crops)).items()}
+        return {k: v.numpy() for k, v in net(to_input_tensor(crops)).items()}
 
 
 @pytest.mark.slow
@@ -129,6 +135,23 @@ def test_real_person_is_found(ours):
     # heatmap peaks agree with the regressed landmarks (in 256-px crop units)
     hm_xy = heatmap_argmax(coco17_heatmaps(torch.from_numpy(ours["heatmap_logits"]))).numpy()
     assert np.median(np.linalg.norm(hm_xy - lm[..., :2], axis=-1)) < 12
+
+
+@pytest.mark.slow
+def test_channels_last_is_a_layout_only(model, model_files, crops):
+    """Channels-last changes the weights' and inputs' strides, not the shapes, names or values of
+    the state dict, and gives contiguous NCHW outputs within float rounding of the default's."""
+    net = BlazePoseLandmark.from_files(model_files.spec, model_files.state_dict).eval().channels_last()
+    first = net.layers[next(iter(net.layers))].weight
+    assert first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous()
+    assert state_dict_sha256(net) == state_dict_sha256(model)  # the evidence stage's key is unchanged
+    x = to_input_tensor(crops[:2])
+    with torch.inference_mode():
+        a = model(x, outputs=["heatmap_logits", "landmarks"])
+        b = net(x, outputs=["heatmap_logits", "landmarks"])
+    for k in a:
+        assert b[k].shape == a[k].shape and b[k].is_contiguous()
+        torch.testing.assert_close(b[k], a[k], atol=HEATMAP_ATOL if k == "heatmap_logits" else 5e-3, rtol=1e-4)
 
 
 @pytest.mark.slow

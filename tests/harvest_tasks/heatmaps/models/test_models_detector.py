@@ -65,8 +65,14 @@ def frame0():
     return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
 
 
-@pytest.fixture(scope="module")
-def net_out(detector, frame0):
+@pytest.fixture(scope="module", params=["contiguous", "channels_last"])
+def net_out(request, files, frame0):
+    """The network's outputs on frame 0, with the weights in either memory layout (the shared
+    detector runs channels-last on a CPU, harvest_tasks/heatmaps/shared_models.py)."""
+    f = files["pose_detection"]
+    detector = BlazePoseDetector.from_files(f.spec, f.state_dict).eval()
+    if request.param == "channels_last":
+        detector.channels_last()
     x, _ = detector.preprocess(frame0)
     with torch.inference_mode():
         out = detector(x)
