@@ -13,24 +13,43 @@ import zarr
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.synthetic.scenes import make_synthetic_session
-from storage_schemas.configs import PipelineConfig
+from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig
 
 CONFIG = PipelineConfig(chunk_frames=2)
+# Every stage of a session into a store, under a config given as JSON: the run that is killed.
 RUNNER = """
 import sys, torch
 torch.set_num_threads(1)
 from harvest_tasks import stages
 from harvest_tasks.session.loading import load_session
 from storage_schemas.configs import PipelineConfig
-ctx = stages.HarvestContext(load_session(sys.argv[1]), sys.argv[2], PipelineConfig(chunk_frames=2))
+ctx = stages.HarvestContext(load_session(sys.argv[1]), sys.argv[2], PipelineConfig.model_validate_json(sys.argv[3]))
 for name in stages.STAGES:
     getattr(stages, f"{name}_stage")(ctx)
 """
 
 
-def run_all(session_path, store):
-    ctx = stages.HarvestContext(load_session(session_path), str(store), CONFIG)
+def run_all(session_path, store, config=CONFIG):
+    ctx = stages.HarvestContext(load_session(session_path), str(store), config)
     return ctx, {name: getattr(stages, f"{name}_stage")(ctx) for name in stages.STAGES}
+
+
+def kill_after_chunks(session_path, store, config, session_id, stage, chunks):
+    """Run every stage in a child process and SIGKILL it once `chunks` chunks of `stage` are
+    done; -> the chunks of `stage` done then."""
+    process = subprocess.Popen([sys.executable, "-c", RUNNER, str(session_path), str(store),
+                                config.model_dump_json()])
+    try:
+        deadline = time.monotonic() + 240
+        while done_chunks_of(store, session_id, stage) < chunks:
+            assert process.poll() is None, "the run finished before it could be killed"
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        process.kill()
+        process.wait()
+    finally:
+        process.kill()
+    return done_chunks_of(store, session_id, stage)
 
 
 @pytest.fixture(scope="module")
@@ -55,36 +74,12 @@ def done_chunks_of(store, session_id, stage):
 def test_sigkill_then_resume(reference, tmp_path, stage, kill_after):
     session_path, expected = reference
     store = tmp_path / "store"
-    process = subprocess.Popen([sys.executable, "-c", RUNNER, str(session_path), str(store)])
-    try:
-        deadline = time.monotonic() + 240
-        while done_chunks_of(store, "walk", stage) < kill_after:
-            assert process.poll() is None, "the run finished before it could be killed"
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-        process.kill()
-        process.wait()
-    finally:
-        process.kill()
-    finished = done_chunks_of(store, "walk", stage)
+    finished = kill_after_chunks(session_path, store, CONFIG, "walk", stage, kill_after)
     assert finished >= kill_after
     ctx, results = run_all(session_path, store)
     assert results[stage].chunks_computed == 5 - finished  # finished chunks are not redone
     for name in ("heatmaps", "rois", "cubes", "limb_lengths", "mean", "cov", "marginals", "selected"):
         assert np.array_equal(ctx.round[name][:], expected[name][:], equal_nan=True), name
-
-
-SEVERAL_RUNNER = """
-import sys, torch
-torch.set_num_threads(1)
-from harvest_tasks import stages
-from harvest_tasks.session.loading import load_session
-from storage_schemas.configs import FusionConfig, PipelineConfig, PSConfig
-config = PipelineConfig(chunk_frames=4, fusion=FusionConfig(grid_size=16), ps=PSConfig(temporal_epsilon=0.2))
-ctx = stages.HarvestContext(load_session(sys.argv[1]), sys.argv[2], config)
-for name in stages.STAGES:
-    getattr(stages, f"{name}_stage")(ctx)
-"""
 
 
 @pytest.mark.slow
@@ -94,30 +89,14 @@ def test_identities_and_the_temporal_prior_survive_a_sigkill(tmp_path):
     temporal prior reading frames of chunks solved before the kill, as an uninterrupted run."""
     from harvest_tasks.store.lineage import LINEAGE_ATTRIBUTE
     from harvest_tasks.synthetic.multiperson import make_multiperson_session
-    from storage_schemas.configs import FusionConfig, PSConfig
 
     torch.set_num_threads(1)
     config = PipelineConfig(chunk_frames=4, fusion=FusionConfig(grid_size=16), ps=PSConfig(temporal_epsilon=0.2))
     session_path = make_multiperson_session(tmp_path / "three", num_frames=24, num_people=3).path
-    whole = stages.HarvestContext(load_session(session_path), str(tmp_path / "whole"), config)
-    for name in stages.STAGES:
-        getattr(stages, f"{name}_stage")(whole)
+    whole, _ = run_all(session_path, tmp_path / "whole", config)
     store = tmp_path / "store"
-    process = subprocess.Popen([sys.executable, "-c", SEVERAL_RUNNER, str(session_path), str(store)])
-    try:
-        deadline = time.monotonic() + 240
-        while done_chunks_of(store, "three", "ps") < 2:
-            assert process.poll() is None, "the run finished before it could be killed"
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-        process.kill()
-        process.wait()
-    finally:
-        process.kill()
-    assert done_chunks_of(store, "three", "ps") < 6
-    resumed = stages.HarvestContext(load_session(session_path), str(store), config)
-    for name in stages.STAGES:
-        getattr(stages, f"{name}_stage")(resumed)
+    assert kill_after_chunks(session_path, store, config, "three", "ps", 2) < 6
+    resumed, _ = run_all(session_path, store, config)
     assert len(whole.round["persons"][:]) == 3
     for name in ("persons", "present", "members", "person_joints", "cubes", "mean", "cov", "selected"):
         assert np.array_equal(resumed.round[name][:], whole.round[name][:], equal_nan=True), name
