@@ -115,11 +115,12 @@ def link_costs(tracklets: Sequence[Tracklet], edges: Sequence[tuple[int, int]], 
                                & (starts[:, None] < starts[None, :]) & (lasts[:, None] < lasts[None, :]))
     gaps = starts[after] - lasts[before]
     first_poses = np.stack([t.poses[0] for t in tracklets]) if tracklets else np.zeros((0, 0, 3))
+    last_poses = np.stack([t.poses[-1] for t in tracklets]) if tracklets else np.zeros((0, 0, 3))
     # The earlier tracklet's pose where the later begins: its last across a gap, the first frame
-    # they share where they overlap.
-    at = np.minimum(starts[after], lasts[before]) - starts[before]
-    leaving = np.stack([tracklets[b].poses[a] for b, a in zip(before, at)]) if len(before) else \
-        np.zeros((0, first_poses.shape[1] if tracklets else 0, 3))
+    # they share where they overlap (few pairs: the rest stay one gather).
+    leaving = last_poses[before]
+    for k in np.flatnonzero(gaps <= 0):
+        leaving[k] = tracklets[before[k]].poses[starts[after[k]] - starts[before[k]]]
     moves = mean_shift(leaving, first_poses[after])  # (K, 3)
     seconds = np.maximum(gaps, 0) / fps
     distance = np.linalg.norm(moves, axis=-1)
