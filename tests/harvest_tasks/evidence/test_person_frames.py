@@ -16,8 +16,7 @@ PRIOR = PSConfig(temporal_epsilon=0.2, temporal_sigma=0.05, temporal_frames=2)
 
 def harvest_means(session_path, store, config):
     ctx = stages.HarvestContext(load_session(session_path), str(store), config)
-    for name in stages.STAGES:
-        getattr(stages, f"{name}_stage")(ctx)
+    stages.run_all_stages(ctx)
     return read_array(ctx.round["mean"]).astype(np.float64)
 
 
