@@ -87,6 +87,21 @@ def signature_costs(first: Signature, second: Signature, config: TrackingConfig 
     return np.where(measured, two - one, 0.0).sum(-1)
 
 
+def within_speed(distance: np.ndarray, seconds: np.ndarray, config: TrackingConfig = TrackingConfig()) -> np.ndarray:
+    """(...) bool: whether a move of `distance` world units (the mean move of the joints two poses
+    share, NaN where none) over `seconds` of gap is one a person can make: at most `max_speed`,
+    beyond twice `motion_sigma` of noise. False where the distance is unknown: the speed veto."""
+    distance = np.asarray(distance, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(distance) & (distance <= config.max_speed * np.asarray(seconds) + 2 * config.motion_sigma)
+
+
+def motion_sigma(seconds: np.ndarray, config: TrackingConfig = TrackingConfig()) -> np.ndarray:
+    """(...) world units: the expected miss of a predicted position across `seconds` of gap,
+    `motion_sigma` growing by `motion_sigma_per_s`."""
+    return config.motion_sigma + config.motion_sigma_per_s * np.asarray(seconds, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class LinkCosts:
     """The priced pairs of tracklets: before[k] ends before after[k] starts."""
@@ -123,8 +138,7 @@ def link_costs(tracklets: Sequence[Tracklet], edges: Sequence[tuple[int, int]], 
         leaving[k] = tracklets[before[k]].poses[starts[after[k]] - starts[before[k]]]
     moves = mean_shift(leaving, first_poses[after])  # (K, 3)
     seconds = np.maximum(gaps, 0) / fps
-    distance = np.linalg.norm(moves, axis=-1)
-    allowed = np.isfinite(distance) & (distance <= config.max_speed * seconds + 2 * config.motion_sigma)
+    allowed = within_speed(np.linalg.norm(moves, axis=-1), seconds, config)
     vetoed = int((~allowed).sum())
     before, after, gaps, moves, seconds = before[allowed], after[allowed], gaps[allowed], moves[allowed], seconds[allowed]
     ends = np.array([end_velocity(t.poses, config.velocity_frames) for t in tracklets]).reshape(-1, 3)
@@ -132,7 +146,7 @@ def link_costs(tracklets: Sequence[Tracklet], edges: Sequence[tuple[int, int]], 
     velocity = (ends[before] + beginnings[after]) / 2
     carried = np.minimum(np.maximum(gaps, 0), config.velocity_horizon_s * fps)
     miss = np.linalg.norm(moves - velocity * carried[:, None], axis=-1)
-    sigma = config.motion_sigma + config.motion_sigma_per_s * seconds
+    sigma = motion_sigma(seconds, config)
     signatures = [signature(t.poses, edges, config) for t in tracklets]
     medians = np.array([s.medians for s in signatures]).reshape(len(tracklets), len(edges))
     sigmas = np.array([s.sigmas for s in signatures]).reshape(len(tracklets), len(edges))
