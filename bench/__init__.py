@@ -19,6 +19,7 @@ BENCHMARKS = {
     "multiperson": ("bench.bench_multiperson", "bench_multiperson"),
     "association": ("bench.bench_association", "bench_association"),
     "scale": ("bench.bench_scale", "bench_scale"),
+    "trial": ("bench.bench_trial", "bench_trial"),
 }
 
 

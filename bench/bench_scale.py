@@ -166,13 +166,16 @@ def done_chunks(store: Path, session_id: str, stage: str) -> tuple[int, int]:
 
 
 def harvest_run(session: Path, store: Path, options: tuple[str, ...] = (),
-                kill_when: Callable[[], bool] | None = None) -> dict:
+                kill_when: Callable[[], bool] | None = None, api_url: str | None = None) -> dict:
     """`harvest run SESSION --store STORE` in a fresh process, polled every POLL_S: its wall time,
     each stage's seconds and chunks computed (from its output), the peak of its process tree's
     resident memory (summed over the tree) and its own (the kernel's maximum resident set). With
     `kill_when`, the run is killed with SIGKILL once it answers True, and what is left of its tree
-    is reported under `left_running` (killed too)."""
+    is reported under `left_running` (killed too). Bare (its own temporary Prefect server) unless
+    `api_url` names a running one."""
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    if api_url is not None:
+        env["PREFECT_API_URL"] = api_url
     log = store.parent / f"{store.name}.log"
     with open(log, "w") as out:
         started = time.perf_counter()

@@ -135,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--people", type=_sizes, metavar="N,...", help="scale: the people series' counts (default 2,4,8)")
     bench.add_argument("--people-frames", type=int, metavar="N", help="scale: the people series' frames (default 200)")
     bench.add_argument("--repeats", type=int, metavar="N",
-                       help="scale: runs of each size, each figure the least of them (default 1)")
+                       help="scale: runs of each size, each figure the least of them (default 1); trial: runs "
+                            "of each way, alternating (default 5)")
     bench.add_argument("--chunk-frames", type=int, metavar="N", help="scale: the runs' chunk_frames (default the config's)")
     bench.set_defaults(func=cmd_bench)
 

@@ -36,10 +36,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.batch is not None and args.what not in ("ps", "pipeline"):
         raise HarvestError(f"--batch is for the ps and pipeline benchmarks, not {args.what}")
     scale = {"frames": args.frames, "people": args.people, "people_frames": args.people_frames,
-             "repeats": args.repeats, "chunk_frames": args.chunk_frames}
+             "chunk_frames": args.chunk_frames}
     given = [f"--{name.replace('_', '-')}" for name, value in scale.items() if value is not None]
     if given and args.what != "scale":
         raise HarvestError(f"{', '.join(given)}: for the scale benchmark, not {args.what}")
+    if args.repeats is not None:
+        if args.what not in ("scale", "trial"):
+            raise HarvestError(f"--repeats: for the scale and trial benchmarks, not {args.what}")
+        if args.repeats < 1:
+            raise HarvestError(f"--repeats must be at least 1, got {args.repeats}")
+        scale["repeats"] = args.repeats
     threads_for_tasks(args.concurrency)
     if args.device is not None:
         import os
