@@ -14,7 +14,10 @@ re-bootstrap (`harvest_tasks/heatmaps/subject_choice.py`).
   `ambiguity_margin`, the tracklets' thresholds from one frame to the next, hold across any gap
   (and are exactly theirs after one frame). The nearest candidate within the gate continues the
   identity; the choice is ambiguous where another candidate the speed veto allows is within
-  `ambiguity_margin` of it.
+  `ambiguity_margin` of it. In the tracklets every detection of a frame is another person; a
+  caller whose candidates are alternative readings of the same 2D detections (the tracker's
+  cross-view proposals, two of which may share a view's detection) says which pairs could be two
+  people (`distinct`): only those rival each other.
 
 Poses may be partial (NaN where a point is unknown, as in `poses.py`): every measure uses only the
 points both poses know, and a candidate sharing none with the last pose is vetoed.
@@ -47,10 +50,11 @@ class Continuation:
 
 
 def continue_identity(path: np.ndarray, gap: int, candidates: np.ndarray, fps: float | None = None,
-                      config: TrackingConfig = TrackingConfig()) -> Continuation:
+                      config: TrackingConfig = TrackingConfig(), distinct: np.ndarray | None = None) -> Continuation:
     """Which of candidates (D, J, 3) continues the identity whose poses in its last consecutive
     frames are path (L, J, 3), the last of them `gap` (>= 1) frames before the candidates' frame;
-    fps: frames per second (None: `config.assumed_fps`)."""
+    fps: frames per second (None: `config.assumed_fps`); distinct (D, D) bool: which candidates
+    could be two people, rivals of each other (None: every pair)."""
     if gap < 1:
         raise ValueError(f"a continuation needs a gap of at least one frame, not {gap}")
     path = np.asarray(path, dtype=np.float64)
@@ -65,7 +69,7 @@ def continue_identity(path: np.ndarray, gap: int, candidates: np.ndarray, fps: f
     if not feasible.any():
         return Continuation(None, False, misses, ~allowed)
     chosen = int(np.flatnonzero(feasible)[np.argmin(one_frame[feasible])])
-    rivals = allowed.copy()
+    rivals = allowed & (True if distinct is None else np.asarray(distinct, bool)[chosen])
     rivals[chosen] = False
     ambiguous = bool((one_frame[rivals] < one_frame[chosen] + config.ambiguity_margin).any())
     return Continuation(chosen, ambiguous, misses, ~allowed)

@@ -1,6 +1,7 @@
 """Which candidate continues a known identity after a gap (continuation.py), against hand-made
-scenes: the speed veto, the prediction from the path, the gate grown with the gap, ambiguity,
-partial poses, and a 2e-4 nudge of the candidates leaving every choice as it was."""
+scenes: the speed veto, the prediction from the path, the gate grown with the gap, ambiguity (and
+who may rival whom), partial poses, and a 2e-4 nudge of the candidates leaving every choice as it
+was."""
 
 import numpy as np
 import pytest
@@ -65,6 +66,15 @@ def test_a_nearer_but_impossible_candidate_loses_to_a_farther_feasible_one():
     assert decision.misses[0] < decision.misses[1]
     assert decision.too_fast.tolist() == [True, False]
     assert decision.chosen == 1 and not decision.ambiguous  # an impossible candidate is no rival
+
+
+def test_only_candidates_that_could_be_two_people_rival_each_other():
+    candidates, _, _ = SCENES["two within the margin"]
+    one_reading = np.array([[True, False], [False, True]])  # two readings of the same detections
+    decision = continue_identity(PATH, GAP, np.stack(candidates), FPS, CONFIG, distinct=one_reading)
+    assert decision.chosen == 0 and not decision.ambiguous
+    decision = continue_identity(PATH, GAP, np.stack(candidates), FPS, CONFIG, distinct=~np.eye(2, dtype=bool))
+    assert decision.ambiguous
 
 
 def test_the_gate_and_the_margin_grow_with_the_gap():
