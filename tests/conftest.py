@@ -136,6 +136,7 @@ def fake_round(group, rig, num_frames=24, seed=0, heatmap_size=64):
     r.attrs["evidence"] = "subject"
     r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
     r.create_array("selected", data=selected[:, None])
+    r.create_array("selection_weight", data=selected.astype(np.float32)[:, None])  # soft_band 0's weights
     r.create_array("cov", data=np.broadcast_to(np.float32(1e-4) * np.eye(3, dtype=np.float32),
                                                (num_frames, 1, skeleton.num_joints, 3, 3)).copy())
     r.create_array("rois", data=rois)

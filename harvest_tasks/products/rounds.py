@@ -15,7 +15,7 @@ import numpy as np
 import zarr
 
 from harvest_tasks.evidence import Evidence, round_evidence
-from harvest_tasks.selection.rules import covariance_uncertainty
+from harvest_tasks.selection.rules import LOG_DET_FLOOR, covariance_uncertainty
 from harvest_tasks.store.done import done_flags
 from harvest_tasks.store.errors import StoreError
 from harvest_tasks.store.layout import open_session, round_group
@@ -27,8 +27,6 @@ from storage_schemas.skeleton import Skeleton
 # The round's big arrays, a heatmap or a marginal window per joint and frame: too big to decode
 # whole before every export.
 PER_PIXEL_ARRAYS = ("heatmaps", "crop_heatmaps", "marginals")
-# det(cov) is clamped here before the log: a marginal on one voxel has a zero determinant.
-LOG_DET_FLOOR = 1e-30
 
 
 @dataclass
@@ -44,7 +42,8 @@ class RoundData:
     skeleton: Skeleton
     mean: np.ndarray  # (F, J, 3) float64
     cov: np.ndarray  # (F, J, 3, 3) float64
-    selected: np.ndarray  # (F, J) bool
+    selected: np.ndarray  # (F, J) bool: the paper's hard cut, for figures and pictures
+    selection_weight: np.ndarray  # (F, J) float64 in [0, 1]: what the annotation products carry
     peaks: np.ndarray | None  # (F, C, J, 3): x, y image px, score
     rois: np.ndarray | None  # (F, C, 2, 3) image -> heatmap affine
     limb_lengths: np.ndarray | None  # (J,) limb from each joint's parent
@@ -101,6 +100,7 @@ class RoundData:
         missing = [name for name in ("mean", "cov", "selected") if name not in group]
         if missing:
             raise StoreError(f"round {group.path} has no {', '.join(missing)}: run the ps and selection stages first")
+        check_selection_weights(group)
 
         def read(name: str, dtype=None, person_axis: bool = True) -> np.ndarray | None:
             if name not in group:
@@ -128,6 +128,7 @@ class RoundData:
             mean=mean,
             cov=read("cov", np.float64),
             selected=read("selected", bool),
+            selection_weight=read("selection_weight", np.float64),
             peaks=read("peaks", np.float64),
             rois=evidence.person_rois(group, person),
             limb_lengths=None if limb_lengths is None else limb_lengths[person],
@@ -145,6 +146,14 @@ class RoundData:
         return int(group["mean"].shape[1])
 
 
+def check_selection_weights(group: zarr.Group) -> None:
+    """Refuse (one-line StoreError) a round harvested before the selection stored its weights
+    (selection stage version 3): its products would have nothing to weigh the joints by."""
+    if "selection_weight" not in group:
+        raise StoreError(f"round {group.path} has no selection_weight: it was harvested before the selection "
+                         "weighed its joints; run `harvest run` again (it recomputes the selection stage only)")
+
+
 def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
     """The people of a round: one RoundData, or every person's (read_finished_persons)."""
     persons = [data] if isinstance(data, RoundData) else list(data)
@@ -155,7 +164,7 @@ def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
 
 def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> zarr.Group:
     """A finished round's group, read-only; refuses (one-line StoreError) a round whose PS or
-    selection has not finished, or whose per-joint arrays have a chunk that cannot be read back
+    selection has not finished or that has no selection weights (check_selection_weights), or whose per-joint arrays have a chunk that cannot be read back
     (ChunkError, naming it: the next `harvest run` recomputes it), so nothing is written for it.
     The per-pixel arrays (PER_PIXEL_ARRAYS) are read, and checked, frame by frame by their readers."""
     group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)
@@ -164,6 +173,7 @@ def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_in
         if not done.size or not done.all():
             raise StoreError(f"session {session_id} round {round_index}: stage {stage} has not finished; "
                              "run `harvest run` first")
+    check_selection_weights(group)
     try:
         arrays = list(group.arrays())
     except (ValueError, TypeError, KeyError):

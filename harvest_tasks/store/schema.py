@@ -48,5 +48,6 @@ def person_stage_arrays(stage: str, frames: int, people: int, cameras: int, join
                "marginal_mass": ArraySpec((frames, people, joints), np.float32),
                "mean": ArraySpec((frames, people, joints, 3), np.float32, np.nan),
                "cov": ArraySpec((frames, people, joints, 3, 3), np.float32, np.nan)},
-        "selection": {"selected": ArraySpec((frames, people, joints), bool)},
+        "selection": {"selected": ArraySpec((frames, people, joints), bool),
+                      "selection_weight": ArraySpec((frames, people, joints), np.float32)},
     }[stage]

@@ -16,8 +16,10 @@ Each JSON is a standard COCO keypoints file (`info`, `licenses`, `images`, `anno
   p of the round's P, so the image id for one subject; `track_id` the person's id in the round's
   persons table, 0 for one subject; `category_id` 1, `iscrowd` 0): `keypoints` [x, y, v] * J in
   image pixels (OpenCV/COCO convention: pixel centres at integers), v = 2 for joints harvested as
-  annotations (`selected`) that project inside the image, v = 0 with x = y = 0 for every other
-  joint; `num_keypoints` the count of v = 2; `bbox` [x, y, w, h] around all projected joints in
+  annotations (selection weight > 0) that project inside the image, v = 0 with x = y = 0 for every
+  other joint; `keypoint_weights` [w] * J (not a COCO field; COCO tools pass it over) each v = 2
+  joint's selection weight in (0, 1], 0 for v = 0, for a loss that weighs the joints by it;
+  `num_keypoints` the count of v = 2; `bbox` [x, y, w, h] around all projected joints in
   front of the camera with `margin` of the box's size added on every side, clipped to the image;
   `area` = w * h;
 * `categories`: one, `person`, with the skeleton's joint names as `keypoints` and its tree edges
@@ -132,7 +134,9 @@ def coco_dataset(persons: RoundData | Sequence[RoundData], rig, camera: str, mar
                                  "file_name": f"{camera_folder}/{frame:06d}_P{data.person_id}.jpg"})
                 images.append(crop)
                 image_id = crop["id"]
-            labelled = inside[f] & data.selected[f]
+            # rounded first, so that a weight written as 0 is never a v = 2 joint's
+            weights = np.round(np.where(inside[f], data.selection_weight[f], 0.0), 6)
+            labelled = weights > 0
             keypoints = []
             for j in range(data.num_joints):
                 if labelled[j]:
@@ -143,6 +147,7 @@ def coco_dataset(persons: RoundData | Sequence[RoundData], rig, camera: str, mar
             annotations.append({
                 "id": annotation_id, "image_id": image_id, "category_id": 1, "track_id": data.person_id,
                 "iscrowd": 0, "keypoints": keypoints, "num_keypoints": int(labelled.sum()),
+                "keypoint_weights": [float(w) for w in weights],
                 "bbox": bbox, "area": round(bbox[2] * bbox[3], 2),
             })
     names = list(first.joint_names)

@@ -1,6 +1,7 @@
 """A training-set store of a finished round, for fine-tuning the 2D model on its own harvest
 (docs/method.md, Personalisation): the model's input crop of every person in every frame and view,
-the person's selected joints projected into its heatmap, and a mask of the joints to train on.
+the person's harvested joints projected into its heatmap, a mask of the joints to train on and
+each one's weight.
 
     export_training_set(store_uri, session, "walk-train.zarr")
     ts = open_training_set("walk-train.zarr"); ts["crops"][f, c, p]  # (S, S, 3) uint8 RGB
@@ -13,8 +14,10 @@ arrays)::
     targets      (frame, camera, person, joint, 2) float32  u, v heatmap pixels (H = heatmap_size, 64)
                                                             of the person's harvested mean projected
                                                             into its crop's heatmap
-    mask         (frame, camera, person, joint)    bool     train on this joint: selected, in front of
-                                                            the camera, inside the heatmap
+    mask         (frame, camera, person, joint)    bool     train on this joint: selection weight > 0, in
+                                                            front of the camera, inside the heatmap
+    weight       (frame, camera, person, joint)    float32  the joint's selection weight in (0, 1] where
+                                                            mask, 0 elsewhere: its loss term's factor
     rois         (frame, camera, person, 2, 3)     float64  image pixel -> heatmap pixel affine of the
                                                             person's crop (the store's)
     crop_affine  (frame, camera, person, 2, 3)     float64  image pixel -> crop pixel affine
@@ -26,7 +29,7 @@ arrays)::
 Each person's crop is its own (`person_rois`: a one-subject round's tracked crop, a multi-person
 video round's crop of the person's 2D detection); a one-subject round has one person. Where a
 person is absent or not in a view, its rois, crop_affine and targets there are NaN, its mask False
-and its crop 0 (never read). Crop and heatmap: heatmap cell u covers normalised crop coordinate
+its weight 0 and its crop 0 (never read). Crop and heatmap: heatmap cell u covers normalised crop coordinate
 (u + offset) / H (harvest_tasks.heatmaps.registry), so crop pixel p = (S / H) (u + offset) - 0.5
 (pixel centres at integers in both) and `crop_affine` = (S / H) * rois with that shift.
 `heatmap_offset` is the round's model's (BlazePose 0, cell centres 0.5), 0.5 when the round's
@@ -61,8 +64,9 @@ from harvest_tasks.session.loading import Session
 from harvest_tasks.store.reads import read_array
 from harvest_tasks.products.rounds import read_finished_round
 
-FORMAT_VERSION = 2
-ARRAYS = ("crops", "targets", "mask", "rois", "crop_affine", "frames", "person_ids")  # format 1: all but person_ids
+FORMAT_VERSION = 3
+# format 1: all but person_ids and weight; format 2: all but weight
+ARRAYS = ("crops", "targets", "mask", "weight", "rois", "crop_affine", "frames", "person_ids")
 DEFAULT_OFFSET = 0.5
 
 
@@ -116,16 +120,19 @@ def _check_target(out: Path) -> None:
     check_replaceable(out, "training set", _previous_export)
 
 
-def person_targets(session: Session, group, rois: np.ndarray, heatmap_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every person's selected mean projected into its crops' heatmaps, rois (F, P, C, 2, 3) ->
-    targets (F, P, C, J, 2) heatmap pixels, NaN where not seen, and mask (F, P, C, J)."""
+def person_targets(session: Session, group, rois: np.ndarray,
+                   heatmap_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every person's mean projected into its crops' heatmaps, rois (F, P, C, 2, 3) -> targets
+    (F, P, C, J, 2) heatmap pixels, NaN where not seen, mask (F, P, C, J) (selection weight > 0,
+    seen, inside the heatmap) and weight (F, P, C, J), the selection weight where mask, else 0."""
     mean = np.asarray(read_array(group["mean"]), np.float64)  # (F, P, J, 3)
     rows = mean.shape[:2]
     targets, valid = project_to_heatmaps(session.rig, mean.reshape(-1, *mean.shape[2:]),
                                          rois.reshape(-1, *rois.shape[2:]))  # one row per (frame, person)
     targets, valid = targets.reshape(*rows, *targets.shape[1:]), valid.reshape(*rows, *valid.shape[1:])
     inside = valid & (targets >= -0.5).all(-1) & (targets <= heatmap_size - 0.5).all(-1)
-    return targets, inside & np.asarray(read_array(group["selected"]), bool)[:, :, None]
+    weight = np.where(inside, np.asarray(read_array(group["selection_weight"]), np.float32)[:, :, None], 0.0)
+    return targets, weight > 0, weight.astype(np.float32)
 
 
 def export_training_set(store_uri: str | os.PathLike, session: Session, out: str | os.PathLike,
@@ -153,9 +160,9 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
     rows, persons = person_rows(group, np.arange(num_frames))
     present[rows, persons] = True
     rois[~present] = np.nan
-    targets, mask = person_targets(session, group, rois, heatmap_size)
+    targets, mask, weight = person_targets(session, group, rois, heatmap_size)
     # frame, camera, person: a frame's views are read once for all its people
-    rois, targets, mask = (np.swapaxes(a, 1, 2) for a in (rois, targets, mask))
+    rois, targets, mask, weight = (np.swapaxes(a, 1, 2) for a in (rois, targets, mask, weight))
     targets = targets.astype(np.float32)
     affines = crop_affine(rois, size, heatmap_size, offset)
     num_cameras, num_persons = rois.shape[1:3]
@@ -176,7 +183,8 @@ def export_training_set(store_uri: str | os.PathLike, session: Session, out: str
         })
         crops = written.create_array("crops", shape=(num_frames, num_cameras, num_persons, size, size, 3),
                                      dtype=np.uint8, chunks=(1, 1, 1, size, size, 3))
-        for name, values in (("targets", targets), ("mask", mask), ("rois", rois), ("crop_affine", affines)):
+        for name, values in (("targets", targets), ("mask", mask), ("weight", weight), ("rois", rois),
+                             ("crop_affine", affines)):
             written.create_array(name, data=values, chunks=(block_frames, *values.shape[1:]))
         written.create_array("frames", data=frames)
         written.create_array("person_ids", data=person_ids)
@@ -205,5 +213,5 @@ def open_training_set(path: str | os.PathLike) -> zarr.Group:
         raise ExportError(f"{path} is not a Harvest training set (format {FORMAT_VERSION})")
     if version != FORMAT_VERSION:
         raise ExportError(f"{path} is a training set of format {version}, this Harvest reads format {FORMAT_VERSION} "
-                          "(a person axis): export it again")
+                          "(selection weights): export it again")
     return group

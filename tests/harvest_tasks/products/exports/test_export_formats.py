@@ -32,6 +32,7 @@ from harvest_tasks.session.loading import load_session
 from harvest_tasks.store.errors import StoreError
 from harvest_tasks.products.rounds import read_finished_round
 from harvest_tasks.synthetic.scenes import make_synthetic_session
+from harvest_tasks.selection.rules import selection_weights_per_person
 from storage_schemas.configs import PipelineConfig
 
 NUM_FRAMES = 8
@@ -99,7 +100,12 @@ def test_coco_json_structure(finished, tmp_path):
             px = pixels_all[c, f]
             inside = (depth_all[c, f] > 0) & (px[:, 0] >= -0.5) & (px[:, 0] <= width - 0.5) \
                 & (px[:, 1] >= -0.5) & (px[:, 1] <= height - 0.5)
-            assert np.array_equal(v == 2, data.selected[f] & inside)
+            # an annotation wherever the selection weighs the joint, carrying its weight
+            weights = np.array(ann["keypoint_weights"])
+            assert np.array_equal(v == 2, (np.round(data.selection_weight[f], 6) > 0) & inside)
+            assert np.allclose(weights[v == 2], data.selection_weight[f][v == 2], atol=1e-6)
+            assert (weights[v == 0] == 0).all() and (weights <= 1).all()
+            assert not (data.selected[f] & inside & (v == 0)).any()  # every selected joint is one
             assert np.allclose(keypoints[v == 2, :2], px[v == 2], atol=0.006)
             assert ann["num_keypoints"] == int((v == 2).sum()) > 0
             x, y, w, h = ann["bbox"]
@@ -320,6 +326,48 @@ def test_export_round_dispatch_and_npz(finished, tmp_path):
         export_round("coco", finished["store"], "walk", tmp_path / "coco")
     with pytest.raises(ExportError, match="unknown export format"):
         export_round("fbx", finished["store"], "walk", tmp_path / "x")
+
+
+def test_npz_carries_the_stored_selection_weights(finished, tmp_path):
+    """End to end: the selection stage stored each joint's weight, the weights of its rule on the
+    stored covariances, and the npz carries them beside the paper's cut."""
+    group = zarr.open_group(f"{finished['store']}/walk.zarr/round-0", mode="r")
+    stored = group["selection_weight"][:]
+    assert stored.dtype == np.float32 and stored.shape == group["selected"].shape == (NUM_FRAMES, 1, 17)
+    config = PipelineConfig().selection
+    expected = selection_weights_per_person(config.rule, config.fraction, config.soft_band,
+                                            group["cov"][:].astype(np.float64), group["present"][:])
+    np.testing.assert_allclose(stored, expected, atol=1e-7)
+    selected = group["selected"][:]
+    assert (stored[selected] >= 0.5).all() and (stored[~selected] <= 0.5).all()
+    with np.load(export_round("npz", finished["store"], "walk", tmp_path / "walk.npz")) as data:
+        assert data["selection_weight"].dtype == np.float32
+        np.testing.assert_array_equal(data["selection_weight"], stored)
+        np.testing.assert_array_equal(data["selected"], selected)
+
+
+def test_a_round_from_before_the_weights_is_refused_then_recomputed_by_a_rerun(finished, tmp_path):
+    """A store written by selection stage version 2 (no selection_weight): every export refuses it
+    in one line; `harvest run` recomputes the selection stage alone and the export works."""
+    store = tmp_path / "store"
+    shutil.copytree(finished["store"], store)
+    round_path = store / "walk.zarr" / "round-0"
+    shutil.rmtree(round_path / "selection_weight")
+    group = zarr.open_group(str(round_path), mode="r+")
+    records = dict(group.attrs["stages"])
+    records["selection"] = {**records["selection"], "version": 2}
+    group.attrs["stages"] = records
+    with pytest.raises(StoreError, match="harvested before the selection weighed its joints") as err:
+        export_round("npz", str(store), "walk", tmp_path / "old.npz")
+    assert "\n" not in str(err.value) and not (tmp_path / "old.npz").exists()
+    ctx = stages.HarvestContext(finished["session"], str(store), PipelineConfig(chunk_frames=NUM_FRAMES))
+    ctx.begin_all()
+    pending = {stage: bool(ctx.begin(stage, ctx.num_chunks(stage))[1]) for stage in stages.STAGES}
+    assert pending == {stage: stage == "selection" for stage in stages.STAGES}
+    stages.selection_stage(ctx)
+    with np.load(export_round("npz", str(store), "walk", tmp_path / "new.npz")) as data:
+        np.testing.assert_array_equal(data["selection_weight"],
+                                      zarr.open_group(f"{finished['store']}/walk.zarr/round-0")["selection_weight"][:])
 
 
 @pytest.mark.parametrize("fmt", ["npz", "coco", "trc", "training-set", "bvh"])

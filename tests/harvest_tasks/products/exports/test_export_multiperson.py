@@ -74,7 +74,8 @@ def test_coco_has_one_annotation_per_visible_person_with_its_track_id(room, tmp_
             keypoints = np.array(ann["keypoints"], dtype=np.float64).reshape(-1, 3)
             pixels, inside = visible_in_view(camera, data.mean[f])
             labelled = keypoints[:, 2] == 2
-            assert np.array_equal(labelled, inside & data.selected[f])
+            assert np.array_equal(labelled, inside & (np.round(data.selection_weight[f], 6) > 0))
+            assert np.allclose(np.array(ann["keypoint_weights"])[labelled], data.selection_weight[f][labelled], atol=1e-6)
             assert np.allclose(keypoints[labelled, :2], pixels[labelled], atol=0.006)
             assert (keypoints[~labelled] == 0).all()
         assert len(COCO(str(paths[camera_name])).getAnnIds(catIds=[1])) == len(expected)

@@ -1,5 +1,5 @@
 """Training-set export: crops cut by the stored ROI affines out of real video files, targets in
-heatmap pixels, masks; heatmap-only sessions and unfinished rounds refused."""
+heatmap pixels, masks and weights; heatmap-only sessions and unfinished rounds refused."""
 
 import json
 import shutil
@@ -84,8 +84,12 @@ def test_training_set_round_trip(video_session, tmp_path):
     expected = apply_affine(data.rois[:, :, None], pixels)
     assert np.allclose(targets, expected, atol=1e-3)
     inside = ((expected >= -0.5) & (expected <= 63.5)).all(-1)
-    assert np.array_equal(mask, data.selected[:, None, :] & inside)
-    assert mask.any()
+    # every joint the selection weighs, carrying its weight
+    weight = group["weight"][:, :, 0]
+    assert weight.dtype == np.float32
+    assert np.array_equal(mask, (data.selection_weight[:, None, :] > 0) & inside)
+    assert np.allclose(weight, np.where(mask, data.selection_weight[:, None, :], 0.0), atol=1e-7)
+    assert mask.any() and ((weight > 0) & (weight < 1)).any()  # some joints in the soft band
 
     # crops: at crop pixel 4 (u + 0.5) - 0.5 of each painted joint lies that joint's colour
     checked = 0
@@ -157,8 +161,8 @@ def test_training_set_replaces_an_earlier_one_but_never_a_file_it_did_not_write(
     out = tmp_path / "walk-train.zarr"
     export_training_set(video_session["store"], video_session["session"], out)
     written = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
-    assert {p.name for p in out.iterdir()} == {"zarr.json", "crops", "targets", "mask", "rois", "crop_affine",
-                                                "frames", "person_ids"}
+    assert {p.name for p in out.iterdir()} == {"zarr.json", "crops", "targets", "mask", "weight", "rois",
+                                                "crop_affine", "frames", "person_ids"}
     export_training_set(video_session["store"], video_session["session"], out)  # its own: replaced whole
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == written
     (out / added).write_text("the user's")

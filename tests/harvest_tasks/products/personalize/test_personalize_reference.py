@@ -131,6 +131,7 @@ def _round(group, mean, selected, rois=None, frame_stop=None):
     r = round_group(group, 0)
     r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
     r.create_array("selected", data=selected[:, None])
+    r.create_array("selection_weight", data=np.asarray(selected, np.float32)[:, None])  # soft_band 0's weights
     if rois is not None:
         r.create_array("rois", data=rois)
     r.attrs.update({"frame_start": 0, "frame_stop": frame_stop or len(mean), "evidence": "subject"})

@@ -55,7 +55,8 @@ def _people(rng):
         peaks[f, p, c] = np.concatenate([pixels[f, p, c] + rng.normal(0, 2.0, (J, 2)), rng.uniform(0.2, 1, (J, 1))], -1)
     selected = (rng.random((F, P, J)) < 0.7) & present[..., None]
     return {"mean": mean.astype(np.float32), "cov": np.broadcast_to(0.01 * np.eye(3), (F, P, J, 3, 3)).copy(),
-            "selected": selected, "peaks": peaks.astype(np.float32), "present": present, "members": members,
+            "selected": selected, "selection_weight": selected.astype(np.float32),  # soft_band 0's weights
+            "peaks": peaks.astype(np.float32), "present": present, "members": members,
             "crop_rois": crop_rois, "persons": np.array([[IDS[0], 0, F - 1, F], [IDS[1], 0, F - 1, F - 1]], np.int64)}
 
 
@@ -85,7 +86,8 @@ def rooms(tmp_path_factory):
     arrays = _people(rng)
     two = _write_round(str(root / "two"), session, arrays, (F, C, K, J, 64, 64))
     rois = np.take_along_axis(arrays["crop_rois"], arrays["members"][:, 0, :, None, None, None].astype(int), 2)[:, :, 0]
-    one_arrays = {name: arrays[name][:, :1] for name in ("mean", "cov", "selected", "peaks", "present")}
+    one_arrays = {name: arrays[name][:, :1] for name in ("mean", "cov", "selected", "selection_weight", "peaks",
+                                                             "present")}
     one = _write_round(str(root / "one"), session, {**one_arrays, "rois": rois}, (F, C, J, 64, 64))
     sources = [open_frames(session.root / session.manifest.videos[c]) for c in session.camera_names]
     images = np.stack([s.read(range(F), channels="bgr") for s in sources], axis=1)  # (F, C, H, W, 3)

@@ -145,7 +145,9 @@ def _tiny_harvested_session(tmp_path, rig, num_frames=12):
     pixels = np.moveaxis(rig.project(mean), 0, 1)
     r = round_group(group, 0)
     r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
-    r.create_array("selected", data=(rng.random((num_frames, J)) < 0.7)[:, None])
+    selected = rng.random((num_frames, J)) < 0.7
+    r.create_array("selected", data=selected[:, None])
+    r.create_array("selection_weight", data=selected.astype(np.float32)[:, None])  # soft_band 0's weights
     r.create_array("rois", data=np.stack([[person_roi(pixels[f, c], 64) for c in range(4)] for f in range(num_frames)]))
     for stage in ("ps", "selection"):
         r.create_array(f"done/{stage}", data=np.ones(1, bool))
