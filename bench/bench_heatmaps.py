@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
 
     stats: dict = {}
     started, cpu_started = time.perf_counter(), _cpu_seconds()
-    heatmaps, rois, state = infer_heatmaps(sources, session.rig, frames, model, None, config, stats=stats)
+    heatmaps, rois, state = infer_heatmaps(sources, session.rig, frames, model, None, config, stats=stats,
+                                           fps=session.manifest.fps)
     seconds, cpu_seconds = time.perf_counter() - started, _cpu_seconds() - cpu_started
     store_seconds = write_to_store(heatmaps, rois, config.noise_floor, PipelineConfig().chunk_frames)
     summary = triangulation_summary(session.rig, heatmaps, rois)
@@ -121,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
         "ms_per_frame_by_part": {k: round(1000 * v / num_frames, 2) for k, v in parts.items()},
         "model_ms_per_crop": round(1000 * parts["model"] / max(crops_run, 1), 2),
         "tracking": {k: stats[k] for k in ("bootstraps", "bootstrap_failures", "redetections", "rejected_jumps",
-                                            "lost_frames", "detector_runs", "crops")},
+                                            "lost_frames", "rebootstrap_vetoed", "rebootstrap_ambiguous",
+                                            "detector_runs", "crops")},
         "tracking_at_end": bool(state.tracking),
         "triangulation": summary.figures(),
     }

@@ -96,6 +96,7 @@ def _model_heatmap_reader(ctx: RoundContext, model, todo: list[int]) -> Iterator
         frames = ctx.plan.session_frames(chunk)
         block, block_rois, _ = infer_heatmaps(
             sources, session.rig, frames, model, state, ctx.config.heatmaps, prefetch=prefetch,
+            fps=session.manifest.fps,
             progress=lambda d, t: ctx.progress(f"heatmaps frames {frames.start}-{frames.stop - 1}", d, t))
         block = block[:, :, joints]
         check_heatmap_values(block, frames.start, session.camera_names, session.skeleton.joint_names)

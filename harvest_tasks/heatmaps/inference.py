@@ -132,6 +132,7 @@ def infer_heatmaps(
     detector=None,
     stats: dict | None = None,
     prefetch: FramePrefetch | None = None,
+    fps: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, TrackerState]:
     """Heatmaps (F, C, J, H, W) float16 and rois (F, C, 2, 3) float64 of `frames`, and the tracker state
     after the last frame.
@@ -147,6 +148,9 @@ def infer_heatmaps(
     hold more after them, and stays open): a caller running several blocks of frames one after the
     other keeps one decoder thread going across them, so the next block's first frames decode
     while this one's results are stored. None: one of its own, for `frames` alone.
+
+    fps: the videos' frames per second (None: unknown), for the tracker's re-bootstraps: how far
+    the subject can have moved since it was last tracked.
     """
     num_cameras = len(rig)
     if len(sources) != num_cameras:
@@ -158,7 +162,8 @@ def infer_heatmaps(
                 raise VideoError(f"camera {camera}: frames {min(frames)}..{max(frames)} asked, {source.path} has "
                                  f"{source.num_frames} readable frames (0..{source.num_frames - 1})")
     state = TrackerState.coerce(tracker_state, num_cameras)
-    tracker = Tracker(rig, model, [s.size for s in sources], config.crop_margin, params, detector, images_bgr=True)
+    tracker = Tracker(rig, model, [s.size for s in sources], config.crop_margin, params, detector, images_bgr=True,
+                      fps=fps)
     size, hm, joints = model.input_size, model.heatmap_size, model.num_joints
     heatmaps = np.zeros((len(frames), num_cameras, joints, hm, hm), np.float16)
     rois = np.zeros((len(frames), num_cameras, 2, 3), np.float64)

@@ -1,27 +1,65 @@
-"""Which of every view's person detections are the subject, at a bootstrap: the detections of
-the one person that most views agree on in 3D (`choose_subject`).
+"""Which of every view's person detections are the subject, at a bootstrap (`choose_subject`).
 
 Each detection gives its mid-hip and mid-shoulder (`detection_points`); each pair of detections
 in two views proposes those two points in 3D, every view votes with its detection closest to the
 proposal's projection (within `consistency` torso lengths), and the voters of a proposal are
-refitted until they stop changing. The subject is the person with the most votes or, when a
-previous pose is known, the agreeing person nearest to it: bystanders are never preferred over
-the person tracked so far.
+refitted until they stop changing: the agreeing people.
+
+Without a previous subject (the first frame, a chunk started afresh) the subject is the strongest
+agreeing person: the most views, then the highest summed detection scores. At a re-bootstrap with
+a known previous subject (`SubjectPath`: its mid-hip and mid-shoulder in the frames it was last
+tracked in, and the gap since), the identity model decides which agreeing person continues it
+(`harvest_tasks.identity.continue_identity`: the path's prediction across the gap, no move faster
+than a person's `max_speed`, the gate and the ambiguity margin of the tracklets), so a bystander
+nearer the subject's last place but too far to have walked there is not taken. Where every
+person is vetoed, or a second is within the margin of the chosen one, the strongest is taken, as
+without a previous subject; `SubjectChoice` says which happened.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from itertools import combinations
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from harvest_tasks.geometry.camera import CameraGroup
+from harvest_tasks.identity.continuation import Continuation, continue_identity
+from storage_schemas.configs import TrackingConfig
 
 if TYPE_CHECKING:
     from harvest_tasks.heatmaps.models.blazepose_detector import PoseDetection
 
-__all__ = ["detection_points", "choose_subject"]
+__all__ = ["detection_points", "choose_subject", "SubjectChoice", "SubjectPath"]
+
+
+@dataclass(frozen=True)
+class SubjectPath:
+    """The subject tracked before a bootstrap: its (mid-hip, mid-shoulder) in the consecutive
+    frames it was last tracked in, the last of them `gap` (>= 1) frames before the bootstrap's."""
+
+    torso: np.ndarray  # (L, 2, 3) world units, NaN where unknown
+    gap: int
+
+
+@dataclass(frozen=True)
+class SubjectChoice:
+    """One detection per agreeing view of the chosen person (empty where no two views agree), and
+    the identity model's decision where a previous subject was known (None otherwise)."""
+
+    detections: dict[int, "PoseDetection"]
+    continuation: Continuation | None = None
+
+    @property
+    def vetoed(self) -> bool:
+        """A previous subject was known and no agreeing person could continue it."""
+        return self.continuation is not None and self.continuation.chosen is None
+
+    @property
+    def ambiguous(self) -> bool:
+        """A previous subject was known and two agreeing people were within the margin of it."""
+        return self.continuation is not None and self.continuation.ambiguous
 
 
 def detection_points(d: "PoseDetection", size: tuple[int, int]) -> np.ndarray:
@@ -53,9 +91,12 @@ def _triangulate_votes(rig: CameraGroup, points, votes) -> np.ndarray:
 
 
 def choose_subject(rig: CameraGroup, sizes: Sequence[tuple[int, int]], detections: list[list["PoseDetection"]],
-                   prior: np.ndarray | None, consistency: float) -> dict[int, "PoseDetection"]:
-    """One detection per agreeing view: the cross-view consistent person (closest to `prior`
-    (3,), the previous mid-torso point, when given). Empty when no two views agree.
+                   consistency: float, previous: SubjectPath | None = None, fps: float | None = None,
+                   identity: TrackingConfig = TrackingConfig()) -> SubjectChoice:
+    """One detection per agreeing view of the subject: the agreeing person who continues
+    `previous` by the identity model (`identity` its thresholds, `fps` the video's frames per
+    second), or the strongest where there is no previous subject, where every person is vetoed
+    and where the continuation is ambiguous (module doc). Empty when no two views agree.
 
     Every pair of detections in two views proposes (mid-hip, mid-shoulder) in 3D; each view
     votes with its closest detection; a proposal's voters are refitted and re-vote until
@@ -65,7 +106,7 @@ def choose_subject(rig: CameraGroup, sizes: Sequence[tuple[int, int]], detection
     proposals = [(a, i, b, j) for a, b in combinations(range(num_cameras), 2)
                  for i in range(len(points[a])) for j in range(len(points[b]))]
     if not proposals:
-        return {}
+        return SubjectChoice({})
     observed = np.full((num_cameras, len(proposals), 2, 2), np.nan)
     for n, (a, i, b, j) in enumerate(proposals):
         observed[a, n], observed[b, n] = points[a][i], points[b][j]
@@ -98,20 +139,26 @@ def choose_subject(rig: CameraGroup, sizes: Sequence[tuple[int, int]], detection
             key = tuple(sorted((c, k) for c, (k, _) in votes.items()))
             people[key] = (_triangulate_votes(rig, points, votes), votes)
     if not people:
-        return {}
+        return SubjectChoice({})
 
     def strength(item) -> tuple:
         _, votes = item
         total = sum(detections[c][k].score for c, (k, _) in votes.items())
         return (len(votes), total, -sum(e for _, e in votes.values()))
 
+    def chosen_detections(votes: dict) -> dict[int, "PoseDetection"]:
+        return {c: detections[c][k] for c, (k, _) in votes.items()}
+
     items = list(people.values())
-    if prior is not None and np.isfinite(prior).all():
-        def key(item):
-            x, votes = item
-            distance = float(np.linalg.norm(x.mean(0) - prior))
-            return (distance + 0.25 * (num_cameras - len(votes)),) + tuple(-v for v in strength(item))
-        _, chosen = min(items, key=key)
-    else:
-        _, chosen = max(items, key=strength)
-    return {c: detections[c][k] for c, (k, _) in chosen.items()}
+    _, strongest = max(items, key=strength)
+    if previous is None:
+        return SubjectChoice(chosen_detections(strongest))
+    # Two proposals that share a view's detection are two readings of it, not two people: only
+    # proposals with no detection in common can make the continuation ambiguous.
+    voters = [{(c, k) for c, (k, _) in votes.items()} for _, votes in items]
+    distinct = np.array([[not (a & b) for b in voters] for a in voters])
+    decision = continue_identity(previous.torso, previous.gap, np.stack([x for x, _ in items]), fps, identity,
+                                 distinct)
+    if decision.chosen is None or decision.ambiguous:
+        return SubjectChoice(chosen_detections(strongest), decision)
+    return SubjectChoice(chosen_detections(items[decision.chosen][1]), decision)

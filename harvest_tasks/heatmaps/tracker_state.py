@@ -1,5 +1,5 @@
 """The 3D tracker's thresholds (`TrackingParams`) and its state between frames and chunks
-(`TrackerState`): the subject's latest 3D pose, its velocity, and which views see it. A chunk
+(`TrackerState`): the subject's latest 3D poses, its velocity, and which views see it. A chunk
 resumes the tracking from the state the previous one left (`harvest_tasks/heatmaps/tracking.py`),
 or from one rebuilt from stored heatmaps (`heatmap_triangulation.tracker_state_from_heatmaps`).
 """
@@ -37,7 +37,10 @@ class TrackingParams:
 class TrackerState:
     """The subject's latest 3D pose and which views see it.
 
-    `frame`: frame of `joints3d` (-1: none yet). `lost`: frames since the last accepted pose.
+    `frame`: frame of `joints3d` (-1: none yet). `path`: the poses of the consecutive frames
+    frame - L + 1 .. frame it was tracked in since its last bootstrap (the last is `joints3d`),
+    None where only `joints3d` is known (a state rebuilt from a stored frame): what a re-bootstrap
+    predicts the subject from (`recent_poses`). `lost`: frames since the last accepted pose.
     `view_ok[c]`: view c had the subject in its last frame. `detected[c]`: last frame a
     re-detection ran in view c.
     """
@@ -45,6 +48,7 @@ class TrackerState:
     num_cameras: int
     frame: int = -1
     joints3d: np.ndarray | None = None  # (J, 3), NaN where unknown
+    path: np.ndarray | None = None  # (L, J, 3)
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world units per frame
     view_ok: np.ndarray | None = None  # (C,) bool
     detected: np.ndarray | None = None  # (C,) int
@@ -58,10 +62,18 @@ class TrackerState:
         self.velocity = np.asarray(self.velocity, np.float64).reshape(3)
         if self.joints3d is not None:
             self.joints3d = np.asarray(self.joints3d, np.float64).reshape(-1, 3)
+        if self.path is not None:
+            self.path = np.asarray(self.path, np.float64).reshape(-1, *self.joints3d.shape)
 
     @property
     def has_pose(self) -> bool:
         return self.joints3d is not None and bool(np.isfinite(self.joints3d).all(-1).any())
+
+    @property
+    def recent_poses(self) -> np.ndarray:
+        """(L, J, 3) the subject's poses in its last L consecutive tracked frames, ending at
+        `frame`; (1, J, 3) `joints3d` alone where no path was kept."""
+        return self.path if self.path is not None else self.joints3d[None]
 
     @property
     def tracking(self) -> bool:
@@ -81,5 +93,6 @@ class TrackerState:
         if state.num_cameras != num_cameras:
             raise HarvestError(f"tracker state is for {state.num_cameras} cameras, the rig has {num_cameras}")
         return replace(state, joints3d=None if state.joints3d is None else state.joints3d.copy(),
+                       path=None if state.path is None else state.path.copy(),
                        view_ok=state.view_ok.copy(), detected=state.detected.copy())
 

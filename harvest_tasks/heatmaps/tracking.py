@@ -2,11 +2,14 @@
 
 * Bootstrap (first frame, or when the subject is lost): the BlazePose detector runs on every view;
   each pair of views proposes 3D points (mid-hip, mid-shoulder) from a pair of detections, every
-  view votes with its closest detection, and the subject is the proposal most views agree on --
-  or, when there is a previous 3D estimate, the agreeing proposal closest to it (bystanders are
-  never preferred over the person tracked so far; `subject_choice.py`). The heatmap model then
-  runs on the chosen detections' crops and robust triangulation of their peaks
-  (`heatmap_triangulation.py`) gives the first 3D pose.
+  view votes with its closest detection, and the subject is the proposal most views agree on
+  (then the stronger detections) -- or, at a re-bootstrap with a previous 3D estimate, the
+  agreeing proposal the identity model says continues the subject's recent path across the gap
+  (`harvest_tasks.identity.continue_identity`: its prediction, no move faster than `max_speed`,
+  the gate and the ambiguity margin), the strongest again where every proposal is vetoed or the
+  choice is ambiguous (counted as `rebootstrap_vetoed`, `rebootstrap_ambiguous`;
+  `subject_choice.py`). The heatmap model then runs on the chosen detections' crops and robust
+  triangulation of their peaks (`heatmap_triangulation.py`) gives the first 3D pose.
 * Tracking: the crops of the next frames come from the current 3D pose (extrapolated with its
   velocity) projected into every view: a square around the projected joints' box with
   `crop_margin` of its size added on every side, turned so the body is upright (hips below
@@ -16,7 +19,7 @@
   re-detected (its crop is taken from a detection consistent with the 3D pose, when one is); when
   fewer than two views keep the subject, when too few joints triangulate, or when the pose jumps by
   more than `max_jump` world units per frame (median over joints), the next frame bootstraps again,
-  preferring the previous pose.
+  from the subject's poses in the consecutive frames it was last tracked in (`TrackerState.path`).
 
 ROIs follow docs/formats.md, Heatmap convention: a 2x3 affine A with [u, v] = A @ [x, y, 1] from
 image pixels (OpenCV, pixel centres at integers) to heatmap pixels; the crops themselves are
@@ -38,8 +41,9 @@ from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.geometry.crops import Roi, crop_images, heatmap_affine, image_roi, roi_from_points
 from harvest_tasks.heatmaps.heatmap_triangulation import FrameEstimate, triangulate_heatmaps
 from harvest_tasks.heatmaps.shared_models import load_detector
-from harvest_tasks.heatmaps.subject_choice import choose_subject, detection_points
+from harvest_tasks.heatmaps.subject_choice import SubjectChoice, SubjectPath, choose_subject, detection_points
 from harvest_tasks.heatmaps.tracker_state import TrackerState, TrackingParams
+from storage_schemas.configs import TrackingConfig
 
 if TYPE_CHECKING:
     from harvest_tasks.heatmaps.heatmap_model import HeatmapModel
@@ -68,11 +72,17 @@ def _joint_index(joint_names: Sequence[str], names: Sequence[str]) -> list[int]:
 # --------------------------------------------------------------------------- the tracker
 
 class Tracker:
-    """3D-guided person localisation over a rig; the state lives in `TrackerState`."""
+    """3D-guided person localisation over a rig; the state lives in `TrackerState`.
+
+    fps: the video's frames per second (None: `identity.assumed_fps`), and `identity` the identity
+    model's thresholds, for a re-bootstrap's choice of who continues the subject. They are the
+    defaults, not the session's `persons.tracking`: that setting keys the persons stage, not the
+    heatmaps this tracker crops."""
 
     def __init__(self, rig: CameraGroup, model: "HeatmapModel", image_sizes: Sequence[tuple[int, int]],
                  crop_margin: float = 0.25, params: TrackingParams | None = None,
-                 detector: "BlazePoseDetector | None" = None, images_bgr: bool = False):
+                 detector: "BlazePoseDetector | None" = None, images_bgr: bool = False,
+                 fps: float | None = None, identity: TrackingConfig = TrackingConfig()):
         self.rig = rig
         self.model = model
         self.sizes = [tuple(int(v) for v in s) for s in image_sizes]
@@ -82,11 +92,14 @@ class Tracker:
         self.params = params or TrackingParams()
         self._detector = detector
         self.images_bgr = images_bgr  # the images handed to bootstrap / redetect are OpenCV BGR
+        self.fps = fps
+        self.identity = identity
         names = list(model.joint_names)
         self.hips = _joint_index(names, ("left_hip", "right_hip"))
         self.shoulders = _joint_index(names, ("left_shoulder", "right_shoulder"))
         self.stats = {"bootstraps": 0, "bootstrap_failures": 0, "redetections": 0, "rejected_jumps": 0,
-                      "lost_frames": 0, "detector_runs": 0, "detect_s": 0.0}
+                      "lost_frames": 0, "rebootstrap_vetoed": 0, "rebootstrap_ambiguous": 0,
+                      "detector_runs": 0, "detect_s": 0.0}
 
     @property
     def num_cameras(self) -> int:
@@ -188,6 +201,10 @@ class Tracker:
             new.velocity = np.zeros(3)
         _, visible = self.project_pose(filled)
         was_ok = state.view_ok.copy()
+        consecutive = state.has_pose and state.lost == 0 and frame == state.frame + 1
+        # velocity_frames + 1 poses: all a re-bootstrap's prediction reads of the path.
+        new.path = (np.concatenate([state.recent_poses[-self.identity.velocity_frames:], filled[None]])
+                    if consecutive else filled[None])
         new.joints3d = filled
         new.frame = frame
         new.lost = 0
@@ -243,10 +260,21 @@ class Tracker:
                 overrides[c] = best.to_roi(*self.sizes[c])
         return overrides
 
-    def choose_subject(self, detections: list[list["PoseDetection"]], prior: np.ndarray | None) -> dict[int, "PoseDetection"]:
-        """One detection per agreeing view, by this tracker's rig, image sizes and `consistency`
-        (`subject_choice.choose_subject`). Empty when no two views agree."""
-        return choose_subject(self.rig, self.sizes, detections, prior, self.params.consistency)
+    def subject_path(self, state: TrackerState, frame: int) -> SubjectPath | None:
+        """What a bootstrap at `frame` knows of the subject tracked before it: the (mid-hip,
+        mid-shoulder) of its recent poses, the points the detections give; None without a pose,
+        or where the model has no hips or shoulders."""
+        if not (state.has_pose and self.hips and self.shoulders):
+            return None
+        torso = np.stack([np.stack([self._mid(pose, self.hips), self._mid(pose, self.shoulders)])
+                          for pose in state.recent_poses])
+        return SubjectPath(torso, max(frame - state.frame, 1))
+
+    def choose_subject(self, detections: list[list["PoseDetection"]], previous: SubjectPath | None) -> SubjectChoice:
+        """One detection per agreeing view, by this tracker's rig, image sizes, `consistency`, fps
+        and identity thresholds (`subject_choice.choose_subject`). Empty when no two views agree."""
+        return choose_subject(self.rig, self.sizes, detections, self.params.consistency, previous, self.fps,
+                              self.identity)
 
     def bootstrap(self, state: TrackerState, frame: int, images: Sequence[np.ndarray]) -> tuple[TrackerState, list[Roi] | None]:
         """Find the subject at `frame` from detections in every view.
@@ -257,11 +285,10 @@ class Tracker:
         self.stats["bootstraps"] += 1
         detections = [self._detect(image) for image in images]
         state.detected[:] = frame
-        prior = None
-        if state.has_pose:
-            prior = np.nanmean(np.concatenate([state.joints3d[self.hips], state.joints3d[self.shoulders]]), axis=0) \
-                if self.hips and self.shoulders else np.nanmean(state.joints3d, axis=0)
-        chosen = self.choose_subject(detections, prior)
+        choice = self.choose_subject(detections, self.subject_path(state, frame))
+        self.stats["rebootstrap_vetoed"] += choice.vetoed
+        self.stats["rebootstrap_ambiguous"] += choice.ambiguous
+        chosen = choice.detections
         if chosen:
             views = sorted(chosen)
             rois = [chosen[c].to_roi(*self.sizes[c]) for c in views]
@@ -275,6 +302,7 @@ class Tracker:
             if self._estimate_ok(estimate):
                 new = TrackerState.coerce(state, self.num_cameras)
                 new.joints3d, new.frame, new.lost = estimate.points3d, frame, 0
+                new.path = None  # a new path starts here, as the velocity does
                 new.velocity = np.zeros(3)
                 new.view_ok = mask & (estimate.view_joints >= self.params.min_view_joints)
                 return new, None

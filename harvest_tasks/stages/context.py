@@ -28,7 +28,7 @@ from harvest_tasks.store.uris import session_uri
 from harvest_tasks.store.schema import PERSON_STAGES, ArraySpec, person_stage_arrays
 from storage_schemas.configs import PipelineConfig
 
-STAGE_VERSIONS = {"evidence": 2, "persons": 3, "cubes": 3, "limbs": 2, "ps": 2, "selection": 3}
+STAGE_VERSIONS = {"evidence": 3, "persons": 3, "cubes": 3, "limbs": 2, "ps": 2, "selection": 3}
 STAGES = tuple(STAGE_VERSIONS)
 CHUNKED_STAGES = ("evidence", "ps")
 Progress = Callable[[str, int, int], None]
