@@ -10,10 +10,12 @@ agreeing person: the most views, then the highest summed detection scores. At a 
 a known previous subject (`SubjectPath`: its mid-hip and mid-shoulder in the frames it was last
 tracked in, and the gap since), the identity model decides which agreeing person continues it
 (`harvest_tasks.identity.continue_identity`: the path's prediction across the gap, no move faster
-than a person's `max_speed`, the gate and the ambiguity margin of the tracklets), so a bystander
-nearer the subject's last place but too far to have walked there is not taken. Where every
-person is vetoed, or a second is within the margin of the chosen one, the strongest is taken, as
-without a previous subject; `SubjectChoice` says which happened.
+than a person's `max_speed`, the gate and the ambiguity margin of the tracklets), so neither a
+bystander off the subject's path (however near its last place) nor one who could not have got
+there in the gap is taken over it. Two proposals sharing a view's detection are two readings of
+it, not two people, and do not make the choice ambiguous. Where every person is vetoed, or
+another is within the margin of the chosen one, the strongest is taken, as without a previous
+subject; `SubjectChoice` says which happened.
 """
 
 from __future__ import annotations
