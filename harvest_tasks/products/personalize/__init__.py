@@ -8,7 +8,7 @@ annotations, then harvest again with it.
 
 Pieces: `targets` (projected annotations -> Gaussian heatmaps, the four ablation arms), `crops`
 (the model's crops rebuilt from the stored ROIs), `augment` (rotation, scale, flip with joint swap),
-`finetune` (masked MSE, RMSprop), `rounds` (hold-out split, versioned cached checkpoints),
+`finetune` (MSE weighted by each joint's selection weight, RMSprop), `rounds` (hold-out split, versioned cached checkpoints),
 `evaluate` (held-out leave-one-camera-out 2D error, reprojection error, camera agreement and
 limb-length stability).
 """
@@ -39,6 +39,7 @@ from harvest_tasks.products.personalize.targets import (
     gaussian_heatmaps,
     project_to_heatmaps,
     training_selection,
+    training_weights,
     view_annotations,
 )
 
@@ -48,5 +49,5 @@ __all__ = [
     "fine_tune", "gaussian_heatmaps", "heldout_figures", "limb_stability_pct", "loco_errors", "masked_heatmap_loss",
     "models_dir", "next_round_config", "personalize_round", "project_to_heatmaps", "read_context_crops",
     "reprojection_errors", "spec_with_checkpoint", "split_frames", "training_selection", "training_step",
-    "view_annotations",
+    "training_weights", "view_annotations",
 ]

@@ -27,9 +27,10 @@ def augmentation_affine(input_size: int, rotation_deg: float = 0.0, scale: float
     return np.hstack([linear, offset[:, None]])
 
 
-def augment_sample(context_image: np.ndarray, input_size: int, points: np.ndarray, mask: np.ndarray,
+def augment_sample(context_image: np.ndarray, input_size: int, points: np.ndarray, weight: np.ndarray,
                    affine: np.ndarray, flip: bool, flip_permutation: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One augmented crop (S, S, 3), its joints (J, 2) in augmented crop indices and mask (J,).
+    """One augmented crop (S, S, 3), its joints (J, 2) in augmented crop indices and their weights
+    (J,) (a copy, of the dtype given: a bool mask or float weights), permuted with the joints.
 
     context_image: the sample's context crop (Sc, Sc, 3), centred on the crop (context index = crop
     index + (Sc - S) / 2). points: (J, 2) crop indices. `affine` from `augmentation_affine`; `flip`
@@ -41,11 +42,11 @@ def augment_sample(context_image: np.ndarray, input_size: int, points: np.ndarra
     context_to_out[:, 2] -= affine[:, :2] @ np.array([shift, shift])
     image = warp(context_image, context_to_out, input_size)
     moved = np.asarray(points, np.float64) @ affine[:, :2].T + affine[:, 2]
-    mask = np.asarray(mask, bool).copy()
+    weight = np.array(weight)
     if flip:
         perm = np.asarray(flip_permutation)
-        moved, mask = moved[perm], mask[perm]
-    return image, moved, mask
+        moved, weight = moved[perm], weight[perm]
+    return image, moved, weight
 
 
 def draw_augmentation(rng, rotation_deg: float, scale: float, flip: bool) -> tuple[float, float, bool]:

@@ -9,7 +9,8 @@ Files (beside the session's zarr store, like the report)::
     <store>/<session_id>.models/round-<k+1>.json         the latest of those records
 
 The fine-tuning sees the fine-tune frames only: their crops, and for `ps-sel` the selection
-re-ranked over them (`training_selection`), not the round's stored one, which ranks every frame.
+weights re-ranked over them (`training_weights`), not the round's stored ones, which rank every
+frame; each joint's loss term is multiplied by its weight.
 
 The key hashes round k's annotations of every person (means, covariances, selection, peaks, crops, presence),
 the stage keys that produced them, the split and the `PersonalizeConfig`: rerunning with the same
@@ -39,7 +40,7 @@ from storage_schemas.file_names import safe_file_name
 from harvest_tasks.products.personalize.config import PersonalizeConfig
 from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.finetune import TrainingSet, fine_tune
-from harvest_tasks.products.personalize.targets import training_selection, view_annotations
+from harvest_tasks.products.personalize.targets import training_selection, training_weights, view_annotations
 from harvest_tasks.products.report._io import join, read_bytes, write_bytes
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.store.done import stage_record
@@ -54,7 +55,7 @@ __all__ = [
 
 # bumped when the fine-tuning maths changes: old checkpoints are retrained (2: ps-sel's selection
 # ranked over the fine-tune frames only)
-PERSONALIZE_VERSION = 2
+PERSONALIZE_VERSION = 3
 
 Progress = Callable[[str, int, int], None]
 
@@ -72,7 +73,8 @@ class PersonalizeResult(BaseModel):
     annotations: int  # view-joints that carried a target
     train_frames: list[int]
     heldout_frames: list[int]
-    selection: dict = {}  # the ps-sel selection's rule, fraction, the frames it ranked, joints selected
+    # the ps-sel selection's rule, fraction, soft band, the frames it ranked, joints selected, weights' sum
+    selection: dict = {}
     reused: bool
     figures: dict = {}
 
@@ -115,7 +117,8 @@ def check_personalizable(session: Session) -> None:
 
 # Every person's annotations and crops, and who is where (the arrays a round has of these); the
 # covariances rank the fine-tune frames' selection.
-ANNOTATION_ARRAYS = ("mean", "cov", "selected", "peaks", "rois", "present", "members", "crop_rois")
+ANNOTATION_ARRAYS = ("mean", "cov", "selected", "selection_weight", "peaks", "rois", "present", "members",
+                     "crop_rois")
 
 
 def _annotation_key(group, frames_train: np.ndarray, config: PersonalizeConfig, base_sha: str, lr: float,
@@ -173,8 +176,9 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
     num_frames = group["mean"].shape[0]
     train, heldout = split_frames(num_frames, pconfig)
     selected = training_selection(group, train, config.selection)
+    weights = training_weights(group, train, config.selection)
     annotations = view_annotations(group, session.rig, train, pconfig.arm, model.heatmap_size, pconfig.hm_fraction,
-                                   selected=selected)
+                                   weights=weights)
     if annotations.count < pconfig.min_annotations:
         raise HarvestError(f"session {sid} round {round_index}: {annotations.count} {pconfig.arm} annotations on the "
                          f"{len(train)} fine-tune frames, fewer than min_annotations={pconfig.min_annotations}: "
@@ -215,7 +219,7 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
     keep = annotations.mask.reshape(-1, annotations.mask.shape[-1]).any(-1)  # views with at least one target
     data = TrainingSet.from_heatmap_points(
         contexts.reshape(-1, *contexts.shape[2:])[keep], annotations.uv.reshape(-1, *annotations.uv.shape[2:])[keep],
-        annotations.mask.reshape(-1, annotations.mask.shape[-1])[keep], model.input_size, model.heatmap_size,
+        annotations.weight.reshape(-1, annotations.weight.shape[-1])[keep], model.input_size, model.heatmap_size,
         model.heatmap_offset, session.skeleton.flip_permutation)
     del contexts
     figures = fine_tune(model.module, data, pconfig, device, progress, logits=model.outputs_logits,
@@ -234,7 +238,8 @@ def personalize_round(session: Session, store_uri: str, config: PipelineConfig, 
         weights_sha256=sha, annotations=annotations.count, train_frames=[int(frame_start + f) for f in train],
         heldout_frames=[int(frame_start + f) for f in heldout], reused=False,
         selection={"rule": config.selection.rule, "fraction": config.selection.fraction,
-                   "ranked_over": "fine-tune frames", "selected_joints": int(selected.sum())},
+                   "soft_band": config.selection.soft_band, "ranked_over": "fine-tune frames",
+                   "selected_joints": int(selected.sum()), "weight_sum": round(float(weights.sum()), 3)},
         figures={**figures, "total_seconds": round(time.perf_counter() - started, 2), "views": len(data)},
     )
     record = result.model_dump(mode="json")

@@ -1,15 +1,17 @@
 """Fine-tuning targets: where each joint is in each view's heatmap, and whether it counts.
 
-* `ps-sel` (the paper): the selected 3D joints (PS marginal means) projected into every view,
-  through the lens and the stored ROI, into heatmap pixels; unselected joints are masked. The
-  fine-tuning passes the selection re-ranked over its own frames (`training_selection`): the
-  round's stored one ranks each joint type over every frame, held-out ones included.
+* `ps-sel` (the paper): the 3D joints (PS marginal means) projected into every view, through
+  the lens and the stored ROI, into heatmap pixels, each weighed by its selection weight (the
+  soft cut around the selected fraction, docs/method.md, Selection); joints of weight 0 are
+  masked. The fine-tuning passes the weights re-ranked over its own frames (`training_weights`):
+  the round's stored ones rank each joint type over every frame, held-out ones included.
 * `ps`: every PS joint projected (no selection).
 * `hm`: each view's own heatmap maxima (the 2D model's argmax, sub-pixel), every joint.
 * `hm-sel`: heatmap maxima, per joint type the `hm_fraction` of (frame, view) maxima with the
   largest heatmap value.
 
-In every arm a joint that is behind the camera or projects outside the heatmap is masked.
+In every arm a joint that is behind the camera or projects outside the heatmap is masked; a
+joint not masked weighs 1 in every arm but `ps-sel`.
 Targets are Gaussians with std `sigma` heatmap pixels centred on those points (peak 1).
 
 Every person of the round is annotated: one row per (frame, person) where the person is present,
@@ -28,14 +30,14 @@ from storage_schemas.errors import HarvestError
 from harvest_tasks.fusion.peaks import apply_affine
 from harvest_tasks.geometry.camera import CameraGroup
 from harvest_tasks.products.personalize.config import ARMS
-from harvest_tasks.selection.rules import select_most_confident, select_per_person
+from harvest_tasks.selection.rules import select_most_confident, select_per_person, selection_weights_per_person
 from harvest_tasks.store.reads import read_array
 from harvest_tasks.evidence import round_evidence
 from harvest_tasks.products.rounds import RoundData
 from storage_schemas.configs import SelectionConfig
 
 __all__ = ["ViewAnnotations", "every_person_rois", "gaussian_heatmaps", "person_rows", "project_to_heatmaps",
-           "training_selection", "view_annotations"]
+           "training_selection", "training_weights", "view_annotations"]
 
 
 def gaussian_heatmaps(points: np.ndarray, size: int, sigma: float = 1.0) -> np.ndarray:
@@ -100,23 +102,38 @@ def training_selection(round_group: zarr.Group, frames: np.ndarray, config: Sele
     The stored `selected` ranks each joint type over every frame of the round, so held-out frames
     would move the cut between the training frames' selected and unselected joints; ranking here
     keeps them out of the training targets without changing what a harvest stores."""
+    return select_per_person(config.rule, config.fraction, *_selection_inputs(round_group, frames, config))
+
+
+def training_weights(round_group: zarr.Group, frames: np.ndarray, config: SelectionConfig) -> np.ndarray:
+    """(len(frames), P, J) float: the selection weights of the stage's rule (`config`, its
+    soft_band) ranked over store-local `frames` only, as `training_selection`; 0 where a person is
+    absent or a joint empty."""
+    return selection_weights_per_person(config.rule, config.fraction, config.soft_band,
+                                        *_selection_inputs(round_group, frames, config))
+
+
+def _selection_inputs(round_group: zarr.Group, frames: np.ndarray,
+                      config: SelectionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The covariances (F, P, J, 3, 3), presence (F, P) and, for heatmap_max, peaks of `frames`."""
     frames = np.asarray(frames, np.int64)
-    covariance = np.asarray(read_array(round_group["cov"], frames), np.float64)  # (F, P, J, 3, 3)
+    covariance = np.asarray(read_array(round_group["cov"], frames), np.float64)
     present = present_rows(round_group, frames)
     peaks = read_array(round_group["peaks"], frames) if config.rule == "heatmap_max" else None
-    return select_per_person(config.rule, config.fraction, covariance, present, peaks)
+    return covariance, present, peaks
 
 
 @dataclass
 class ViewAnnotations:
     """Per row (a present person in a frame, module doc), view and joint: heatmap (u, v) of the
-    target in that person's crop and whether it counts."""
+    target in that person's crop, whether it counts and its weight (> 0 exactly where it counts)."""
 
     frames: np.ndarray  # (N,) store-local frame of each row
     persons: np.ndarray  # (N,) index along the round's person axis
     rois: np.ndarray  # (N, C, 2, 3) image -> heatmap affines of the person's crops (NaN: not in the view)
     uv: np.ndarray  # (N, C, J, 2) heatmap pixels of those crops
     mask: np.ndarray  # (N, C, J) bool
+    weight: np.ndarray  # (N, C, J) float32 in [0, 1]: the term's factor in the fine-tuning loss
 
     @property
     def count(self) -> int:
@@ -125,10 +142,10 @@ class ViewAnnotations:
 
 def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarray, arm: str,
                      heatmap_size: int, hm_fraction: float = 0.7,
-                     selected: np.ndarray | None = None) -> ViewAnnotations:
+                     weights: np.ndarray | None = None) -> ViewAnnotations:
     """The targets of one arm (module doc) for every present person on store-local `frames` of a
-    harvested round. `selected` (len(frames), P, J): the ps-sel selection (`training_selection`);
-    None: the round's stored one."""
+    harvested round. `weights` (len(frames), P, J): the ps-sel selection weights
+    (`training_weights`; a bool selection is the hard cut's); None: the round's stored ones."""
     if arm not in ARMS:
         raise ValueError(f"unknown personalisation arm {arm!r}; choose from {', '.join(ARMS)}")
     frames = np.asarray(frames, dtype=np.int64)
@@ -138,11 +155,13 @@ def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarr
     def of_rows(name: str, dtype) -> np.ndarray:
         return np.asarray(read_array(round_group[name], frames), dtype)[rows, persons]
 
+    joint_weight = None  # (N, J): the ps-sel selection weights, 1 for every other arm
     if arm in ("ps-sel", "ps"):
         uv, mask = project_to_heatmaps(rig, of_rows("mean", np.float64), rois)
         if arm == "ps-sel":
-            chosen = of_rows("selected", bool) if selected is None else np.asarray(selected, bool)[rows, persons]
-            mask &= chosen[:, None]
+            joint_weight = of_rows("selection_weight", np.float32) if weights is None \
+                else np.asarray(weights, np.float32)[rows, persons]
+            mask &= joint_weight[:, None] > 0
     else:
         peaks = of_rows("peaks", np.float64)  # (N, C, J, 3)
         uv = apply_affine(rois[:, :, None], peaks[..., :2])
@@ -154,5 +173,6 @@ def view_annotations(round_group: zarr.Group, rig: CameraGroup, frames: np.ndarr
             mask &= flat.reshape(num_rows, num_cameras, num_joints)
     inside = (uv >= -0.5).all(-1) & (uv <= heatmap_size - 0.5).all(-1)
     mask &= inside
+    weight = mask.astype(np.float32) if joint_weight is None else np.where(mask, joint_weight[:, None], 0.0)
     return ViewAnnotations(frames=frames[rows], persons=persons, rois=rois,
-                           uv=np.where(mask[..., None], uv, np.nan), mask=mask)
+                           uv=np.where(mask[..., None], uv, np.nan), mask=mask, weight=weight.astype(np.float32))

@@ -1,8 +1,8 @@
 """Training samples for the single-view 3D ConvNet from harvested rounds: each view of each present
 person in each frame is a crop (the 2D model's crop of that person, rebuilt from its stored ROI)
 with targets x, y = the person's harvested 3D joints projected into the crop, z = their
-camera-frame depth minus the root's (mid-hip); only the selected joints count (the others are
-masked)."""
+camera-frame depth minus the root's (mid-hip); each joint counts with its selection weight (the
+soft cut around the selected fraction, docs/method.md, Selection; weight 0: not a target)."""
 
 from __future__ import annotations
 
@@ -26,12 +26,13 @@ __all__ = ["SingleViewSet", "root_indices", "camera_targets", "single_view_sampl
 @dataclass
 class SingleViewSet:
     """contexts (N, Sc, Sc, 3) uint8 RGB centred on each crop; xyz (N, J, 3): x, y crop pixel
-    indices, z relative depth in world units; mask (N, J); frames (N,), cameras (N,), sessions (N,)
+    indices, z relative depth in world units; weight (N, J) float32 in [0, 1], each joint's factor
+    in the loss (a bool mask is taken as weights 0 and 1); frames (N,), cameras (N,), sessions (N,)
     and persons (N,) (the person's track id in its round; 0 when not given) where from."""
 
     contexts: np.ndarray
     xyz: np.ndarray
-    mask: np.ndarray
+    weight: np.ndarray
     frames: np.ndarray
     cameras: np.ndarray
     sessions: np.ndarray
@@ -40,14 +41,20 @@ class SingleViewSet:
     persons: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        self.weight = np.asarray(self.weight, np.float32)
         if self.persons is None:
             self.persons = np.zeros(len(self.contexts), np.int64)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(N, J) bool: the joints that are targets at all (weight > 0)."""
+        return self.weight > 0
 
     def __len__(self) -> int:
         return len(self.contexts)
 
     def subset(self, index: np.ndarray) -> "SingleViewSet":
-        return SingleViewSet(self.contexts[index], self.xyz[index], self.mask[index], self.frames[index],
+        return SingleViewSet(self.contexts[index], self.xyz[index], self.weight[index], self.frames[index],
                              self.cameras[index], self.sessions[index], self.input_size, self.joint_names,
                              self.persons[index])
 
@@ -57,7 +64,7 @@ class SingleViewSet:
         if any(p.joint_names != first.joint_names or p.contexts.shape[1:] != first.contexts.shape[1:] for p in parts):
             raise HarvestError("sessions with different skeletons or crop sizes cannot be trained together")
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
-        return SingleViewSet(cat("contexts"), cat("xyz"), cat("mask"), cat("frames"), cat("cameras"), cat("sessions"),
+        return SingleViewSet(cat("contexts"), cat("xyz"), cat("weight"), cat("frames"), cat("cameras"), cat("sessions"),
                              first.input_size, first.joint_names, cat("persons"))
 
 
@@ -110,7 +117,8 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
                         session_index: int = 0, progress: Callable[[int, int], None] | None = None) -> SingleViewSet:
     """Samples of a session's harvested round (default: the latest finished) on store-local `frames`
     (default all), every present person's views in its own crops (one row per frame and person,
-    `person_rows`); views without any selected joint are left out."""
+    `person_rows`), each joint weighed by its stored selection weight; views without any joint of
+    weight > 0 are left out."""
     if session.inputs != "video":
         raise SessionError(f"session {session.session_id} has {session.inputs} but no videos: the single-view network "
                            "trains on the video frames, so it needs videos/<camera>.mp4")
@@ -127,12 +135,12 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
     track_ids = np.asarray(read_array(group["persons"])[:, 0], np.int64) if "persons" in group \
         else np.arange(group["mean"].shape[1])
     mean = np.asarray(read_array(group["mean"], frames), np.float64)[rows, persons]
-    selected = np.asarray(read_array(group["selected"], frames), bool)[rows, persons]
+    selection_weight = np.asarray(read_array(group["selection_weight"], frames), np.float32)[rows, persons]
     rois = every_person_rois(group, frames)[rows, persons]
     names = session.skeleton.joint_names
     xyz, ok = camera_targets(session, mean, rois, geometry.input_size, geometry.heatmap_size,
                              geometry.heatmap_offset, root_indices(names))
-    mask = ok & selected[:, None]
+    weight = np.where(ok, selection_weight[:, None], 0.0).astype(np.float32)
     affines = crop_affine(rois, input_size, geometry.heatmap_size, geometry.heatmap_offset) \
         if input_size == geometry.input_size else None
     if affines is None:
@@ -145,10 +153,10 @@ def single_view_samples(session: Session, store_uri: str, round_index: int | Non
         for s in sources:
             s.close()
     num_cameras = len(session.camera_names)
-    keep = mask.reshape(-1, len(names)).any(-1)
+    keep = (weight > 0).reshape(-1, len(names)).any(-1)
     flat = lambda a: a.reshape(-1, *a.shape[2:])[keep]  # noqa: E731
     return SingleViewSet(
-        contexts=flat(contexts), xyz=flat(np.nan_to_num(xyz)), mask=flat(mask),
+        contexts=flat(contexts), xyz=flat(np.nan_to_num(xyz)), weight=flat(weight),
         frames=np.repeat(row_frames, num_cameras)[keep], cameras=np.tile(np.arange(num_cameras), len(rows))[keep],
         sessions=np.full(int(keep.sum()), session_index), input_size=input_size, joint_names=tuple(names),
         persons=np.repeat(track_ids[persons], num_cameras)[keep])

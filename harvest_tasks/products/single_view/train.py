@@ -1,5 +1,5 @@
-"""Training the single-view 3D ConvNet from scratch on harvested annotations (L2 loss on the
-selected joints), checkpoints, and prediction on one crop or one image."""
+"""Training the single-view 3D ConvNet from scratch on harvested annotations (L2 loss, each joint's
+term weighted by its selection weight), checkpoints, and prediction on one crop or one image."""
 
 from __future__ import annotations
 
@@ -51,10 +51,11 @@ class SingleViewConfig(BaseModel):
     seed: int = 0
 
 
-def masked_l2_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean over the masked joints of the squared L2 distance of normalised (x, y, z) (B, J, 3)."""
+def masked_l2_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Squared L2 distance of normalised (x, y, z) (B, J, 3), each joint's term times its weight
+    (B, J) in [0, 1] (its selection weight; a bool mask weighs 0 or 1), over the weights' sum."""
     per_joint = (pred - target).pow(2).sum(-1)
-    weight = mask.to(per_joint.dtype)
+    weight = weight.to(per_joint.dtype)
     return (per_joint * weight).sum() / weight.sum().clamp_min(1.0)
 
 
@@ -66,34 +67,35 @@ def to_input_pixels(xy: np.ndarray, crop_size: int, input_size: int) -> np.ndarr
 
 def make_batch(data: SingleViewSet, indices: Sequence[int], rng: np.random.Generator | None, config: SingleViewConfig,
                flip_permutation: Sequence[int], output_size: int | None = None) -> tuple[torch.Tensor, np.ndarray, torch.Tensor]:
-    """x (B, 3, s, s), xyz (B, J, 3) crop pixels of the s-side input + relative depth, mask (B, J);
-    augmented when rng. s = `output_size` (default the data's crop size): the augmented crop is
+    """x (B, 3, s, s), xyz (B, J, 3) crop pixels of the s-side input + relative depth, weight (B, J)
+    float32 (0 for a joint the augmentation moved outside the input); augmented when rng. s = `output_size` (default the data's crop size): the augmented crop is
     resampled to it (area filter when shrinking)."""
     crop = data.input_size
     s = int(output_size or crop)
-    images, xyzs, masks = [], [], []
+    images, xyzs, weights = [], [], []
     for i in indices:
         angle, scale, flip = draw_augmentation(rng, config.rotation_deg, config.scale, config.flip)
         affine = augmentation_affine(crop, angle, scale, flip)
-        image, xy, mask = augment_sample(data.contexts[i], crop, data.xyz[i, :, :2], data.mask[i], affine, flip,
-                                         flip_permutation)
+        image, xy, weight = augment_sample(data.contexts[i], crop, data.xyz[i, :, :2], data.weight[i], affine, flip,
+                                           flip_permutation)
         if s != crop:
             image = cv2.resize(image, (s, s), interpolation=cv2.INTER_AREA if s < crop else cv2.INTER_LINEAR)
             xy = to_input_pixels(xy, crop, s)
         z = data.xyz[i, :, 2][np.asarray(flip_permutation)] if flip else data.xyz[i, :, 2]
         # a zoomed crop shows the same body: depth in world units does not change with image scale
-        mask &= (xy >= -0.5).all(-1) & (xy <= s - 0.5).all(-1)
+        weight = np.where((xy >= -0.5).all(-1) & (xy <= s - 0.5).all(-1), weight, 0).astype(np.float32)
         images.append(image)
         xyzs.append(np.concatenate([xy, z[:, None]], axis=-1))
-        masks.append(mask)
+        weights.append(weight)
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div_(255.0)
-    return x, np.stack(xyzs), torch.from_numpy(np.stack(masks))
+    return x, np.stack(xyzs), torch.from_numpy(np.stack(weights))
 
 
 def mean_pose(data: SingleViewSet) -> np.ndarray:
-    """(J, 3) mean target of every joint over the views where it is selected (x, y pixels of the data's
-    crops, z world units); a joint never selected sits at the crop centre at the root's depth."""
-    m = data.mask[..., None].astype(np.float64)
+    """(J, 3) mean target of every joint over the views, weighted by its selection weight (x, y
+    pixels of the data's crops, z world units); a joint of weight 0 everywhere sits at the crop
+    centre at the root's depth."""
+    m = data.weight[..., None].astype(np.float64)
     count = m.sum(0)
     centre = (data.input_size - 1) / 2.0
     fallback = np.array([centre, centre, 0.0])
@@ -101,18 +103,19 @@ def mean_pose(data: SingleViewSet) -> np.ndarray:
 
 
 def target_statistics(data: SingleViewSet, input_size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The training set's mean pose (J, 3) and the std (3,) of x, y, z about it (selected joints, pooled
-    over joints), x, y in pixels of the `input_size` input (default the data's crops)."""
+    """The training set's mean pose (J, 3) and the std (3,) of x, y, z about it (the joints of weight
+    > 0 pooled, each weighted by its selection weight), x, y in pixels of the `input_size` input
+    (default the data's crops)."""
     s = int(input_size or data.input_size)
     mean = mean_pose(data)
     scaled = data.xyz.copy()
     scaled[..., :2] = to_input_pixels(scaled[..., :2], data.input_size, s)
     mean[:, :2] = to_input_pixels(mean[:, :2], data.input_size, s)
-    residual = (scaled - mean)[data.mask]
+    residual, weight = (scaled - mean)[data.mask], data.weight[data.mask].astype(np.float64)
     fallback = np.array([s / 4.0, s / 4.0, 0.25])
     if len(residual) < 2:
         return mean, fallback
-    std = np.sqrt((residual ** 2).mean(0))
+    std = np.sqrt((weight[:, None] * residual ** 2).sum(0) / weight.sum())
     # a coordinate that never varies (a degenerate set) keeps a neutral scale rather than dividing by ~0
     std = np.where(std > 1e-3 * fallback, std, fallback)
     return mean, std
@@ -155,9 +158,9 @@ def train_single_view(data: SingleViewSet, config: SingleViewConfig | None = Non
                 if len(data) >= 2:
                     continue
                 idx = np.array([0, 0])  # one view: a batch of two copies (different augmentations)
-            x, xyz, mask = make_batch(data, idx, rng, config, perm, config.input_size)
+            x, xyz, weight = make_batch(data, idx, rng, config, perm, config.input_size)
             optimizer.zero_grad(set_to_none=True)
-            loss = masked_l2_loss(model(x.to(device)), model.encode(xyz), mask.to(device))
+            loss = masked_l2_loss(model(x.to(device)), model.encode(xyz), weight.to(device))
             loss.backward()
             optimizer.step()
             scheduler.step()
@@ -184,7 +187,7 @@ def _errors(pred: np.ndarray, xyz: np.ndarray, mask: np.ndarray, views: int) -> 
 
 @torch.no_grad()
 def evaluate_single_view(model: SingleView3D, data: SingleViewSet, batch_size: int = 16) -> dict:
-    """Errors on `data` (no augmentation) against its harvested targets, selected joints only: 2D
+    """Errors on `data` (no augmentation) against its harvested targets, the joints of weight > 0: 2D
     error in pixels of the data's crops (the round's, 256 for BlazePose, whatever the network's input
     size) and absolute relative-depth error in world units."""
     if len(data) == 0:

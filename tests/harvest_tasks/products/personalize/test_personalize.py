@@ -133,6 +133,38 @@ def test_masked_loss_ignores_unselected_joints():
     assert float(masked_heatmap_loss(logits, targets, torch.zeros_like(mask))) == 0.0
 
 
+def test_weighted_loss_multiplies_each_joint_term_by_its_selection_weight():
+    torch.manual_seed(1)
+    logits = torch.randn(2, J, 8, 8)
+    targets = torch.rand(2, J, 8, 8)
+    weight = torch.rand(2, J)
+    weight[0, 3] = 0.0
+    per = (torch.sigmoid(logits) - targets).pow(2).mean((-1, -2))
+    loss = masked_heatmap_loss(logits, targets, weight)
+    assert float(loss) == pytest.approx(float((per * weight).sum() / weight.sum()), rel=1e-6)
+    changed = targets.clone()
+    changed[0, 3] = 5.0  # a joint of weight 0 does not matter at all
+    assert float(masked_heatmap_loss(logits, changed, weight)) == pytest.approx(float(loss), rel=1e-6)
+    # weights 0 and 1 are the bool mask's loss; a small change of the weights, a small change of the loss
+    mask = torch.rand(2, J) < 0.7
+    assert float(masked_heatmap_loss(logits, targets, mask.float())) == pytest.approx(
+        float(masked_heatmap_loss(logits, targets, mask)), rel=1e-6)
+    nudged = masked_heatmap_loss(logits, targets, (weight + 1e-3 * torch.rand(2, J)).clamp(0, 1))
+    assert abs(float(nudged) - float(loss)) < 1e-3
+
+
+def test_a_training_set_s_weights_follow_their_joints():
+    data = _tiny_set()
+    data.weight[:] = np.random.default_rng(2).uniform(0.1, 1.0, data.weight.shape).astype(np.float32)
+    _, _, weight = data.batch(range(4), None, PersonalizeConfig())
+    assert weight.dtype == torch.float32
+    np.testing.assert_array_equal(weight.numpy(), data.weight)  # _tiny_set's joints all lie inside the heatmap
+    context = np.zeros((128, 128, 3), np.uint8)
+    _, _, flipped = augment_sample(context, 64, np.full((J, 2), 32.0), data.weight[0],
+                                   augmentation_affine(64, flip=True), True, SKELETON.flip_permutation)
+    np.testing.assert_array_equal(flipped, data.weight[0][np.asarray(SKELETON.flip_permutation)])
+
+
 def test_flip_swaps_left_right_channels_and_mirrors_coordinates():
     rng = np.random.default_rng(0)
     s = 64

@@ -21,7 +21,7 @@ def fake_harvest(calls, group):
         calls.append((round_index, config.heatmaps.model))
         if round_index > 0:  # round k+1 "harvested" by the new model: round k's arrays, its model recorded
             source, target = group[f"round-{round_index - 1}"], round_group(group, round_index)
-            for name in ("mean", "cov", "selected", "rois", "peaks", "done/ps", "done/selection"):
+            for name in ("mean", "cov", "selected", "selection_weight", "rois", "peaks", "done/ps", "done/selection"):
                 target.create_array(name, data=np.asarray(source[name][:]), overwrite=True)
             target.attrs.update({**dict(source.attrs), "heatmap_model": config.heatmaps.model, "heatmap_weights_sha256": None})
         return []

@@ -25,7 +25,7 @@ from harvest_tasks.products.personalize import (
     view_annotations,
 )
 from harvest_tasks.products.rounds import read_finished_persons
-from harvest_tasks.selection.rules import covariance_uncertainty, select_most_confident
+from harvest_tasks.selection.rules import covariance_uncertainty, select_most_confident, selection_weights
 from storage_schemas.configs import PipelineConfig, SelectionConfig
 from storage_schemas.skeleton import load_skeleton
 
@@ -54,7 +54,7 @@ def _spy(monkeypatch):
     real = rounds.view_annotations
 
     def view_annotations(group, rig, frames, arm, *args, **kwargs):
-        seen["calls"].append({"frames": np.asarray(frames).copy(), "selected": kwargs.get("selected")})
+        seen["calls"].append({"frames": np.asarray(frames).copy(), "weights": kwargs.get("weights")})
         return real(group, rig, frames, arm, *args, **kwargs)
 
     monkeypatch.setattr(rounds, "view_annotations", view_annotations)
@@ -78,18 +78,24 @@ def test_training_set_holds_fine_tune_frames_only_and_their_own_selection(tiny_r
     assert call["frames"].tolist() == train.tolist()
     assert not set(result.train_frames) & set(result.heldout_frames)
     assert set(result.train_frames) == set(train.tolist())
-    expected = select_most_confident(covariance_uncertainty(group["round-0/cov"][:][train, 0].astype(np.float64)), 0.7)
-    np.testing.assert_array_equal(call["selected"][:, 0], expected)
+    uncertainty = covariance_uncertainty(group["round-0/cov"][:][train, 0].astype(np.float64))
+    expected = select_most_confident(uncertainty, 0.7)
+    weights = selection_weights(uncertainty, 0.7, SelectionConfig().soft_band)
+    np.testing.assert_allclose(call["weights"][:, 0], weights)
+    assert np.array_equal(weights >= 0.5, expected)
     assert (expected.sum(0) == math.ceil(0.7 * len(train))).all()  # 9 of the 12 fine-tune frames per joint
     assert not np.array_equal(expected, stored[train])
-    assert result.selection == {"rule": "covariance_det", "fraction": 0.7, "ranked_over": "fine-tune frames",
-                                "selected_joints": int(expected.sum())}
+    assert result.selection == {"rule": "covariance_det", "fraction": 0.7, "soft_band": 0.1,
+                                "ranked_over": "fine-tune frames", "selected_joints": int(expected.sum()),
+                                "weight_sum": round(float(weights.sum()), 3)}
     first = seen["sets"][0]
-    # the targets are the fine-tune frames' own selection, in every view it projects inside
-    ann = view_annotations(group["round-0"], session.rig, train, "ps-sel", first.heatmap_size, selected=expected[:, None])
+    # the targets are the fine-tune frames' own weights, in every view they project inside
+    ann = view_annotations(group["round-0"], session.rig, train, "ps-sel", first.heatmap_size,
+                           weights=weights[:, None])
     keep = ann.mask.reshape(-1, J).any(-1)
-    np.testing.assert_array_equal(first.mask, ann.mask.reshape(-1, J)[keep])
-    assert not (ann.mask & ~expected[:, None]).any()
+    np.testing.assert_array_equal(first.weight, ann.weight.reshape(-1, J)[keep])
+    assert not (ann.mask & ~(weights > 0)[:, None]).any()
+    np.testing.assert_allclose(ann.weight, np.where(ann.mask, weights[:, None], 0.0), rtol=1e-6)
 
     # whatever the held-out frames hold, the training set is the same (the key changes: cov is hashed)
     cov = group["round-0/cov"][:]
@@ -99,7 +105,7 @@ def test_training_set_holds_fine_tune_frames_only_and_their_own_selection(tiny_r
     again = personalize_round(session, store, PipelineConfig(), 0, pconfig, device="cpu")
     assert not again.reused and again.key != result.key
     second = seen["sets"][1]
-    np.testing.assert_array_equal(second.mask, first.mask)
+    np.testing.assert_array_equal(second.weight, first.weight)
     np.testing.assert_array_equal(second.points, first.points)
     np.testing.assert_array_equal(second.contexts, first.contexts)
 

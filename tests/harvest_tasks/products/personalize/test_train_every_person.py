@@ -18,7 +18,7 @@ from harvest_tasks.geometry.crops import crop_affine, warp
 from harvest_tasks.heatmaps.video.opening import open_frames
 from harvest_tasks.products.exports import ExportError, export_training_set, open_training_set
 from harvest_tasks.products.personalize import PersonalizeConfig, personalize_round, view_annotations
-from harvest_tasks.products.personalize.targets import training_selection
+from harvest_tasks.products.personalize.targets import training_weights
 from harvest_tasks.products.single_view import camera_targets, root_indices, single_view_samples
 from harvest_tasks.session.loading import load_session
 from harvest_tasks.store.done import mark_done
@@ -148,13 +148,14 @@ def test_one_subject_training_set_is_person_zero_of_the_two(rooms, tmp_path):
     two = open_training_set(export_training_set(str(rooms["root"] / "two"), session, tmp_path / "two.zarr"))
     assert one["crops"].shape == (F, C, 1, 256, 256, 3)
     assert one["person_ids"][:].tolist() == [0]  # a round without a persons table
-    for name in ("crops", "targets", "mask", "rois", "crop_affine"):
+    for name in ("crops", "targets", "mask", "weight", "rois", "crop_affine"):
         np.testing.assert_array_equal(one[name][:], two[name][:, :, :1])
 
 
-def test_older_training_set_format_is_refused(tmp_path):
-    zarr.open_group(str(tmp_path / "old.zarr"), mode="w").attrs["harvest_training_set"] = 1
-    with pytest.raises(ExportError, match="training set of format 1, this Harvest reads format 2") as err:
+@pytest.mark.parametrize("old", [1, 2])  # 1: no person axis, 2: no weights
+def test_older_training_set_format_is_refused(tmp_path, old):
+    zarr.open_group(str(tmp_path / "old.zarr"), mode="w").attrs["harvest_training_set"] = old
+    with pytest.raises(ExportError, match=f"training set of format {old}, this Harvest reads format 3") as err:
         open_training_set(tmp_path / "old.zarr")
     assert "\n" not in str(err.value)
 
@@ -195,7 +196,8 @@ def test_personalisation_fine_tunes_on_every_persons_crops(rooms, monkeypatch):
     result = personalize_round(session, store, PipelineConfig(), 0, pconfig, device="cpu")
     train = np.array(result.train_frames)
     assert train.tolist() == [0, 5]
-    ann = view_annotations(two, RIG, train, pconfig.arm, 64, selected=training_selection(two, train, PipelineConfig().selection))
+    ann = view_annotations(two, RIG, train, pconfig.arm, 64,
+                           weights=training_weights(two, train, PipelineConfig().selection))
     assert ann.persons.tolist() == [0, 1, 0]  # person 1 is absent in frame 5
     keep = ann.mask.any(-1)  # (rows, C): the views with a target
     data = seen[0]
@@ -203,7 +205,7 @@ def test_personalisation_fine_tunes_on_every_persons_crops(rooms, monkeypatch):
     for n, (row, c) in enumerate(np.argwhere(keep)):
         roi = ann.rois[row, c]
         np.testing.assert_array_equal(data.contexts[n], _crop(images, ann.frames[row], c, roi, 256, pconfig.context))
-        np.testing.assert_array_equal(data.mask[n], ann.mask[row, c])
+        np.testing.assert_array_equal(data.weight[n], ann.weight[row, c])
     assert not keep[1, UNSEEN[2]]  # person 1 is not in camera 3 in frame 0
 
     # the key holds every person's annotations: another selection of person 1 is another model

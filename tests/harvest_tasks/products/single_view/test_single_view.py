@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import zarr
 from tests.conftest import write_noise_video_session
 
 from harvest_tasks.fusion.peaks import apply_affine
@@ -61,6 +62,9 @@ def test_masked_l2_loss_and_one_training_step():
     changed = target.clone()
     changed[~mask] = 100.0
     assert float(masked_l2_loss(pred, changed, mask).detach()) == pytest.approx(float(loss.detach()), rel=1e-6)
+    weight = torch.rand(4, J) * mask  # selection weights: each joint's term times its weight
+    weighted = ((pred - target).pow(2).sum(-1) * weight).sum() / weight.sum()
+    assert float(masked_l2_loss(pred, changed, weight).detach()) == pytest.approx(float(weighted.detach()), rel=1e-5)
     # PyTorch's RMSprop starts its square average at zero: its first step is ~10x the rate
     optimizer = torch.optim.RMSprop(model.parameters(), lr=1e-5)
     optimizer.zero_grad()
@@ -147,7 +151,10 @@ def _tiny_harvested_session(tmp_path, rig, num_frames=12):
     r.create_array("mean", data=mean.astype(np.float32)[:, None])  # one subject: a person axis of 1
     selected = rng.random((num_frames, J)) < 0.7
     r.create_array("selected", data=selected[:, None])
-    r.create_array("selection_weight", data=selected.astype(np.float32)[:, None])  # soft_band 0's weights
+    # soft weights, >= 0.5 exactly where selected, 0 on a tenth of the others
+    weight = np.where(selected, rng.uniform(0.5, 1.0, selected.shape), rng.uniform(0.0, 0.5, selected.shape))
+    weight[~selected & (rng.random(selected.shape) < 0.1)] = 0.0
+    r.create_array("selection_weight", data=weight.astype(np.float32)[:, None])
     r.create_array("rois", data=np.stack([[person_roi(pixels[f, c], 64) for c in range(4)] for f in range(num_frames)]))
     for stage in ("ps", "selection"):
         r.create_array(f"done/{stage}", data=np.ones(1, bool))
@@ -162,6 +169,11 @@ def test_train3d_from_a_harvested_round(rig, tmp_path):
     assert len(data) == 48
     assert data.contexts.shape[1:] == (384, 384, 3)
     assert data.mask.mean() > 0.5
+    # each joint carries its stored selection weight wherever it is a target
+    stored = np.asarray(zarr.open_group(store)["tiny.zarr/round-0/selection_weight"][:, 0])[data.frames]
+    assert data.weight.dtype == np.float32
+    np.testing.assert_array_equal(data.weight[data.mask], stored[data.mask])
+    assert not (data.mask & (stored == 0)).any() and ((data.weight > 0) & (data.weight < 0.5)).any()
     config = SingleViewConfig(epochs=1, batch_size=8, block_frames=3, **SMALL)
     figures = train3d([session.root], store, tmp_path / "model.pt", config, device="cpu")
     assert figures["rounds"] == [0]
