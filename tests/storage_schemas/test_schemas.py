@@ -55,6 +55,19 @@ def test_config_digest_changes_with_field(tmp_path):
         load_config(path)
 
 
+def test_selection_soft_band_is_a_selection_setting(tmp_path):
+    base = PipelineConfig()
+    assert base.selection.soft_band == 0.1
+    path = tmp_path / "c.toml"
+    path.write_text("[selection]\nsoft_band = 0\n")  # 0: the hard cut
+    hard = load_config(path)
+    assert hard.selection.soft_band == 0.0
+    assert hard.selection.digest() != base.selection.digest() and hard.ps.digest() == base.ps.digest()
+    path.write_text("[selection]\nsoft_band = -0.1\n")
+    with pytest.raises(ValueError, match="field selection.soft_band"):
+        load_config(path)
+
+
 def test_frame_range_parse():
     assert FrameRange.parse("3:10") == FrameRange(start=3, stop=10)
     assert FrameRange.parse(":5").stop == 5
