@@ -79,23 +79,22 @@ def selection_weights(uncertainty: np.ndarray, fraction: float, band: float,
     `band` is in natural-log units, a relative change of the determinant. band = 0 is the hard rule
     exactly: 1 for the selected frames, 0 for every other."""
     uncertainty = np.asarray(uncertainty, dtype=np.float64)
-    if band == 0:
-        return select_most_confident(uncertainty, fraction, valid).astype(np.float64)
-    valid = _valid(uncertainty, valid)
     with np.errstate(invalid="ignore"):  # NaN uncertainties are invalid and weigh 0 anyway
         ell = np.log(np.maximum(uncertainty, LOG_DET_FLOOR))
-    return soft_rank_weights(ell, fraction, band, valid)
+    return _soft_or_hard(uncertainty, ell, fraction, band, valid)
 
 
-def _scores_weights(scores: np.ndarray, fraction: float, band: float, valid: np.ndarray | None) -> np.ndarray:
-    """The heatmap_max rule's weights: on -score (score units, not log), band 0 the hard cut."""
-    negated = -np.asarray(scores, dtype=np.float64)
+def _soft_or_hard(cut_score: np.ndarray, soft_score: np.ndarray, fraction: float, band: float,
+                  valid: np.ndarray | None) -> np.ndarray:
+    """band 0: `select_most_confident` on `cut_score` as weights 0 and 1 (the raw score, whose ties
+    it breaks by frame order: a log or a floor could merge distinct values); otherwise
+    `soft_rank_weights` of `soft_score`, the same order."""
     if band == 0:
-        return select_most_confident(negated, fraction, valid).astype(np.float64)
-    return soft_rank_weights(negated, fraction, band, valid)
+        return select_most_confident(cut_score, fraction, valid).astype(np.float64)
+    return soft_rank_weights(soft_score, fraction, band, _valid(cut_score, valid))
 
 
-def _rule_inputs(rule: str, covariance: np.ndarray | None, heatmap_scores: np.ndarray | None) -> None:
+def _check_rule_inputs(rule: str, covariance: np.ndarray | None, heatmap_scores: np.ndarray | None) -> None:
     if rule == "covariance_det" and covariance is None:
         raise ValueError("selection rule covariance_det needs covariances")
     if rule == "heatmap_max" and heatmap_scores is None:
@@ -118,7 +117,7 @@ def select(rule: str, fraction: float, covariance: np.ndarray | None = None,
     heatmap_max:    largest heatmap peak value (the HM+sel ablation), scores (F, J).
     all:            every valid joint (the PS and HM ablations).
     """
-    _rule_inputs(rule, covariance, heatmap_scores)
+    _check_rule_inputs(rule, covariance, heatmap_scores)
     if rule == "covariance_det":
         return select_most_confident(covariance_uncertainty(covariance), fraction, valid)
     if rule == "heatmap_max":
@@ -131,11 +130,12 @@ def weigh(rule: str, fraction: float, band: float, covariance: np.ndarray | None
     """The soft counterpart of `select`, (F, J) float weights in [0, 1]: covariance_det by
     `selection_weights`, heatmap_max by the soft cut on -score, all 1 on every valid joint.
     band = 0 gives `select`'s joints weight 1 and every other 0."""
-    _rule_inputs(rule, covariance, heatmap_scores)
+    _check_rule_inputs(rule, covariance, heatmap_scores)
     if rule == "covariance_det":
         return selection_weights(covariance_uncertainty(covariance), fraction, band, valid)
     if rule == "heatmap_max":
-        return _scores_weights(heatmap_scores, fraction, band, valid)
+        negated = -np.asarray(heatmap_scores, dtype=np.float64)  # score units, not log
+        return _soft_or_hard(negated, negated, fraction, band, valid)
     return _every_valid(covariance, heatmap_scores, valid).astype(np.float64)
 
 
