@@ -44,6 +44,7 @@ def bench_single_view(workdir: str | os.PathLike | None = None, config=None, out
     from storage_schemas.configs import PipelineConfig
 
     config = config or SingleViewConfig()
+    progress = progress or log_progress  # each stage's count on stderr when it ends
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as scratch:
         root = Path(workdir) if workdir is not None else Path(scratch)
@@ -79,7 +80,7 @@ def log(message: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
 
 
-def progress(stage: str, done: int, total: int) -> None:
+def log_progress(stage: str, done: int, total: int) -> None:
     if done == total:
         log(f"  {stage}: {done}/{total}")
 
@@ -103,7 +104,7 @@ def main() -> None:
                               learning_rate=args.learning_rate, batch_size=args.batch_size, seed=args.seed)
     log(f"single-view network: {config.epochs} epochs, input {config.input_size}, {config.channels} channels, "
         f"seed {config.seed}, {torch.get_num_threads()} threads")
-    result = bench_single_view(args.workdir, config, args.out, progress)
+    result = bench_single_view(args.workdir, config, args.out)
     trained, baseline = result["heldout"], result["heldout_mean_pose"]
     log(f"held-out: {trained['xy_px_mean']:.1f} px / {100 * trained['z_abs_mean']:.1f} cm (mean), mean pose "
         f"{baseline['xy_px_mean']:.1f} px / {100 * baseline['z_abs_mean']:.1f} cm; train {result['seconds']['train']} s")
