@@ -50,6 +50,13 @@ class SingleViewSet:
         """(N, J) bool: the joints that are targets at all (weight > 0)."""
         return self.weight > 0
 
+    @property
+    def scored(self) -> np.ndarray:
+        """(N, J) bool: the joints the figures are measured on, the selection's own cut (weight >=
+        0.5, `selected`): the same joints whatever `selection.soft_band`, so that figures of two
+        bands compare the training and not the joints counted."""
+        return self.weight >= 0.5
+
     def __len__(self) -> int:
         return len(self.contexts)
 

@@ -187,7 +187,8 @@ def _errors(pred: np.ndarray, xyz: np.ndarray, mask: np.ndarray, views: int) -> 
 
 @torch.no_grad()
 def evaluate_single_view(model: SingleView3D, data: SingleViewSet, batch_size: int = 16) -> dict:
-    """Errors on `data` (no augmentation) against its harvested targets, the joints of weight > 0: 2D
+    """Errors on `data` (no augmentation) against its harvested targets, on its scored joints (the
+    selection's cut, SingleViewSet.scored): 2D
     error in pixels of the data's crops (the round's, 256 for BlazePose, whatever the network's input
     size) and absolute relative-depth error in world units."""
     if len(data) == 0:
@@ -202,7 +203,7 @@ def evaluate_single_view(model: SingleView3D, data: SingleViewSet, batch_size: i
         pred = model.decode(model(x.to(device))).cpu().numpy().astype(np.float64)
         pred[..., :2] = to_input_pixels(pred[..., :2], model.input_size, data.input_size)
         preds.append(pred)
-    return _errors(np.concatenate(preds), data.xyz, data.mask, len(data))
+    return _errors(np.concatenate(preds), data.xyz, data.scored, len(data))
 
 
 def mean_pose_errors(train: SingleViewSet, test: SingleViewSet) -> dict:
@@ -211,7 +212,7 @@ def mean_pose_errors(train: SingleViewSet, test: SingleViewSet) -> dict:
     if len(test) == 0:
         return {"views": 0}
     pred = np.broadcast_to(mean_pose(train), test.xyz.shape)
-    return _errors(pred, test.xyz, test.mask, len(test))
+    return _errors(pred, test.xyz, test.scored, len(test))
 
 
 def save_single_view(model: SingleView3D, path: str | Path, joint_names: Sequence[str], meta: dict | None = None) -> Path:

@@ -121,6 +121,26 @@ def test_targets_are_crop_pixels_and_root_relative_camera_depth(rig):
         root_indices(["a", "b"])
 
 
+def test_figures_are_scored_on_the_selections_cut_whatever_the_band():
+    """Joints of weight in (0, 0.5) are targets (mask) but not scored: the held-out figures of two
+    soft bands count the same joints, those of `selected`."""
+    from harvest_tasks.products.single_view.train import mean_pose_errors
+
+    rng = np.random.default_rng(1)
+    xyz = np.concatenate([rng.uniform(20, 230, (4, J, 2)), rng.normal(0, 0.2, (4, J, 1))], -1)
+    weight = np.zeros((4, J), np.float32)
+    weight[:, :4] = [1.0, 0.6, 0.5, 0.3]
+    data = SingleViewSet(np.zeros((4, 8, 8, 3), np.uint8), xyz, weight, np.arange(4), np.zeros(4), np.zeros(4), 256,
+                         SKELETON.joint_names)
+    assert data.mask[:, :4].all() and not data.mask[:, 4:].any()
+    assert data.scored[:, :3].all() and not data.scored[:, 3:].any()
+    errors = mean_pose_errors(data, data)
+    assert errors["joints"] == 4 * 3
+    scored = xyz[:, :3]
+    expected = np.linalg.norm(scored[..., :2] - scored[..., :2].mean(0), axis=-1).mean()
+    assert errors["xy_px_mean"] == pytest.approx(expected, abs=1e-3)
+
+
 def test_flip_batch_mirrors_x_and_swaps_joints_keeping_depth():
     rng = np.random.default_rng(0)
     data = SingleViewSet(rng.integers(0, 255, (1, 384, 384, 3), dtype=np.uint8),
