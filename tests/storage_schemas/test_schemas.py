@@ -57,7 +57,7 @@ def test_config_digest_changes_with_field(tmp_path):
 
 def test_selection_soft_band_is_a_selection_setting(tmp_path):
     base = PipelineConfig()
-    assert base.selection.soft_band == 0.02
+    assert base.selection.soft_band == 0.005
     path = tmp_path / "c.toml"
     path.write_text("[selection]\nsoft_band = 0\n")  # 0: the hard cut
     hard = load_config(path)

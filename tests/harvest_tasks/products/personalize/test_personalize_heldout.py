@@ -85,7 +85,7 @@ def test_training_set_holds_fine_tune_frames_only_and_their_own_selection(tiny_r
     assert np.array_equal(weights >= 0.5, expected)
     assert (expected.sum(0) == math.ceil(0.7 * len(train))).all()  # 9 of the 12 fine-tune frames per joint
     assert not np.array_equal(expected, stored[train])
-    assert result.selection == {"rule": "covariance_det", "fraction": 0.7, "soft_band": 0.02,
+    assert result.selection == {"rule": "covariance_det", "fraction": 0.7, "soft_band": 0.005,
                                 "ranked_over": "fine-tune frames", "selected_joints": int(expected.sum()),
                                 "weight_sum": round(float(weights.sum()), 3)}
     first = seen["sets"][0]
