@@ -164,8 +164,9 @@ def as_persons(data: RoundData | Sequence[RoundData]) -> list[RoundData]:
 
 def finished_round_group(store_uri: str | os.PathLike, session_id: str, round_index: int = 0) -> zarr.Group:
     """A finished round's group, read-only; refuses (one-line StoreError) a round whose PS or
-    selection has not finished or that has no selection weights (check_selection_weights), or whose per-joint arrays have a chunk that cannot be read back
-    (ChunkError, naming it: the next `harvest run` recomputes it), so nothing is written for it.
+    selection has not finished or that has no selection weights (check_selection_weights), or
+    whose per-joint arrays have a chunk that cannot be read back (ChunkError, naming it: the next
+    `harvest run` recomputes it), so nothing is written for it.
     The per-pixel arrays (PER_PIXEL_ARRAYS) are read, and checked, frame by frame by their readers."""
     group = round_group(open_session(store_uri, session_id, mode="r"), round_index, create=False)
     for stage in ("ps", "selection"):
