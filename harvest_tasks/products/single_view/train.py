@@ -68,8 +68,9 @@ def to_input_pixels(xy: np.ndarray, crop_size: int, input_size: int) -> np.ndarr
 def make_batch(data: SingleViewSet, indices: Sequence[int], rng: np.random.Generator | None, config: SingleViewConfig,
                flip_permutation: Sequence[int], output_size: int | None = None) -> tuple[torch.Tensor, np.ndarray, torch.Tensor]:
     """x (B, 3, s, s), xyz (B, J, 3) crop pixels of the s-side input + relative depth, weight (B, J)
-    float32 (0 for a joint the augmentation moved outside the input); augmented when rng. s = `output_size` (default the data's crop size): the augmented crop is
-    resampled to it (area filter when shrinking)."""
+    float32 (0 for a joint the augmentation moved outside the input); augmented when rng. s =
+    `output_size` (default the data's crop size): the augmented crop is resampled to it (area
+    filter when shrinking)."""
     crop = data.input_size
     s = int(output_size or crop)
     images, xyzs, weights = [], [], []
