@@ -3,6 +3,7 @@ existing Dask cluster given its scheduler address."""
 
 from __future__ import annotations
 
+import os
 import socket
 from urllib.parse import urlsplit
 
@@ -25,6 +26,7 @@ def task_runner(kind: str = "threads", workers: int = 1, address: str | None = N
         if address:
             check_dask_address(address)
             return DaskTaskRunner(address=address)
+        start_worker_forkserver()
         return DaskTaskRunner(cluster_class=local_dask_cluster, cluster_kwargs=local_cluster_kwargs(workers))
     raise ValueError(f"unknown task runner {kind!r} (threads, dask)")
 
@@ -44,17 +46,47 @@ def local_cluster_kwargs(workers: int) -> dict:
 DASK_WORKER_ENV_UNSET = ("MALLOC_TRIM_THRESHOLD_",)
 
 
+# What the forkserver the local cluster's workers are forked from imports before its first fork.
+WORKER_FORKSERVER_PRELOAD = ["flows.dask_forkserver"]
+
+
+def start_worker_forkserver() -> None:
+    """Start now the forkserver that the local cluster's workers will be forked from, so that it
+    imports their modules (flows/dask_forkserver.py) in a process of its own while this command
+    starts; a no-op once it runs. It exits with this process, however that ends."""
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    multiprocessing.get_context("forkserver").set_forkserver_preload(WORKER_FORKSERVER_PRELOAD)
+    forkserver.ensure_running()
+
+
 def local_dask_cluster(**cluster_kwargs):
-    """A distributed.LocalCluster whose workers allocate memory as a `harvest run` process does:
+    """A distributed.LocalCluster whose workers allocate memory as a `harvest run` process does,
     without the variables of DASK_WORKER_ENV_UNSET (a worker here lives for one run and keeps
-    nothing between its tasks, which write their outputs to the store)."""
+    nothing between its tasks, which write their outputs to the store), and start as forks of the
+    forkserver of start_worker_forkserver."""
     import dask
+    import distributed.utils
     from distributed import LocalCluster
 
-    # The nannies read the setting as they are made, which LocalCluster does before it returns.
-    unset = {f"distributed.nanny.pre-spawn-environ.{name}": None for name in DASK_WORKER_ENV_UNSET}
-    with dask.config.set(unset):
-        return LocalCluster(**cluster_kwargs)
+    start_worker_forkserver()
+    # Dask's own forkserver preload would import every package it knows of in this process first;
+    # ours runs already, so the list would change nothing.
+    distributed.utils._forkserver_preload_set = True
+    # The nannies read the settings as they are made, which LocalCluster does before it returns.
+    settings = {f"distributed.nanny.pre-spawn-environ.{name}": None for name in DASK_WORKER_ENV_UNSET}
+    settings["distributed.worker.multiprocessing-method"] = "forkserver"
+    with dask.config.set(settings):
+        return LocalCluster(**cluster_kwargs, env=prefect_environment())
+
+
+def prefect_environment() -> dict[str, str]:
+    """This process's Prefect settings from its environment (the API URL of its run above all), for
+    the workers: forks of a forkserver started before the run's temporary server had its address,
+    they would otherwise have none, and a worker with no API URL reports to no run (importing the
+    flow then also hooks Prefect's own temporary server, seconds of imports)."""
+    return {name: value for name, value in os.environ.items() if name.startswith("PREFECT_")}
 
 
 def tasks_at_once(runner: TaskRunner | None) -> int | None:

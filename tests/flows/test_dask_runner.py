@@ -4,9 +4,13 @@ solved the PS at half the speed of the threads runner's processes)."""
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -41,22 +45,47 @@ def _refaults() -> int:
 
 
 def _worker_state() -> dict:
+    from prefect.settings import PREFECT_API_URL
+
     from harvest_tasks.solve_pool import workers_for
     from harvest_tasks.threads import threads_for_tasks
 
     return {"trim": os.environ.get("MALLOC_TRIM_THRESHOLD_"), "refaults": _refaults(),
             "threads": threads_for_tasks(1), "pool_workers": workers_for("cpu"),
-            "preloaded": "flows.dask_workers" in sys.modules}
+            "preloaded": "flows.dask_workers" in sys.modules, "parent": os.getppid(),
+            "forked_with_torch": "flows.dask_forkserver" in sys.modules and "torch" in sys.modules,
+            "api_url": PREFECT_API_URL.value()}
 
 
-@pytest.mark.slow
-def test_local_dask_workers_allocate_and_thread_as_a_harvest_process():
-    with task_runner("dask", 2) as runner:
+def worker_states(api_url: str) -> dict:
+    """What each worker of a local cluster reports from a task: the cluster made as `harvest run`
+    makes it, in a process of its own (the forkserver is one per process: in this one, another
+    test's solve pool may have started it already), the run's API URL set once the workers'
+    forkserver runs, as a temporary server's is."""
+    from multiprocessing import forkserver
+
+    runner = task_runner("dask", 2)
+    os.environ["PREFECT_API_URL"] = api_url
+    with runner:
         client = runner.client
         workers = list(client.scheduler_info()["workers"])
         # As a task, in the worker's task thread, where a stage task would decide its threads.
         states = client.gather([client.submit(_worker_state, pure=False, workers=[address], allow_other_workers=False)
                                 for address in workers])
+    return {"forkserver": forkserver._forkserver._forkserver_pid, "workers": states}
+
+
+@pytest.mark.slow
+def test_local_dask_workers_allocate_and_thread_as_a_harvest_process():
+    api_url = "http://127.0.0.1:9/api"
+    code = ("import json, sys; from tests.flows.test_dask_runner import worker_states; "
+            f"print(json.dumps(worker_states({api_url!r})))")
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, env=env,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    reported = json.loads(done.stdout.splitlines()[-1])
+    states = reported["workers"]
     assert len(states) == 2
     for state in states:
         # Dask's nanny default (MALLOC_TRIM_THRESHOLD_=65536) made every freed buffer go back to the
@@ -67,6 +96,21 @@ def test_local_dask_workers_allocate_and_thread_as_a_harvest_process():
         assert state["threads"] == 1
         assert state["pool_workers"] == 0
         assert state["preloaded"]
+        # A fork of the forkserver that imported the workers' modules once, for all of them...
+        assert state["parent"] == reported["forkserver"]
+        assert state["forked_with_torch"]
+        # ...reporting to the API its run was given after that forkserver had started.
+        assert state["api_url"] == api_url
+
+
+def test_the_workers_forkserver_exits_without_the_teardown():
+    """It holds the command's output streams: a teardown of torch and Prefect kept a pipe reading
+    them open for 1.7 s past the command's end."""
+    code = ("import atexit; atexit.register(print, 'teardown ran'); import flows.dask_forkserver; "
+            "import sys; print('imported', 'torch' in sys.modules, 'harvest_tasks.stages.ps' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["imported", "True", "True"]
 
 
 def test_a_closed_worker_exits_before_the_other_exit_handlers_and_the_teardown():
@@ -90,3 +134,57 @@ def test_with_dask_the_ps_chunks_are_tasks_of_their_own(tmp_path):
     assert not dask.sequential("ps") and not dask.whole_stage("ps")
     assert dask.tasks_at_once("ps") == 1
     assert threads.sequential("ps")
+
+
+def _descendants(pid: int) -> dict[int, str]:
+    """{pid: command line} of every live process below `pid`."""
+    from tests.flows.test_orchestration import children
+
+    found, frontier = {}, [pid]
+    while frontier:
+        below = children(frontier.pop())
+        found.update(below)
+        frontier.extend(below)
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the workers' processes in /proc")
+def test_a_killed_dask_run_leaves_no_process(tmp_path):
+    """kill -9 of the command once its workers run: its forkserver, the workers forked from it, the
+    temporary server and its watchdog all go."""
+    from tests.flows.test_orchestration import alive, children
+
+    session = make_synthetic_session(tmp_path / "walk", num_frames=24, seed=4).path
+    (tmp_path / "config.toml").write_text("chunk_frames = 2\n")
+    store = tmp_path / "store"
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="180",
+               PREFECT_SERVER_ANALYTICS_ENABLED="false", DO_NOT_TRACK="1")
+    with open(tmp_path / "harvest.log", "w") as log:
+        harvest = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session), "--store", str(store),
+                                    "--config", str(tmp_path / "config.toml"), "--runner", "dask", "--workers", "2"],
+                                   env=env, stdout=log, stderr=log)
+    started: dict[int, str] = {}
+    try:
+        deadline = time.monotonic() + 300
+        while True:  # until the cluster's workers run: forks of the forkserver, the command's child
+            assert harvest.poll() is None, (tmp_path / "harvest.log").read_text()
+            assert time.monotonic() < deadline
+            forkservers = [pid for pid, cmdline in children(harvest.pid).items() if "forkserver" in cmdline]
+            if forkservers and len(children(forkservers[0])) >= 2:
+                break
+            time.sleep(0.2)
+        started = _descendants(harvest.pid)
+        assert sum("uvicorn" in cmdline for cmdline in started.values()) == 1, started
+        harvest.send_signal(signal.SIGKILL)
+        harvest.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        while any(alive(pid) for pid in started) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert {pid: cmdline for pid, cmdline in started.items() if alive(pid)} == {}
+    finally:
+        harvest.kill()
+        for pid in started:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
