@@ -74,6 +74,18 @@ class FusionConfig(StageConfig):
         2, ge=2, le=8,
         description="voxels per cell side of the coarse pass; a grid_size it does not divide evaluates every voxel",
     )
+    # The coarse pass decides only which cells reach prune_threshold of a marginal's peak, so its
+    # messages need not cover the whole grid: windowed messages (harvest_tasks/ps/sparse.py) kept
+    # the same cells as whole-grid ones on every frame measured, the coarse pass in 0.65x the time
+    # (docs/measurements.md, Fusion and PS).
+    coarse_message_tolerance: float = Field(
+        1e-4, ge=0, lt=1,
+        description="coarse pass: sup-norm error allowed on each message, relative to its max (both coarse "
+        "settings 0: whole-grid messages)",
+    )
+    coarse_unary_threshold: float = Field(
+        1e-7, ge=0, lt=1, description="coarse pass: unary values below this share of the maximum are not carried",
+    )
 
 
 class LimbConfig(StageConfig):

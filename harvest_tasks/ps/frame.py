@@ -19,7 +19,14 @@ from harvest_tasks.fusion.unaries import (
     unaries_in_cells,
 )
 from harvest_tasks.fusion.temporal_prior import TemporalPrior
-from harvest_tasks.ps import Window, ZeroPosteriorError, tree_marginal_windows, tree_marginals, window_moments
+from harvest_tasks.ps import (
+    Window,
+    ZeroPosteriorError,
+    tree_marginal_windows,
+    tree_marginals,
+    window_moments,
+    windows_to_dense,
+)
 from storage_schemas.configs import FusionConfig, PSConfig
 
 
@@ -89,6 +96,24 @@ def dilate_cells(cells: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def coarse_pass_marginals(coarse: torch.Tensor, parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor,
+                          eps: float, fusion: FusionConfig) -> torch.Tensor:
+    """(J, g, g, g) marginals of the coarse grid's PS, zero outside each joint's window.
+
+    The windowed messages carry every value above `fusion.coarse_unary_threshold` and are exact to
+    `fusion.coarse_message_tolerance` of their maximum (harvest_tasks/ps/sparse.py): far below the
+    share of the peak at which the coarse marginal keeps a cell, so that what the coarse pass is
+    there to find (a weak mode the limbs support) is not pruned by its own messages. Both 0: every
+    message over the whole grid.
+    """
+    if fusion.coarse_message_tolerance == 0 and fusion.coarse_unary_threshold == 0:
+        return tree_marginals(coarse, parents, limb_lengths_voxels, eps, method="fft")
+    windows = tree_marginal_windows(coarse, parents, limb_lengths_voxels, eps,
+                                    unary_threshold=fusion.coarse_unary_threshold,
+                                    message_tolerance=fusion.coarse_message_tolerance)
+    return windows_to_dense(windows, tuple(coarse.shape[1:]))
+
+
 def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
                   parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor, fusion: FusionConfig,
                   ps: PSConfig, prior: TemporalPrior | None = None) -> torch.Tensor:
@@ -101,19 +126,27 @@ def frame_unaries(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[Fusi
     than on the unaries keeps a weak unary mode that the limbs support (a left/right swap in two
     views), which a unary cut would drop.
     """
-    grid_size, stride = fusion.grid_size, fusion.coarse_stride
-    if fusion.prune_threshold <= 0 or grid_size % stride:
+    grid_size = fusion.grid_size
+    if fusion.prune_threshold <= 0 or grid_size % fusion.coarse_stride:
         return unaries_from_log(log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, prior))
+    cells = fine_cells(heatmaps, rois, cameras, cube, parents, limb_lengths_voxels, fusion, ps, prior)
+    return unaries_in_cells(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, cells, prior)
+
+
+def fine_cells(heatmaps: torch.Tensor, rois: torch.Tensor, cameras: list[FusionCamera], cube: torch.Tensor,
+               parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor, fusion: FusionConfig, ps: PSConfig,
+               prior: TemporalPrior | None = None) -> torch.Tensor:
+    """(J, g, g, g) bool, g = G / stride: the coarse cells whose fine voxels frame_unaries evaluates,
+    those within one cell of where the joint's coarse marginal reaches `prune_threshold` of its peak."""
+    grid_size, stride = fusion.grid_size, fusion.coarse_stride
     coarse = unaries_from_log(coarse_log_unaries(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, stride,
                                                  prior))
     # A coarse cell centre is up to half a cell diagonal from the fine voxels it stands for, so the
     # coarse shell is widened by that much: its prior admits every fine configuration.
     coarse_eps = ps.eps_voxels / stride + 0.5 * 3 ** 0.5
-    # Dense messages: the coarse pass must not prune what it is there to find.
-    coarse_marginals = tree_marginals(coarse, parents, limb_lengths_voxels / stride, coarse_eps, method="fft")
+    coarse_marginals = coarse_pass_marginals(coarse, parents, limb_lengths_voxels / stride, coarse_eps, fusion)
     peak = coarse_marginals.flatten(1).max(dim=1).values
-    cells = dilate_cells(coarse_marginals >= fusion.prune_threshold * peak[:, None, None, None])
-    return unaries_in_cells(heatmaps, rois, cameras, cube, grid_size, fusion.log_floor, cells, prior)
+    return dilate_cells(coarse_marginals >= fusion.prune_threshold * peak[:, None, None, None])
 
 
 def frame_marginals(unaries: torch.Tensor, parents: tuple[int, ...], limb_lengths_voxels: torch.Tensor,

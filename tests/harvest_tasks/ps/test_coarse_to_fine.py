@@ -10,7 +10,7 @@ from bench.bench_ps import STRIDES, deviations, synthetic_frames
 from harvest_tasks.fusion.grid import voxel_centres
 from harvest_tasks.fusion.unaries import fusion_cameras
 from harvest_tasks.geometry.camera import random_rig
-from harvest_tasks.ps.frame import frame_marginals, frame_unaries, harvest_frame
+from harvest_tasks.ps.frame import fine_cells, frame_marginals, frame_unaries, harvest_frame
 from harvest_tasks.synthetic import scenes as synthetic
 from storage_schemas.configs import FusionConfig, PSConfig, exact_dense
 from storage_schemas.skeleton import load_skeleton
@@ -130,3 +130,28 @@ def test_pruning_keeps_both_modes_of_a_frame_mirrored_in_two_views(mirrored, str
     fast = solve(rig, skeleton, frame, limb_lengths, fusion, PSConfig())
     found = deviations(fast.mean[None], fast.covariance[None], exact.mean[None], exact.covariance[None])
     assert found["means_max_mm"] < MEANS_MAX_MM and found["uncertainty_max_mm"] < UNCERTAINTY_MAX_MM, found
+
+
+def _cells(rig, skeleton, frame, limb_lengths, fusion):
+    heatmaps, rois, cube = as_tensors(frame, torch.float32)
+    lengths = torch.as_tensor(np.nan_to_num(limb_lengths) / (float(cube[3]) / fusion.grid_size))
+    return fine_cells(heatmaps, rois, fusion_cameras(rig, torch.device("cpu")), cube, skeleton.parents, lengths,
+                      fusion, PSConfig())
+
+
+@pytest.mark.parametrize("stride", STRIDES)
+def test_the_windowed_coarse_pass_keeps_the_cells_of_whole_grid_messages(bench_frames, mirrored, stride):
+    """The coarse pass's windowed messages (fusion.coarse_message_tolerance, coarse_unary_threshold)
+    choose exactly the fine cells that whole-grid messages choose: on the bench's worst frames and
+    on the mirrored frame, whose weak mode is what the coarse pass is there to find."""
+    rig, skeleton, frames, limb_lengths, _ = bench_frames
+    windowed = FusionConfig(coarse_stride=stride)
+    assert windowed.coarse_message_tolerance > 0 and windowed.coarse_unary_threshold > 0  # the defaults window
+    whole_grid = windowed.model_copy(update={"coarse_message_tolerance": 0.0, "coarse_unary_threshold": 0.0})
+    mirrored_rig, mirrored_skeleton, mirrored_frame, mirrored_lengths = mirrored[:4]
+    cases = [(rig, skeleton, frame, limb_lengths) for frame in frames]
+    cases.append((mirrored_rig, mirrored_skeleton, mirrored_frame, mirrored_lengths))
+    for case in cases:
+        chosen, reference = _cells(*case, windowed), _cells(*case, whole_grid)
+        assert reference.any()
+        assert torch.equal(chosen, reference), (int((chosen & ~reference).sum()), int((reference & ~chosen).sum()))
