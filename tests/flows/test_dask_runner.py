@@ -153,18 +153,9 @@ def _descendants(pid: int) -> dict[int, str]:
 def test_a_killed_dask_run_leaves_no_process(tmp_path):
     """kill -9 of the command once its workers run: its forkserver, the workers forked from it, the
     temporary server and its watchdog all go."""
-    from tests.flows.test_orchestration import alive, children
+    from tests.flows.test_orchestration import alive, children, harvest_to_kill
 
-    session = make_synthetic_session(tmp_path / "walk", num_frames=24, seed=4).path
-    (tmp_path / "config.toml").write_text("chunk_frames = 2\n")
-    store = tmp_path / "store"
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="180",
-               PREFECT_SERVER_ANALYTICS_ENABLED="false", DO_NOT_TRACK="1")
-    with open(tmp_path / "harvest.log", "w") as log:
-        harvest = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session), "--store", str(store),
-                                    "--config", str(tmp_path / "config.toml"), "--runner", "dask", "--workers", "2"],
-                                   env=env, stdout=log, stderr=log)
+    harvest, _ = harvest_to_kill(tmp_path, "--runner", "dask", "--workers", "2")
     started: dict[int, str] = {}
     try:
         deadline = time.monotonic() + 300

@@ -322,10 +322,9 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the server's process in /proc")
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_a_killed_harvest_leaves_no_temporary_server(tmp_path, sig):
+def harvest_to_kill(tmp_path: Path, *options: str) -> tuple[subprocess.Popen, Path]:
+    """`harvest run` of a 24-frame walk in chunks of 2, with its own temporary server (no
+    PREFECT_API_URL) and Prefect home, logging to tmp_path/harvest.log: the process and its store."""
     session = make_synthetic_session(tmp_path / "walk", num_frames=24, seed=4).path
     (tmp_path / "config.toml").write_text("chunk_frames = 2\n")
     store = tmp_path / "store"
@@ -334,7 +333,16 @@ def test_a_killed_harvest_leaves_no_temporary_server(tmp_path, sig):
                PREFECT_SERVER_ANALYTICS_ENABLED="false", DO_NOT_TRACK="1")
     with open(tmp_path / "harvest.log", "w") as log:
         harvest = subprocess.Popen([sys.executable, "-m", "flows.cli", "run", str(session), "--store", str(store),
-                                    "--config", str(tmp_path / "config.toml")], env=env, stdout=log, stderr=log)
+                                    "--config", str(tmp_path / "config.toml"), *options], env=env, stdout=log,
+                                   stderr=log)
+    return harvest, store
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the server's process in /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_killed_harvest_leaves_no_temporary_server(tmp_path, sig):
+    harvest, store = harvest_to_kill(tmp_path)
     started = []
     try:
         deadline = time.monotonic() + 240
