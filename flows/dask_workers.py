@@ -10,6 +10,7 @@ ended waiting for that."""
 
 from __future__ import annotations
 
+import asyncio
 import atexit
 import os
 import sys
@@ -36,11 +37,12 @@ def _exit_now() -> None:
     os._exit(0)
 
 
-def dask_teardown(worker) -> None:
-    """Called by Dask as the worker starts to close. A worker forked from the forkserver
-    (flows/runners.py) ends with os._exit once closed, running no exit handler: Prefect's queues
-    are sent now, its tasks being done. A spawned one (a user's multiprocessing-method) runs the
-    interpreter's exit: the exit handler is registered last, so it runs first, once the worker has
-    let go of everything."""
-    _send_prefect_queues()
+async def dask_teardown(worker) -> None:
+    """Awaited by Dask, in the worker's event loop, as the worker starts to close. A worker forked
+    from the forkserver (flows/runners.py) ends with os._exit once closed, running no exit handler:
+    Prefect's queues are sent now, its tasks being done, from a thread (in the loop, Prefect's drain
+    would hand back a coroutine instead of waiting). A spawned one (a user's multiprocessing-method)
+    runs the interpreter's exit: the exit handler is registered last, so it runs first, once the
+    worker has let go of everything."""
+    await asyncio.to_thread(_send_prefect_queues)
     atexit.register(_exit_now)

@@ -113,12 +113,21 @@ def test_the_workers_forkserver_exits_without_the_teardown():
     assert done.stdout.split() == ["imported", "True", "True"]
 
 
-def test_a_closed_worker_exits_before_the_other_exit_handlers_and_the_teardown():
-    code = ("import atexit; atexit.register(print, 'teardown ran'); "
-            "from flows.dask_workers import dask_teardown; dask_teardown(None); print('closed')")
+def test_a_closed_worker_sends_prefects_queues_and_exits_before_the_other_exit_handlers():
+    """Dask awaits the teardown in the worker's event loop: Prefect's queues are drained there and
+    then, outside any loop (inside one, the drain hands back a coroutine that nothing awaits), and
+    the exit comes before the interpreter's teardown."""
+    code = ("import asyncio, atexit; atexit.register(print, 'teardown ran')\n"
+            "from prefect.events.worker import EventsWorker\n"
+            "from prefect.logging.handlers import APILogWorker\n"
+            "def drain(timeout=None):\n"
+            "    print('drained', 'in-a-loop' if asyncio._get_running_loop() else 'outside-a-loop')\n"
+            "APILogWorker.drain_all = EventsWorker.drain_all = staticmethod(drain)\n"
+            "from flows.dask_workers import dask_teardown\n"
+            "asyncio.run(dask_teardown(None)); print('closed')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=60)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["closed"]
+    assert done.stdout.split() == ["drained", "outside-a-loop"] * 2 + ["closed"] + ["drained", "outside-a-loop"] * 2
 
 
 @pytest.mark.slow
