@@ -135,7 +135,8 @@ class SelectionConfig(StageConfig):
         0.005, ge=0, le=10,
         description="half-width of the soft cut of `selection_weight` around the selected fraction's threshold: "
         "natural-log units of det(cov) for covariance_det (0.005: a determinant 0.5 % above the threshold's "
-        "weighs 0, 0.5 % below it 1: near the paper's cut, yet continuous), heatmap score units for heatmap_max; a hard rank cut flips the joints "
+        "weighs 0, 0.5 % below it 1: near the paper's cut, yet continuous), heatmap score units for heatmap_max; "
+        "a hard rank cut flips the joints "
         "nearest it under any noise, the weights move by at most the noise / (2 soft_band); 0: the hard rule, "
         "weight 1 for the selected joints and 0 for every other",
     )

@@ -10,6 +10,8 @@ import numpy as np
 
 # det(cov) is clamped here before the log: a marginal on one voxel has a zero determinant.
 LOG_DET_FLOOR = 1e-30
+# A soft weight at the hard cut's threshold: the joints weighing at least this are `selected`'s.
+CUT_WEIGHT = 0.5
 
 
 def covariance_uncertainty(covariance: np.ndarray) -> np.ndarray:
@@ -68,7 +70,7 @@ def soft_rank_weights(score: np.ndarray, fraction: float, band: float, valid: np
         values = score[frames, joint]
         keep = math.ceil(fraction * len(frames))
         tau = np.partition(values, keep - 1)[keep - 1]
-        weights[frames, joint] = np.clip(0.5 + (tau - values) / (2.0 * band), 0.0, 1.0)
+        weights[frames, joint] = np.clip(CUT_WEIGHT + (tau - values) / (2.0 * band), 0.0, 1.0)
     return weights
 
 

@@ -18,6 +18,7 @@ from harvest_tasks.products.personalize.crops import read_context_crops
 from harvest_tasks.products.personalize.targets import every_person_rois, person_rows
 from harvest_tasks.session.loading import Session, SessionError
 from harvest_tasks.products.rounds import finished_round_group
+from harvest_tasks.selection.rules import CUT_WEIGHT
 from harvest_tasks.store.reads import read_array
 
 __all__ = ["SingleViewSet", "root_indices", "camera_targets", "single_view_samples", "latest_round"]
@@ -53,9 +54,9 @@ class SingleViewSet:
     @property
     def scored(self) -> np.ndarray:
         """(N, J) bool: the joints the figures are measured on, the selection's own cut (weight >=
-        0.5, `selected`): the same joints whatever `selection.soft_band`, so that figures of two
-        bands compare the training and not the joints counted."""
-        return self.weight >= 0.5
+        CUT_WEIGHT, `selected`): the same joints whatever `selection.soft_band`, so that figures of
+        two bands compare the training and not the joints counted."""
+        return self.weight >= CUT_WEIGHT
 
     def __len__(self) -> int:
         return len(self.contexts)

@@ -189,9 +189,9 @@ def _errors(pred: np.ndarray, xyz: np.ndarray, mask: np.ndarray, views: int) -> 
 @torch.no_grad()
 def evaluate_single_view(model: SingleView3D, data: SingleViewSet, batch_size: int = 16) -> dict:
     """Errors on `data` (no augmentation) against its harvested targets, on its scored joints (the
-    selection's cut, SingleViewSet.scored): 2D
-    error in pixels of the data's crops (the round's, 256 for BlazePose, whatever the network's input
-    size) and absolute relative-depth error in world units."""
+    selection's cut, SingleViewSet.scored): 2D error in pixels of the data's crops (the round's, 256
+    for BlazePose, whatever the network's input size) and absolute relative-depth error in world
+    units."""
     if len(data) == 0:
         return {"views": 0}
     device = next(model.parameters()).device
