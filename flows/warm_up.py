@@ -3,11 +3,11 @@ something else.
 
 `harvest run` waits 2-3 s for its temporary Prefect server to answer (the server imports itself
 in another process, on the other core). That time is idle in the command's own process, so the
-stage modules are imported there (torch with them: 1.5-2 s that the first task paid otherwise,
-whatever the session's kind of evidence), the 2D model and the person detector are loaded and
-run once on blank input (the first pass through a network also prepares its kernels), the PS
-stage's worker processes start, and the report's plotting library draws one tiny figure
-(imports, 3D axes, fonts). The models are the process-wide shared ones
+PS stage's worker processes start, the stage modules are imported (torch with them: 1.5-2 s that
+the first task paid otherwise, whatever the session's kind of evidence), the 2D model and the
+person detector are loaded and run once on blank input (the first pass through a network also
+prepares its kernels), and the report's plotting library draws one tiny figure (imports, 3D
+axes, fonts). The models are the process-wide shared ones
 (`shared_models.inference_model`, `shared_models.load_detector`): the evidence stage then finds
 them ready, or waits on their loading lock.
 
@@ -31,10 +31,13 @@ def warm_up(session, config: PipelineConfig) -> threading.Thread:
 
 def _warm_up(session, config: PipelineConfig) -> None:
     try:
+        # The workers first: they import torch in processes of their own, on a core that this
+        # process's start-up (held to one core by the GIL) leaves idle; started after the models,
+        # they took that core from the evidence stage instead.
+        _start_ps_workers()
         _warm_up_stages()
         if session.inputs == "video":  # the first stage runs the 2D model on the videos
             _warm_up_models(config.heatmaps.model)
-        _start_ps_workers()
         _warm_up_plots()
     except Exception:  # noqa: BLE001 - the stage reports it, with its context
         return

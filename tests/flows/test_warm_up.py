@@ -74,3 +74,22 @@ def test_warm_up_starts_the_workers_the_ps_stage_will_use(monkeypatch):
     monkeypatch.setattr(threads, "harvests_running", lambda: 1)
     warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig()).join(timeout=120)
     assert started == [solve_pool.workers_for("cpu", 4)] == [3]
+
+
+def test_the_workers_start_before_the_stages_and_models_load(monkeypatch):
+    """The workers import torch in their own processes, on the core this process's start-up leaves
+    idle, so they are started before this process's own imports and model loads (started after,
+    they took that core from the evidence stage)."""
+    from harvest_tasks import solve_pool, stages
+
+    order = []
+    monkeypatch.setattr(solve_pool.POOL, "start", lambda workers: order.append("workers"))
+    monkeypatch.setattr(stages, "stage_functions", lambda: order.append("stages"))
+
+    def model(model_id, device):
+        order.append("model")
+        raise RuntimeError("stop here: the rest is the stage's")
+
+    monkeypatch.setattr(shared_models, "inference_model", model)
+    warm_up(SimpleNamespace(inputs="video"), PipelineConfig()).join(timeout=120)
+    assert order == ["workers", "stages", "model"]
