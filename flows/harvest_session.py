@@ -101,21 +101,19 @@ class HarvestRequest(BaseModel):
         return StageCall(stage=stage, key=self.stage_keys[stage], store_instance=self.store_instance,
                          round_index=self.round_index, chunk=chunk, frames=(frames.start, frames.stop - 1))
 
-    def sequential(self, stage: str) -> bool:
-        """Whether the chunks of `stage` run one after the other."""
-        return (stage == "evidence" and self.sequential_evidence) or (stage == "ps" and self.sequential_ps)
-
     def whole_stage(self, stage: str) -> bool:
-        """Whether the chunked `stage` runs as one task over its chunks: video heatmaps, whose
-        decoder, model and tracker then go on from one chunk to the next in one pipeline (a task per
-        chunk restarted them, and the model waited for every chunk's first frames to decode)."""
-        return stage == "evidence" and self.sequential_evidence
+        """Whether the chunked `stage` runs as one task that goes through its chunks in order:
+        video heatmaps, whose decoder, model and tracker then go on from one chunk to the next in
+        one pipeline (a task per chunk restarted them, and the model waited for every chunk's first
+        frames to decode), and PS in this process, which then reads each next chunk's inputs while
+        it solves the current one (a task per chunk read its own first, with the workers idle)."""
+        return (stage == "evidence" and self.sequential_evidence) or (stage == "ps" and self.sequential_ps)
 
     def tasks_at_once(self, stage: str) -> int:
         """Tasks of `stage` running at the same time in one process."""
         if self.parallel_tasks is None or stage not in stages.CHUNKED_STAGES:
             return 1
-        if self.sequential(stage):
+        if self.whole_stage(stage):
             return 1
         return max(1, min(self.parallel_tasks, self.num_chunks))
 
@@ -189,9 +187,9 @@ def plan_session(session_path: str, store_uri: str, config: PipelineConfig, fram
                           round_index=round_index, stage_keys=ctx.keys, store_instance=ctx.group.attrs["instance"],
                           frame_start=ctx.plan.start, frame_stop=ctx.plan.stop, num_chunks=ctx.plan.num_chunks,
                           sequential_evidence=ctx.evidence.runs_model(ctx.session),
-                          # PS chunks in this process run one at a time, each over the task's cores
-                          # through worker processes (harvest_tasks/solve_pool.py): chunk tasks side by
-                          # side at one thread each were held back by the GIL. Dask maps them.
+                          # PS in this process is one task over the process's cores, through worker
+                          # processes (harvest_tasks/solve_pool.py): chunk tasks side by side at one
+                          # thread each were held back by the GIL. Dask maps its chunks.
                           sequential_ps=parallel_tasks is not None, parallel_tasks=parallel_tasks)
 
 
@@ -228,25 +226,21 @@ def merge_chunk_results(stage: str, results: list[stages.StageResult], seconds: 
 
 def _run_chunks(stage: str, request: HarvestRequest, progress: stages.Progress) -> stages.StageResult:
     if request.whole_stage(stage):
-        # Video: the tracker carries the subject from one chunk to the next, so its chunks run in
-        # order, in one task (HarvestRequest.whole_stage) that marks each chunk done as it goes.
-        task = run_stage.with_options(tags=[MODEL_TAG],
-                                      timeout_seconds=request.model_timeout_s * request.num_chunks)
+        # One task through the pending chunks in order (HarvestRequest.whole_stage), marking each
+        # done as it goes and reporting them itself.
+        task = run_stage
+        if stage == "evidence":  # it runs the 2D model
+            task = run_stage.with_options(tags=[MODEL_TAG],
+                                          timeout_seconds=request.model_timeout_s * request.num_chunks)
         return _outcome(task(request.call(stage), request, return_state=True))
     started = time.perf_counter()
     calls = [request.call(stage, chunk) for chunk in range(request.num_chunks)]
     report_progress(stage, 0, len(calls))  # the terminal's bar starts with the stage, not at its first chunk
     results: list[stages.StageResult] = []
-    if request.sequential(stage):
-        # PS in this process: see plan_session.
-        for call in calls:
-            results.append(_outcome(run_stage(call, request, return_state=True)))
-            progress(stage, len(results), len(calls))
-    else:
-        for future in as_completed(run_stage.map(calls, unmapped(request))):
-            future.wait()
-            results.append(_outcome(future.state))
-            progress(stage, len(results), len(calls))
+    for future in as_completed(run_stage.map(calls, unmapped(request))):
+        future.wait()
+        results.append(_outcome(future.state))
+        progress(stage, len(results), len(calls))
     return merge_chunk_results(stage, results, time.perf_counter() - started)
 
 

@@ -132,7 +132,7 @@ def test_a_closed_worker_sends_prefects_queues_and_exits_before_the_other_exit_h
 
 @pytest.mark.slow
 def test_with_dask_the_ps_chunks_are_tasks_of_their_own(tmp_path):
-    """A process with a thread pool runs its PS chunks one after the other (each over its cores through
+    """A process with a thread pool runs its PS as one task through its chunks (over its cores through
     the solve pool); the Dask runner (parallel_tasks None) maps them, one task per chunk, so that its
     one-thread workers solve chunks side by side."""
     session = make_synthetic_session(tmp_path / "walk", num_frames=8, seed=3).path
@@ -140,9 +140,9 @@ def test_with_dask_the_ps_chunks_are_tasks_of_their_own(tmp_path):
     dask = plan_session.fn(str(session), str(tmp_path / "dask"), config, None, 0, None)
     threads = plan_session.fn(str(session), str(tmp_path / "threads"), config, None, 0, 2)
     assert dask.num_chunks == 2
-    assert not dask.sequential("ps") and not dask.whole_stage("ps")
+    assert not dask.whole_stage("ps")
     assert dask.tasks_at_once("ps") == 1
-    assert threads.sequential("ps")
+    assert threads.whole_stage("ps")
 
 
 def _descendants(pid: int) -> dict[int, str]:

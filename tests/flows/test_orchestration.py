@@ -114,7 +114,8 @@ def test_video_evidence_runs_as_one_task_that_reports_its_chunks(monkeypatch):
 
     assert request(sequential_evidence=True).whole_stage("evidence")
     assert not request().whole_stage("evidence")  # heatmaps.zarr sessions: a task per chunk
-    assert not request(sequential_evidence=True, sequential_ps=True).whole_stage("ps")
+    assert not request(sequential_evidence=True).whole_stage("ps")  # Dask maps the PS chunks
+    assert request(sequential_ps=True).whole_stage("ps")  # PS in this process, over its workers
     # The whole stage's task forwards its chunk counts to the run's printer, which a chunk task
     # leaves to the flow.
     seen = []
@@ -216,7 +217,7 @@ def test_round_1_with_round_0s_config_is_computed(two_rounds):
 def test_stage_tasks_use_the_threads_of_their_concurrency(two_rounds):
     threads = two_rounds[3]
     assert threads["evidence"] == {threads_per_task(2)}  # heatmaps.zarr evidence: two chunks mapped at once
-    # PS chunks run one at a time, each with every core (spent on helper processes)
+    # PS is one task through its chunks, with every core (spent on worker processes)
     assert threads["ps"] == {threads_per_task(1)}
     assert threads["cubes"] == {threads_per_task(1)}
 
@@ -230,8 +231,10 @@ def test_runs_are_named_after_session_round_stage_and_frames(two_rounds):
     with get_client(sync_client=True) as client:
         assert client.read_flow_run(flow_run_id).name == "walk round 1"
         names = {t.name for t in client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))}
+    # PS in the flow's process is one task through its chunks (HarvestRequest.whole_stage)
     assert {"plan round 1", "evidence frames 0-3", "evidence frames 4-7", "cubes frames 0-7", "limbs frames 0-7",
-            "ps frames 0-3", "ps frames 4-7", "selection frames 0-7"} <= names
+            "ps frames 0-7", "selection frames 0-7"} <= names
+    assert not {"ps frames 0-3", "ps frames 4-7"} & names
 
 
 def test_the_runs_figures_reach_the_run_log(two_rounds):
