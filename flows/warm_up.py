@@ -22,19 +22,22 @@ import threading
 from storage_schemas.configs import PipelineConfig
 
 
-def warm_up(session, config: PipelineConfig) -> threading.Thread:
-    """Start loading what harvesting `session` with `config` will need; the started (daemon) thread."""
-    thread = threading.Thread(target=_warm_up, args=(session, config), name="harvest-warm-up", daemon=True)
+def warm_up(session, config: PipelineConfig, ps_here: bool = True) -> threading.Thread:
+    """Start loading what harvesting `session` with `config` will need; the started (daemon) thread.
+    `ps_here`: whether the PS stage runs in this process (the threads runner), whose workers then
+    start too; under Dask they would only take a core and 0.3 GB from the Dask workers' start."""
+    thread = threading.Thread(target=_warm_up, args=(session, config, ps_here), name="harvest-warm-up", daemon=True)
     thread.start()
     return thread
 
 
-def _warm_up(session, config: PipelineConfig) -> None:
+def _warm_up(session, config: PipelineConfig, ps_here: bool) -> None:
     try:
         # The workers first: they import torch in processes of their own, on a core that this
         # process's start-up (held to one core by the GIL) leaves idle; started after the models,
         # they took that core from the evidence stage instead.
-        _start_ps_workers()
+        if ps_here:
+            _start_ps_workers()
         _warm_up_stages()
         if session.inputs == "video":  # the first stage runs the 2D model on the videos
             _warm_up_models(config.heatmaps.model)

@@ -46,7 +46,7 @@ def _run_session(args: argparse.Namespace, server) -> int:
         # The tasks that run in this process can load their models now: all of them with threads;
         # with Dask the whole-stage tasks (a video's evidence, persons to selection), which Prefect
         # runs in the flow's process, and the report.
-        warm_up(session, config)
+        warm_up(session, config, ps_here=args.runner == "threads")
         # Before prefect_api: an existing Dask cluster is checked against the API configured by
         # the user, not against the temporary server that its remote workers could not reach.
         runner = task_runner(args.runner, args.workers, args.dask_address)

@@ -93,3 +93,16 @@ def test_the_workers_start_before_the_stages_and_models_load(monkeypatch):
     monkeypatch.setattr(shared_models, "inference_model", model)
     warm_up(SimpleNamespace(inputs="video"), PipelineConfig()).join(timeout=120)
     assert order == ["workers", "stages", "model"]
+
+
+def test_under_dask_the_warm_up_starts_no_ps_workers(monkeypatch):
+    """With Dask the PS runs in the Dask workers: workers of this process's solve pool would only
+    take a core and memory from theirs as they start (and, started first, the forkserver the Dask
+    workers fork from would come up without their preloaded modules)."""
+    from harvest_tasks import solve_pool, stages
+
+    order = []
+    monkeypatch.setattr(solve_pool.POOL, "start", lambda workers: order.append("workers"))
+    monkeypatch.setattr(stages, "stage_functions", lambda: order.append("stages"))
+    warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig(), ps_here=False).join(timeout=120)
+    assert order == ["stages"]
