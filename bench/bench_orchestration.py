@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
             started = time.perf_counter()
             again = harvest_session(str(session), str(root / "flow"), config, report=False)
             cached_flow = time.perf_counter() - started
-        task_runs = 1 + 2 * num_chunks + 3
+        # plan, an evidence task per chunk (heatmap-only session), PS as one task (the threads
+        # runner: HarvestRequest.whole_stage), persons, cubes, limbs and selection
+        task_runs = 1 + num_chunks + 1 + 4
         group = finished_round_group(str(root / "flow"), "walk")
         result = {
             "frames": args.frames, "chunk_frames": args.chunk, "chunks": num_chunks,

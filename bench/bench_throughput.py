@@ -11,7 +11,7 @@ the cost of its parts measured in this process. Prints one JSON object:
 - `rerun`: an unchanged, finished session run again, as a share of its first run.
 - `startup`: importing the command line and the flow, and the temporary server's start-up.
 - `breakdown`: where a run's wall time went, stage by stage (from its own report), Prefect
-  (start-up, the flow engine and a task run per chunk) and the report being the rest.
+  (start-up and the flow engine's task runs) and the report being the rest.
 - `demo` (with --demo): the Pose2Sim demo session, wall time and stages; and `every_person`, the
   same recording with no `persons` set (the subject and a bystander), its person-frames and the PS
   stage's milliseconds per person-frame.
@@ -146,10 +146,10 @@ def report_seconds(session: Path, store: Path) -> float:
 def breakdown(run: dict, startup: dict, store_io_s: float, report_s: float, frames: int, chunk_frames: int) -> dict:
     """A run's wall time by part: its stages (the PS stage's store I/O measured apart), the
     report, Prefect's start-up, and the rest per task run (the flow engine: plan, a task per chunk
-    of `evidence` and `ps`, one per other stage, the report)."""
+    of `evidence` on a heatmap-only session, one for each other stage, PS included, the report)."""
     stage_total = sum(run["stage_s"].values())
     chunks = -(-frames // chunk_frames)
-    task_runs = 1 + 2 * chunks + 3 + 1
+    task_runs = 1 + chunks + 5 + 1
     rest = run["wall_s"] - stage_total - report_s - startup["temporary_server_s"]
     return {**{f"{stage}_s": s for stage, s in run["stage_s"].items()},
             "ps_store_io_s": round(store_io_s, 2), "report_s": round(report_s, 2),
