@@ -38,9 +38,9 @@ def ps_stage(ctx: HarvestContext, chunks: list[int] | None = None) -> StageResul
         local = ctx.plan.chunk(chunk)
         return read_person_frames(ctx, np.arange(local.start, local.stop))
 
+    ctx.progress("ps", 0, len(todo))  # the bar starts with the stage, not at its first chunk
     # The next chunk's inputs are read (and decompressed) while this one is solved: read between
     # chunks, they left the workers idle for about a tenth of the stage.
-    ctx.progress("ps", 0, len(todo))  # the bar starts with the stage, not at its first chunk
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="harvest-ps-read") as reader:
         upcoming = reader.submit(read, todo[0]) if todo else None
         for n, chunk in enumerate(todo):

@@ -76,33 +76,35 @@ def test_warm_up_starts_the_workers_the_ps_stage_will_use(monkeypatch):
     assert started == [solve_pool.workers_for("cpu", 4)] == [3]
 
 
-def test_the_workers_start_before_the_stages_and_models_load(monkeypatch):
-    """The workers import torch in their own processes, on the core this process's start-up leaves
-    idle, so they are started before this process's own imports and model loads (started after,
-    they took that core from the evidence stage)."""
+@pytest.fixture
+def warm_up_steps(monkeypatch) -> list[str]:
+    """The warm-up's steps as it takes them: "workers" (the solve pool started), "stages" (their
+    modules imported), "model" (the 2D model asked for, which then fails: the rest is the stage's)."""
     from harvest_tasks import solve_pool, stages
 
-    order = []
-    monkeypatch.setattr(solve_pool.POOL, "start", lambda workers: order.append("workers"))
-    monkeypatch.setattr(stages, "stage_functions", lambda: order.append("stages"))
+    steps = []
+    monkeypatch.setattr(solve_pool.POOL, "start", lambda workers: steps.append("workers"))
+    monkeypatch.setattr(stages, "stage_functions", lambda: steps.append("stages"))
 
     def model(model_id, device):
-        order.append("model")
+        steps.append("model")
         raise RuntimeError("stop here: the rest is the stage's")
 
     monkeypatch.setattr(shared_models, "inference_model", model)
+    return steps
+
+
+def test_the_workers_start_before_the_stages_and_models_load(warm_up_steps):
+    """The workers import torch in their own processes, on the core this process's start-up leaves
+    idle, so they are started before this process's own imports and model loads (started after,
+    they took that core from the evidence stage)."""
     warm_up(SimpleNamespace(inputs="video"), PipelineConfig()).join(timeout=120)
-    assert order == ["workers", "stages", "model"]
+    assert warm_up_steps == ["workers", "stages", "model"]
 
 
-def test_under_dask_the_warm_up_starts_no_ps_workers(monkeypatch):
+def test_under_dask_the_warm_up_starts_no_ps_workers(warm_up_steps):
     """With Dask the PS runs in the Dask workers: workers of this process's solve pool would only
     take a core and memory from theirs as they start (and, started first, the forkserver the Dask
     workers fork from would come up without their preloaded modules)."""
-    from harvest_tasks import solve_pool, stages
-
-    order = []
-    monkeypatch.setattr(solve_pool.POOL, "start", lambda workers: order.append("workers"))
-    monkeypatch.setattr(stages, "stage_functions", lambda: order.append("stages"))
-    warm_up(SimpleNamespace(inputs="heatmaps"), PipelineConfig(), ps_here=False).join(timeout=120)
-    assert order == ["stages"]
+    warm_up(SimpleNamespace(inputs="video"), PipelineConfig(), ps_here=False).join(timeout=120)
+    assert warm_up_steps == ["stages", "model"]
